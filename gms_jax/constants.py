@@ -1,0 +1,74 @@
+"""Names and fixed numbers of the dual-FR3 setup, in one place.
+
+Every MJCF name the code looks up is built here, so that a rename in `assets/` is a one-line
+change. Arm-local names (as written in `assets/fr3/fr3.xml`) get the `left/` or `right/` prefix
+that `assets/fr3/dual_fr3.xml` gives each attached arm.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+
+ASSETS_DIR = Path(__file__).resolve().parent.parent / "assets"
+FR3_XML = ASSETS_DIR / "fr3" / "fr3.xml"
+DUAL_FR3_XML = ASSETS_DIR / "fr3" / "dual_fr3.xml"
+
+ARMS: tuple[str, str] = ("left", "right")
+N_ARM_JOINTS = 7
+N_JOINTS = 2 * N_ARM_JOINTS  # q is (14,) = (left 7, right 7)
+
+# Arm-local names (unprefixed), in kinematic order.
+JOINTS = tuple(f"joint{i}" for i in range(1, N_ARM_JOINTS + 1))
+FINGER_JOINTS = ("finger_joint1", "finger_joint2")
+# Frames of one arm: 0 = link0 (base, fixed), 1..7 = link1..link7 (after joint i), 8 = hand.
+LINK_BODIES = ("link0", *(f"link{i}" for i in range(1, N_ARM_JOINTS + 1)), "hand")
+N_FRAMES = len(LINK_BODIES)
+HAND_FRAME = N_FRAMES - 1
+# Vendor self-collision capsules (FACTS 5a), each fixed to one frame.
+CAPSULES = (
+    "link0", "link1", "link2", "link3", "link4", "link5a", "link5b",
+    "link6", "link7a", "link7b", "hand_a", "hand_b",
+)  # fmt: skip
+N_CAPSULES = len(CAPSULES)
+TCP_SITE = "tcp"
+QD_MAX_NUMERIC = "qd_max"
+ACTUATORS = tuple(f"actuator{i}" for i in range(1, N_ARM_JOINTS + 1))
+FINGER_ACTUATOR = "actuator_fingers"
+
+OBSTACLE_BODIES = ("obstacle_1", "obstacle_2")
+OBSTACLE_RADIUS = 0.03  # [m], FACTS 6
+TABLE_GEOM = "table"
+
+
+def capsule_geom(name: str) -> str:
+    """Arm-local geom name of a vendor capsule, e.g. `capsule_link5a`."""
+    return f"capsule_{name}"
+
+
+def prefixed(arm: str, name: str) -> str:
+    """MJCF name of an arm-local element in the dual model, e.g. `left/joint3`."""
+    if arm not in ARMS:
+        raise ValueError(f"arm must be one of {ARMS}, got {arm!r}")
+    return f"{arm}/{name}"
+
+
+# The paper's start configuration, both arms (FACTS 6).
+Q_HOME_ARM = np.array([0.0, -math.pi / 4, 0.0, -3 * math.pi / 4, 0.0, math.pi / 2, math.pi / 4])
+Q_HOME = np.concatenate([Q_HOME_ARM, Q_HOME_ARM])
+FINGER_OPEN = 0.04  # [m] per finger
+
+# Base of the right arm (arm 2) in the frame of the left arm (arm 1), as the reference code
+# gives it (FACTS 6). Not exactly orthonormal: `gms_jax.robot` orthonormalises it.
+T_LEFT_RIGHT_PAPER = np.array(
+    [
+        [0.999024, 0.041112, -0.016136, -0.292139],
+        [-0.040765, 0.998942, 0.021275, -0.632678],
+        [0.016994, -0.020597, 0.999643, -0.000218],
+        [0.0, 0.0, 0.0, 1.0],
+    ]
+)
+
+R_CAP = 0.25  # [m] vicinity capsule radius of the paper's point filter (FACTS 5c)

@@ -1,0 +1,45 @@
+"""Shared fixtures. Compiled functions are session-scoped: XLA compiles slowly on 2 cores."""
+
+import os
+
+os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+
+import jax  # noqa: E402
+
+# The parity tests need float64; float32 paths are tested with explicit dtypes.
+jax.config.update("jax_enable_x64", True)
+
+import numpy as np  # noqa: E402
+import pytest  # noqa: E402
+
+from gms_jax import robot as R  # noqa: E402
+
+
+def pytest_collection_modifyitems(config, items):
+    has_gpu = any(d.platform == "gpu" for d in jax.devices())
+    skip_gpu = pytest.mark.skip(reason="needs a CUDA device")
+    for item in items:
+        if "gpu" in item.keywords and not has_gpu:
+            item.add_marker(skip_gpu)
+
+
+@pytest.fixture(scope="session")
+def mj_model():
+    return R.load_mj_model()
+
+
+@pytest.fixture(scope="session")
+def robot(mj_model):
+    return R.dual_arm_from_mj(mj_model, dtype=np.float64)
+
+
+@pytest.fixture(scope="session")
+def robot32(robot):
+    return robot.astype(np.float32)
+
+
+@pytest.fixture(scope="session")
+def random_q(robot):
+    """(1000, 14) configurations uniform inside the joint limits (seeded)."""
+    rng = np.random.default_rng(0)
+    return rng.uniform(np.asarray(robot.q_min), np.asarray(robot.q_max), size=(1000, 14))
