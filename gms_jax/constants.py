@@ -12,7 +12,8 @@ from pathlib import Path
 
 import numpy as np
 
-ASSETS_DIR = Path(__file__).resolve().parent.parent / "assets"
+PROJECT_ROOT = Path(__file__).resolve().parent.parent
+ASSETS_DIR = PROJECT_ROOT / "assets"
 FR3_XML = ASSETS_DIR / "fr3" / "fr3.xml"
 DUAL_FR3_XML = ASSETS_DIR / "fr3" / "dual_fr3.xml"
 

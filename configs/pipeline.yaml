@@ -1,0 +1,23 @@
+# The main job. `python experiments/pipeline.py` runs every stage on the CPU default;
+# `profile=gpu` (later stages) scales the same stages up.
+defaults:
+  - pipeline_schema
+  - robot: dual_fr3
+  - _self_
+
+seed: 0
+profile: cpu
+geometry:
+  n_random: 256
+  n_points: 512
+  sphere_points: 64
+
+hydra:
+  run:
+    dir: outputs/pipeline/${now:%Y-%m-%d_%H-%M-%S}
+  job:
+    chdir: false
+  job_logging:
+    loggers:
+      jax:
+        level: WARNING

@@ -1,0 +1,120 @@
+"""Typed experiment configs, registered in hydra's ConfigStore.
+
+The entry points in `experiments/` convert the hydra config to these dataclasses once
+(`from_hydra`); library code never sees OmegaConf. Each dataclass validates itself on
+construction and names the offending field.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from gms_jax import constants as C
+
+_DTYPES = ("float32", "float64")
+
+
+@dataclass
+class RobotConfig:
+    """Which dual-arm model to load.
+
+    Attributes:
+        mjcf: path of the dual-arm MJCF; a relative path is taken from the project root.
+        right_base: optional 4x4 transform left-base <- right-base (None: the MJCF's, i.e. the
+            paper's).
+        dtype: float dtype of kinematics and distances.
+    """
+
+    mjcf: str = "assets/fr3/dual_fr3.xml"
+    right_base: list[list[float]] | None = None
+    dtype: str = "float32"
+
+    @property
+    def mjcf_path(self) -> Path:
+        path = Path(self.mjcf)
+        return path if path.is_absolute() else C.PROJECT_ROOT / path
+
+    def __post_init__(self):
+        if not self.mjcf_path.is_file():
+            raise ValueError(f"robot.mjcf: no such file {self.mjcf_path}")
+        if self.dtype not in _DTYPES:
+            raise ValueError(f"robot.dtype must be one of {_DTYPES}, got {self.dtype!r}")
+        if self.right_base is not None and np.shape(self.right_base) != (4, 4):
+            raise ValueError(f"robot.right_base must be 4x4, got shape {np.shape(self.right_base)}")
+
+
+@dataclass
+class GeometryStageConfig:
+    """The pipeline's robot + exact-distance stage.
+
+    Attributes:
+        n_random: random configurations evaluated in one batch.
+        n_points: points of the random cloud for the batched d_env.
+        sphere_points: points sampled on each obstacle sphere for the start configuration.
+    """
+
+    n_random: int = 256
+    n_points: int = 512
+    sphere_points: int = 64
+
+    def __post_init__(self):
+        for name in ("n_random", "n_points", "sphere_points"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"geometry.{name} must be >= 1, got {getattr(self, name)}")
+
+
+@dataclass
+class PipelineConfig:
+    """The main job: every capability's stage, CPU-sized by default."""
+
+    robot: RobotConfig = field(default_factory=RobotConfig)
+    geometry: GeometryStageConfig = field(default_factory=GeometryStageConfig)
+    seed: int = 0
+    profile: str = "cpu"
+
+
+def from_dict(cls, data: dict[str, Any]):
+    """Builds dataclass `cls` from a plain nested dict, recursing into dataclass fields.
+
+    Unknown keys raise a ValueError naming them (a typo in an override must not pass silently).
+    """
+    names = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = set(data) - set(names)
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} field(s): {sorted(unknown)}")
+    kwargs = {}
+    for key, value in data.items():
+        ftype = names[key].type
+        sub = _DATACLASSES.get(ftype if isinstance(ftype, str) else getattr(ftype, "__name__", ""))
+        kwargs[key] = (
+            from_dict(sub, value) if sub is not None and isinstance(value, dict) else value
+        )
+    return cls(**kwargs)
+
+
+def from_hydra(cls, cfg) -> Any:
+    """Converts a hydra/OmegaConf config into dataclass `cls` (resolving interpolations)."""
+    from omegaconf import OmegaConf
+
+    data = OmegaConf.to_container(cfg, resolve=True)
+    if not isinstance(data, dict):
+        raise ValueError(f"expected a mapping config, got {type(data).__name__}")
+    data.pop("hydra", None)
+    return from_dict(cls, {str(k): v for k, v in data.items()})
+
+
+_DATACLASSES = {c.__name__: c for c in (RobotConfig, GeometryStageConfig, PipelineConfig)}
+
+
+def register_configs() -> None:
+    """Registers the schemas in hydra's ConfigStore (so YAML is checked against them)."""
+    from hydra.core.config_store import ConfigStore
+
+    cs = ConfigStore.instance()
+    cs.store(name="pipeline_schema", node=PipelineConfig)
+    cs.store(group="robot", name="robot_schema", node=RobotConfig)

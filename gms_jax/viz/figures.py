@@ -1,0 +1,91 @@
+"""Matplotlib figures, host side: numpy arrays in, PNG files out."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt
+import numpy as np
+
+ARM_COLOURS = ("tab:orange", "tab:blue")
+
+
+def _capsule_surfaces(a, b, r, n=14):
+    """Mesh grids (x, y, z) of a capsule: a cylinder and two end spheres."""
+    axis = b - a
+    length = np.linalg.norm(axis)
+    w = axis / length if length > 1e-9 else np.array([0.0, 0.0, 1.0])
+    u = np.cross(w, [1.0, 0.0, 0.0] if abs(w[0]) < 0.9 else [0.0, 1.0, 0.0])
+    u /= np.linalg.norm(u)
+    v = np.cross(w, u)
+    phi = np.linspace(0, 2 * np.pi, n)
+    ring = r * (np.cos(phi)[:, None] * u + np.sin(phi)[:, None] * v)
+    out = []
+    if length > 1e-9:
+        cyl = np.stack([a + ring, b + ring])  # (2, n, 3)
+        out.append(tuple(cyl[..., i] for i in range(3)))
+    theta = np.linspace(0, np.pi, n // 2)
+    sphere = r * np.stack(
+        [np.outer(np.cos(phi), np.sin(theta)), np.outer(np.sin(phi), np.sin(theta)),
+         np.outer(np.ones_like(phi), np.cos(theta))], -1)  # fmt: skip
+    for c in (a, b):
+        out.append(tuple((c + sphere)[..., i] for i in range(3)))
+    return out
+
+
+def draw_capsules(ax, a, b, radius, colour, alpha=0.35):
+    """Draws capsules a, b: (K, 3), radius: (K,) on a 3-D axis."""
+    for ak, bk, rk in zip(a, b, radius, strict=True):
+        for x, y, z in _capsule_surfaces(np.asarray(ak), np.asarray(bk), float(rk)):
+            ax.plot_surface(x, y, z, color=colour, alpha=alpha, linewidth=0, shade=True)
+
+
+def scene_figure(path: Path, capsules, points, pairs, title: str) -> Path:
+    """Both arms' capsules, a point cloud and closest-point pairs, from two viewpoints.
+
+    Args:
+        capsules: `Capsules` with a, b (2, K, 3) and radius (2, K) [m].
+        points: (N, 3) cloud [m] (may be empty).
+        pairs: list of (p, q, label) segments to draw (closest points).
+    """
+    fig = plt.figure(figsize=(12, 5.5))
+    for i, (elev, azim) in enumerate(((25, -60), (85, -90))):
+        ax = fig.add_subplot(1, 2, i + 1, projection="3d")
+        for arm in range(2):
+            draw_capsules(
+                ax, capsules.a[arm], capsules.b[arm], capsules.radius[arm], ARM_COLOURS[arm]
+            )
+        if len(points):
+            ax.scatter(*np.asarray(points).T, s=4, c="tab:red", depthshade=False)
+        for p, q, label in pairs:
+            seg = np.stack([p, q])
+            ax.plot(*seg.T, "k-", lw=1.5)
+            ax.text(*np.asarray(q), label, fontsize=7)
+        ax.set(xlim=(-0.5, 0.8), ylim=(-1.0, 0.3), zlim=(0.0, 1.1), xlabel="x [m]", ylabel="y [m]")
+        ax.set_box_aspect((1.3, 1.3, 1.1))
+        ax.view_init(elev=elev, azim=azim)
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def histogram_figure(path: Path, series: dict[str, np.ndarray], xlabel: str, title: str,
+                     vlines: dict[str, float] | None = None) -> Path:  # fmt: skip
+    """Overlaid histograms of named 1-D arrays, with optional labelled vertical lines."""
+    fig, ax = plt.subplots(figsize=(7, 4))
+    for name, values in series.items():
+        ax.hist(np.asarray(values), bins=40, alpha=0.6, label=name)
+    for name, x in (vlines or {}).items():
+        ax.axvline(x, color="k", ls="--", lw=1)
+        ax.text(x, ax.get_ylim()[1] * 0.95, f" {name}", fontsize=8, va="top")
+    ax.set(xlabel=xlabel, ylabel="count", title=title)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

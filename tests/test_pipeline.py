@@ -1,0 +1,35 @@
+"""The main job end to end at a tiny size, and config validation."""
+
+import json
+
+import pytest
+
+from gms_jax.config import GeometryStageConfig, PipelineConfig, RobotConfig, from_dict
+from gms_jax.pipeline import run_pipeline
+
+
+def test_pipeline_runs_end_to_end(tmp_path):
+    cfg = PipelineConfig(geometry=GeometryStageConfig(n_random=8, n_points=16, sphere_points=8))
+    results = run_pipeline(cfg, tmp_path)
+    assert all(r.ok for r in results), [r.checks for r in results]
+    summary = json.loads((tmp_path / "summary.json").read_text())
+    geometry = summary["stages"]["robot and exact geometry"]["metrics"]
+    assert geometry["fk_parity_vs_mujoco_m"] < 1e-5
+    assert geometry["start_d_self_m"] > 0.3  # the arms start ~0.4 m apart (link4 - link6)
+    report = (tmp_path / "report.md").read_text()
+    assert "geometry_start.png" in report and (tmp_path / "geometry_start.png").stat().st_size > 0
+
+
+def test_config_validation_names_the_field():
+    with pytest.raises(ValueError, match="robot.dtype"):
+        RobotConfig(dtype="float16")
+    with pytest.raises(ValueError, match="robot.mjcf"):
+        RobotConfig(mjcf="assets/nope.xml")
+    with pytest.raises(ValueError, match="geometry.n_random"):
+        GeometryStageConfig(n_random=0)
+    with pytest.raises(ValueError, match="robot.right_base"):
+        RobotConfig(right_base=[[1.0, 0.0], [0.0, 1.0]])
+    with pytest.raises(ValueError, match=r"unknown GeometryStageConfig field\(s\): \['n_rnadom'\]"):
+        from_dict(PipelineConfig, {"geometry": {"n_rnadom": 3}})
+    cfg = from_dict(PipelineConfig, {"geometry": {"n_random": 3}, "robot": {"dtype": "float64"}})
+    assert cfg.geometry.n_random == 3 and cfg.robot.dtype == "float64"
