@@ -11,6 +11,11 @@ geometry:
   n_random: 256
   n_points: 512
   sphere_points: 64
+filter:
+  obstacle_below_tcp: 0.10
+  n_points: 64
+  n_steps: 25
+  recover_within: 10
 
 hydra:
   run:

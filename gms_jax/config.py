@@ -69,11 +69,38 @@ class GeometryStageConfig:
 
 
 @dataclass
+class FilterStageConfig:
+    """The pipeline's safety-filter stage: an obstacle inside lambda at the start pose.
+
+    Attributes:
+        obstacle_below_tcp: sphere centre distance under the left TCP [m].
+        n_points: points sampled on the sphere.
+        n_steps: kinematic control steps.
+        recover_within: steps within which the paper's QP must lift d_env above lambda.
+    """
+
+    obstacle_below_tcp: float = 0.10
+    n_points: int = 64
+    n_steps: int = 25
+    recover_within: int = 10
+
+    def __post_init__(self):
+        if self.obstacle_below_tcp <= 0:
+            raise ValueError(
+                f"filter.obstacle_below_tcp must be > 0, got {self.obstacle_below_tcp}"
+            )
+        for name in ("n_points", "n_steps", "recover_within"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"filter.{name} must be >= 1, got {getattr(self, name)}")
+
+
+@dataclass
 class PipelineConfig:
     """The main job: every capability's stage, CPU-sized by default."""
 
     robot: RobotConfig = field(default_factory=RobotConfig)
     geometry: GeometryStageConfig = field(default_factory=GeometryStageConfig)
+    filter: FilterStageConfig = field(default_factory=FilterStageConfig)
     seed: int = 0
     profile: str = "cpu"
 
@@ -108,7 +135,9 @@ def from_hydra(cls, cfg) -> Any:
     return from_dict(cls, {str(k): v for k, v in data.items()})
 
 
-_DATACLASSES = {c.__name__: c for c in (RobotConfig, GeometryStageConfig, PipelineConfig)}
+_DATACLASSES = {
+    c.__name__: c for c in (RobotConfig, GeometryStageConfig, FilterStageConfig, PipelineConfig)
+}
 
 
 def register_configs() -> None:

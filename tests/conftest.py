@@ -4,7 +4,7 @@ import os
 
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
 
-import jax  # noqa: E402
+import jax
 
 # The parity tests need float64; float32 paths are tested with explicit dtypes.
 jax.config.update("jax_enable_x64", True)

@@ -89,7 +89,7 @@ def test_jacobian_matches_finite_differences(robot, random_q):
 
     for q in random_q[:20]:
         jac = np.asarray(R.jacobian(robot, q))
-        p0, r0 = tcp(q)
+        _, r0 = tcp(q)
         for j in range(14):
             arm, col = divmod(j, 7)
             h = np.zeros(14)
@@ -133,7 +133,9 @@ def test_vicinity_segments_join_joint_centres(robot, random_q):
     q = random_q[3]
     a, b = R.vicinity_segments(robot, q)
     assert a.shape == b.shape == (2, 8, 3)
-    np.testing.assert_allclose(a[:, 1:], b[:, :-1])  # a chain: each segment starts where the last ended
+    np.testing.assert_allclose(
+        a[:, 1:], b[:, :-1]
+    )  # a chain: each segment starts where the last ended
     frames = R.fk(robot, q)
     np.testing.assert_allclose(a[:, 0], frames.pos[:, 0])
     np.testing.assert_allclose(b[:, -1], R.tcp_pose(robot, q)[0])
@@ -163,7 +165,9 @@ def test_base_transform_is_the_papers_and_configurable(robot):
 
 
 def test_model_facts(robot, mj_model):
-    np.testing.assert_allclose(robot.q_min[:7], [-2.7437, -1.7837, -2.9007, -3.0421, -2.8065, 0.5445, -3.0159])
+    np.testing.assert_allclose(
+        robot.q_min[:7], [-2.7437, -1.7837, -2.9007, -3.0421, -2.8065, 0.5445, -3.0159]
+    )
     np.testing.assert_allclose(robot.qd_max[7:], [2.62, 2.62, 2.62, 2.62, 5.26, 4.18, 5.26])
     assert robot.arms.capsule_frame == (0, 1, 2, 3, 4, 5, 5, 6, 7, 7, 8, 8)
     assert mj_model.nu == 16 and mj_model.nmocap == 2

@@ -112,7 +112,9 @@ def test_closest_points_are_consistent(robot, random_q):
     points = jnp.asarray(np.random.default_rng(4).uniform(-0.5, 0.8, size=(20, 3)))
     for q in random_q[200:210]:
         e = O.d_env(robot, q, points)
-        np.testing.assert_allclose(np.linalg.norm(e.p_robot - e.p_obstacle, axis=-1), np.abs(e.d), atol=1e-9)
+        np.testing.assert_allclose(
+            np.linalg.norm(e.p_robot - e.p_obstacle, axis=-1), np.abs(e.d), atol=1e-9
+        )
         np.testing.assert_array_equal(e.p_obstacle, points[e.point])
         s = O.d_self(robot, q)
         assert np.linalg.norm(s.p_left - s.p_right) == pytest.approx(abs(float(s.d)), abs=1e-9)
@@ -134,7 +136,9 @@ def test_mask_nan_and_empty_cloud(robot):
     empty = O.d_env(robot, q, points.at[:].set(jnp.nan))
     assert np.all(np.isinf(empty.d)) and np.all(empty.d > 0)
     assert not np.asarray(empty.grad_q).any() and np.all(empty.capsule == -1)
-    grad = jax.grad(lambda p: O.d_env(robot, q, p, jnp.array([True, False, True])).d.sum())(points.at[1].set(jnp.nan))
+    grad = jax.grad(lambda p: O.d_env(robot, q, p, jnp.array([True, False, True])).d.sum())(
+        points.at[1].set(jnp.nan)
+    )
     assert np.all(np.isfinite(grad))
 
 

@@ -21,13 +21,13 @@ def test_pipeline_runs_end_to_end(tmp_path):
 
 
 def test_config_validation_names_the_field():
-    with pytest.raises(ValueError, match="robot.dtype"):
+    with pytest.raises(ValueError, match=r"robot\.dtype"):
         RobotConfig(dtype="float16")
-    with pytest.raises(ValueError, match="robot.mjcf"):
+    with pytest.raises(ValueError, match=r"robot\.mjcf"):
         RobotConfig(mjcf="assets/nope.xml")
-    with pytest.raises(ValueError, match="geometry.n_random"):
+    with pytest.raises(ValueError, match=r"geometry\.n_random"):
         GeometryStageConfig(n_random=0)
-    with pytest.raises(ValueError, match="robot.right_base"):
+    with pytest.raises(ValueError, match=r"robot\.right_base"):
         RobotConfig(right_base=[[1.0, 0.0], [0.0, 1.0]])
     with pytest.raises(ValueError, match=r"unknown GeometryStageConfig field\(s\): \['n_rnadom'\]"):
         from_dict(PipelineConfig, {"geometry": {"n_rnadom": 3}})

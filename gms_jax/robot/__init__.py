@@ -1,5 +1,6 @@
 """The dual-FR3 robot: model from the MJCF and pure kinematics."""
 
+from gms_jax.robot.ik import IKResult, ik_dls
 from gms_jax.robot.kinematics import (
     Capsules,
     Frames,
@@ -28,12 +29,14 @@ from gms_jax.robot.model import (
     load_dual_arm_spec,
     load_mj_model,
 )
+from gms_jax.robot.spatial import damped_pinv, rotation_error
 
 __all__ = [
     "ArmModel",
     "Capsules",
     "DualArm",
     "Frames",
+    "IKResult",
     "arm_capsules",
     "arm_fk",
     "arm_jacobian",
@@ -43,15 +46,18 @@ __all__ = [
     "arm_vicinity_segments",
     "capsules_world",
     "check_q",
+    "damped_pinv",
     "dual_arm_from_mj",
     "fk",
     "geometry_hash",
+    "ik_dls",
     "jacobian",
     "jacobian_block",
     "joint_limit_violation",
     "load_dual_arm",
     "load_dual_arm_spec",
     "load_mj_model",
+    "rotation_error",
     "tcp_pose",
     "vicinity_segments",
 ]

@@ -164,13 +164,13 @@ def _arm_from_mj(
         q_lim.append(m.jnt_range[j])
     if m.body_jntnum[body_ids[-1]] != 0:
         raise ValueError(f"{m.body(body_ids[-1]).name} must be fixed to link7")
-    q_lim = np.array(q_lim)
+    limits = np.array(q_lim)
     f |= {
         "joint_axis": np.array(axes),
         "joint_anchor": np.array(anchors),
         "q_ref": np.array(q_ref),
-        "q_min": q_lim[:, 0],
-        "q_max": q_lim[:, 1],
+        "q_min": limits[:, 0],
+        "q_max": limits[:, 1],
         "qd_max": np.array(m.numeric(name(C.QD_MAX_NUMERIC)).data),
     }
     site = m.site(name(C.TCP_SITE)).id

@@ -1,0 +1,171 @@
+"""Assembly of the paper's safety-filter QP (Eq. 4-5) for one robot and one control step.
+
+    minimise   1/2 alpha |dq - J+ v_de|^2 + 1/2 beta |dq + q_c - q_de|^2 + dq^T Q dq
+    subject to ln(d_env,a / lambda) + grad d_env,a . dq >= 0     (one row per arm a)
+               ln(d_self / mu)      + grad d_self   . dq >= 0
+               q_min <= q_c + dq <= q_max,   zeta_min <= dq <= zeta_max
+
+With Q diagonal the Hessian is diag(alpha + beta + 2 q_diag) and the problem is exactly the
+structure `solver.solve_box_qp` is built for. Rows sit in a fixed order: (env left, env right,
+self), so shapes never change; a switched-off row is masked, not removed.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from gms_jax import constants as C
+from gms_jax.control.params import QPParams
+from gms_jax.robot import DualArm, arm_fk, arm_point_jacobian, arm_tcp
+from gms_jax.robot.spatial import damped_pinv, rotation_error
+
+N_ROWS = 3  # env left, env right, self
+
+
+@struct.dataclass
+class Distances:
+    """Distances and gradients at q_c, as a `DistanceModel` gives them.
+
+    Attributes:
+        d_env: (2,) per-arm minimum distance to the cloud [m] (+inf: no point).
+        grad_env: (2, 14) gradients w.r.t. q.
+        d_self: () arm-arm minimum distance [m].
+        grad_self: (14,) its gradient.
+    """
+
+    d_env: jax.Array
+    grad_env: jax.Array
+    d_self: jax.Array
+    grad_self: jax.Array
+
+    @property
+    def d(self) -> jax.Array:
+        """(3,) distances in row order (env left, env right, self)."""
+        return jnp.concatenate([self.d_env, self.d_self[None]])
+
+    @property
+    def grad(self) -> jax.Array:
+        """(3, 14) gradients in row order."""
+        return jnp.concatenate([self.grad_env, self.grad_self[None]])
+
+
+def evaluate_distances(model, q: jax.Array, points: jax.Array, mask: jax.Array) -> Distances:
+    """Runs a `DistanceModel` at q: (14,) on a masked cloud (N, 3)."""
+    d_env, grad_env = model.d_env(q, points, mask)
+    d_self, grad_self = model.d_self(q)
+    return Distances(d_env=d_env, grad_env=grad_env, d_self=d_self, grad_self=grad_self)
+
+
+@struct.dataclass
+class QPProblem:
+    """min 1/2 x^T diag(h) x + g^T x  s.t.  A x >= b (rows where row_mask),  lo <= x <= hi."""
+
+    h: jax.Array
+    g: jax.Array
+    A: jax.Array
+    b: jax.Array
+    lo: jax.Array
+    hi: jax.Array
+    row_mask: jax.Array
+
+
+def task_increment(
+    robot: DualArm,
+    params: QPParams,
+    q: jax.Array,
+    target_pos: jax.Array,
+    target_rot: jax.Array,
+) -> jax.Array:
+    """The task term's joint increment J+ v_de (14,) [rad], clipped elementwise by task_clip.
+
+    Args:
+        q: (14,) current joints q_c [rad].
+        target_pos: (2, 3) TCP targets, world [m].
+        target_rot: (2, 3, 3) TCP target rotations world <- TCP.
+    """
+
+    def arm(arm_model, q_arm, p_star, r_star):
+        frames = arm_fk(arm_model, q_arm)
+        p, r = arm_tcp(arm_model, frames)
+        jac = arm_point_jacobian(arm_model, frames, p, C.HAND_FRAME)
+        v_de = params.task_gain * jnp.concatenate([p_star - p, rotation_error(r_star, r)])
+        return damped_pinv(jac, params.pinv_damping) @ v_de
+
+    dq = jax.vmap(arm)(robot.arms, q.reshape(2, -1), target_pos, target_rot).reshape(-1)
+    return jnp.clip(dq, -params.task_clip, params.task_clip)
+
+
+def joint_box(robot: DualArm, params: QPParams, q: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """Bounds on dq from joint and per-period velocity limits, (14,) each.
+
+    If q is already outside its limits the joint bound would exclude every zeta-feasible dq;
+    the box then shrinks to the fastest move back (dq = zeta towards the limit).
+    """
+    lo = jnp.maximum(robot.q_min - q, params.dq_min)
+    hi = jnp.minimum(robot.q_max - q, params.dq_max)
+    return jnp.minimum(lo, params.dq_max), jnp.maximum(hi, params.dq_min)
+
+
+def objective_terms(params: QPParams, q: jax.Array, q_de: jax.Array, dq_task: jax.Array):
+    """Diagonal Hessian h (14,) and linear term g (14,) of the paper's objective."""
+    h = params.alpha + params.beta + 2.0 * params.q_diag
+    g = -params.alpha * dq_task + params.beta * (q - q_de)
+    return h, g
+
+
+BARRIERS = ("paper", "log")
+
+
+def barrier_rows(
+    params: QPParams, dist: Distances, barrier: str = "paper"
+) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Log-barrier rows (Eq. 5): A (3, 14), b (3,), on (3,) bool, in row order.
+
+    `paper`: ln(d / lambda) + grad d . dq >= 0, as the paper writes it. The log is
+    dimensionless and grad d . dq is in metres, so the row lets d fall to about
+    d - ln(d / lambda) [m]: near lambda = 0.1 m that is ~10x the margin (d - lambda) past it,
+    and below ~0.93 lambda no 0.01 rad step can satisfy it.
+    `log`: ln(d / lambda) + (grad d / d) . dq >= 0, the first-order expansion of
+    ln(d(q + dq) / lambda) >= 0 (d falls at most to ~lambda); this is also the row whose
+    re-linearisation (`sqp` mode) is Newton's method on the nonlinear constraint.
+
+    Distances below d_floor (penetration) are clamped, so the row demands the largest escape
+    the box allows.
+    """
+    if barrier not in BARRIERS:
+        raise ValueError(f"barrier must be one of {BARRIERS}, got {barrier!r}")
+    threshold = jnp.stack([params.lambda_env, params.lambda_env, params.mu_self])
+    activation = jnp.stack([params.activation_env, params.activation_env, params.activation_self])
+    d = dist.d
+    d_safe = jnp.maximum(jnp.where(jnp.isfinite(d), d, 1.0), params.d_floor)
+    b = -jnp.log(d_safe / threshold)
+    on = jnp.isfinite(d) & (d < activation)
+    A = dist.grad / d_safe[:, None] if barrier == "log" else dist.grad
+    return A, jnp.where(on, b, 0.0), on
+
+
+def cbf_rows(params: QPParams, dist: Distances) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """Discrete CBF rows of the CBF-QP baseline: b = d - lambda, b(k+1) >= (1 - K) b(k),
+    linearised: grad . dq >= -K (d - lambda). A (3, 14), b (3,), on (3,)."""
+    threshold = jnp.stack([params.lambda_env, params.lambda_env, params.mu_self])
+    activation = jnp.stack([params.activation_env, params.activation_env, params.activation_self])
+    d = dist.d
+    on = jnp.isfinite(d) & (d < activation)
+    return dist.grad, jnp.where(on, -params.cbf_k * (d - threshold), 0.0), on
+
+
+def assemble(
+    robot: DualArm,
+    params: QPParams,
+    q: jax.Array,
+    q_de: jax.Array,
+    dq_task: jax.Array,
+    rows: tuple[jax.Array, jax.Array, jax.Array],
+) -> QPProblem:
+    """The QP of one step from the objective pieces and a set of rows (A, b, on)."""
+    h, g = objective_terms(params, q, q_de, dq_task)
+    lo, hi = joint_box(robot, params, q)
+    A, b, on = rows
+    return QPProblem(h=h, g=g, A=A, b=b, lo=lo, hi=hi, row_mask=on)

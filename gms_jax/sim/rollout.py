@@ -1,0 +1,185 @@
+"""One rollout: a `lax.scan` over control steps of a controller in the MJX scene.
+
+Each control step at t_k = k control_dt: the scenario gives TCP targets and obstacle spheres;
+perception turns the spheres into the masked cloud the controller sees; damped-least-squares IK
+of the targets, warm-started at the last command, gives q_de (as the paper); the controller
+returns dq; the command q_c + dq goes to the position servos for `n_substeps` MJX steps (physics
+mode) or becomes the next q (kinematic mode). Metrics accumulate in the carry from exact
+geometry (`metrics`). Batching over scenarios and parameters is `vmap` by the caller.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+from mujoco import mjx
+
+from gms_jax import constants as C
+from gms_jax.control.controllers import Controller, ControllerState, Observation, StepInfo
+from gms_jax.control.params import QPParams
+from gms_jax.perception import observe
+from gms_jax.robot import capsules_world, ik_dls, tcp_pose
+from gms_jax.sim.metrics import (
+    RolloutMetrics,
+    init_metrics,
+    true_env_distance,
+    true_self_distance,
+    update_metrics,
+)
+from gms_jax.sim.scenario import Scenario, obstacles_at, targets_at
+from gms_jax.sim.scene import Scene
+
+
+@dataclass(frozen=True)
+class RolloutConfig:
+    """Static rollout options.
+
+    Attributes:
+        points_per_obstacle: cloud points sampled per obstacle sphere.
+        noise_std: Gaussian noise on cloud points [m]; dropout: fraction of points dropped.
+        ik_iters: IK iterations per control step (warm-started).
+        record: also return per-step records (for figures and recordings; memory grows with
+            steps x batch).
+    """
+
+    points_per_obstacle: int = 32
+    noise_std: float = 0.0
+    dropout: float = 0.0
+    ik_iters: int = 5
+    record: bool = False
+
+    def __post_init__(self):
+        if self.points_per_obstacle < 1 or self.ik_iters < 1:
+            raise ValueError("rollout.points_per_obstacle and rollout.ik_iters must be >= 1")
+        if self.noise_std < 0 or not 0 <= self.dropout < 1:
+            raise ValueError("rollout.noise_std must be >= 0 and rollout.dropout in [0, 1)")
+
+
+@struct.dataclass
+class StepRecord:
+    """Per-step record (stacked over time when `record=True`)."""
+
+    t: jax.Array
+    q: jax.Array
+    tcp: jax.Array
+    target: jax.Array
+    obstacles: jax.Array
+    obstacle_valid: jax.Array
+    d_env: jax.Array
+    d_self: jax.Array
+    points: jax.Array
+    mask: jax.Array
+    info: StepInfo
+
+
+@struct.dataclass
+class _Carry:
+    q: jax.Array
+    data: object
+    q_cmd: jax.Array
+    ctrl: ControllerState
+    tcp_prev: jax.Array
+    tcp_prev2: jax.Array
+    metrics: RolloutMetrics
+    key: jax.Array
+
+
+def initial_data(scene: Scene, q0: jax.Array):
+    """MJX data at rest at q0 (14,), fingers open, servos commanding q0."""
+    m = scene.mjx_model
+    data = mjx.make_data(m)
+    qpos = data.qpos.at[jnp.asarray(scene.robot.qpos_adr)].set(q0.astype(data.qpos.dtype))
+    fingers = jnp.asarray([i for i in range(scene.mj_model.nq) if i not in scene.robot.qpos_adr])
+    qpos = qpos.at[fingers].set(C.FINGER_OPEN)
+    ctrl = data.ctrl.at[jnp.asarray(scene.ctrl_arm)].set(q0.astype(data.ctrl.dtype))
+    ctrl = ctrl.at[jnp.asarray(scene.ctrl_fingers)].set(C.FINGER_OPEN)
+    return data.replace(qpos=qpos, ctrl=ctrl)
+
+
+def physics_step(scene: Scene, data, q_cmd):
+    """Commands q_cmd (14,) to the arm servos for one control period; returns (data, q)."""
+    ctrl = data.ctrl.at[jnp.asarray(scene.ctrl_arm)].set(q_cmd.astype(data.ctrl.dtype))
+    data = data.replace(ctrl=ctrl)
+    data = jax.lax.fori_loop(
+        0, scene.cfg.n_substeps, lambda _, d: mjx.step(scene.mjx_model, d), data
+    )
+    return data, data.qpos[jnp.asarray(scene.robot.qpos_adr)]
+
+
+def rollout(
+    scene: Scene,
+    controller: Controller,
+    params: QPParams,
+    scenario: Scenario,
+    key: jax.Array,
+    n_steps: int,
+    cfg: RolloutConfig = RolloutConfig(),
+) -> tuple[StepRecord | None, RolloutMetrics]:
+    """Runs one rollout of `n_steps` control steps (static).
+
+    Returns:
+        (per-step `StepRecord` stacked over time if cfg.record else None, `RolloutMetrics`).
+    """
+    robot = scene.robot
+    dt = scene.cfg.control_dt
+    physics = scene.cfg.mode == "physics"
+    dtype = robot.dtype
+    q0 = scenario.q0.astype(dtype)
+    tcp0, _ = tcp_pose(robot, q0)
+    carry = _Carry(
+        q=q0, data=initial_data(scene, q0) if physics else None, q_cmd=q0,
+        ctrl=controller.init(dtype), tcp_prev=tcp0, tcp_prev2=tcp0,
+        metrics=init_metrics(dtype), key=key,
+    )  # fmt: skip
+
+    def step(c: _Carry, k):
+        t = k.astype(dtype) * dt
+        key, k_obs = jax.random.split(c.key)
+        target_pos, target_rot = targets_at(scenario, t)
+        centres, radii, valid = obstacles_at(scenario, t)
+        points, mask = observe(
+            k_obs, robot, c.q, centres, radii, valid, n_per_obstacle=cfg.points_per_obstacle,
+            noise_std=cfg.noise_std, dropout=cfg.dropout,
+        )  # fmt: skip
+        q_de = ik_dls(robot, c.q_cmd, target_pos, target_rot, iters=cfg.ik_iters).q
+        obs = Observation(q=c.q, q_de=q_de, target_pos=target_pos, target_rot=target_rot,
+                          points=points, mask=mask)  # fmt: skip
+        dq, (ctrl, info) = controller.step(params, c.ctrl, obs)
+        q_cmd = c.q + dq
+        if physics:
+            data, q_next = physics_step(scene, c.data, q_cmd)
+            q_next = q_next.astype(dtype)
+        else:
+            data, q_next = None, q_cmd
+        # Exact metrics at the state the controller acted on (q_k, t_k).
+        caps = capsules_world(robot, c.q)
+        d_env = true_env_distance(caps, centres, radii, valid)
+        d_self = true_self_distance(caps)
+        tcp, _ = tcp_pose(robot, c.q)
+        accel = jnp.max(jnp.linalg.norm(tcp - 2 * c.tcp_prev + c.tcp_prev2, axis=-1)) / dt**2
+        metrics = update_metrics(
+            c.metrics, t=t, dt=dt, d_env=d_env, d_self=d_self, lam=params.lambda_env,
+            mu=params.mu_self, pos_error=jnp.sum(jnp.linalg.norm(tcp - target_pos, axis=-1)),
+            accel=accel, accel_valid=k >= 2, status=info.status, iterations=info.iterations,
+            q=q_next,
+        )  # fmt: skip
+        record = None
+        if cfg.record:
+            record = StepRecord(t=t, q=c.q, tcp=tcp, target=target_pos, obstacles=centres,
+                                obstacle_valid=valid, d_env=d_env, d_self=d_self, points=points,
+                                mask=mask, info=info)  # fmt: skip
+        new = _Carry(q=q_next, data=data, q_cmd=q_cmd, ctrl=ctrl, tcp_prev=tcp,
+                     tcp_prev2=c.tcp_prev, metrics=metrics, key=key)  # fmt: skip
+        return new, record
+
+    carry, records = jax.lax.scan(step, carry, jnp.arange(n_steps))
+    return records, carry.metrics
+
+
+def n_steps_for(scenario: Scenario, scene: Scene) -> int:
+    """Control steps covering a (concrete, unbatched or uniform) scenario duration."""
+    duration = float(jnp.max(scenario.duration_s))
+    return round(duration / scene.cfg.control_dt)
