@@ -95,6 +95,57 @@ class FilterStageConfig:
 
 
 @dataclass
+class CompareConfig:
+    """Table I (`experiments/compare.py`).
+
+    Attributes:
+        methods: controllers to compare (`gms_jax.control.METHODS`).
+        n_random: randomised scenarios (1,000 or more on a GPU).
+        mode: `kinematic` or `physics` (`gms_jax.sim.SimConfig`).
+        control_dt, physics_dt: control period and MuJoCo timestep [s].
+        duration_s: rollout length [s] (the paper's 18 s).
+        barrier: `paper` or `log` barrier row (`gms_jax.control.problem.barrier_rows`).
+        points_per_obstacle, ik_iters: perception and IK budget per step.
+        rerun: write one .rrd per method of the `paper` rollout (needs rerun-sdk).
+    """
+
+    methods: list[str] = field(
+        default_factory=lambda: [
+            "log_barrier_qp",
+            "cbf_qp",
+            "dawn_ik",
+            "collision_ik",
+            "unfiltered",
+        ]
+    )
+    n_random: int = 16
+    seed: int = 0
+    mode: str = "kinematic"
+    control_dt: float = 0.025
+    physics_dt: float = 0.005
+    duration_s: float = 18.0
+    barrier: str = "paper"
+    points_per_obstacle: int = 32
+    ik_iters: int = 5
+    rerun: bool = True
+
+    def __post_init__(self):
+        from gms_jax.control import BARRIERS, METHODS
+        from gms_jax.sim.scene import SimConfig
+
+        unknown = [m for m in self.methods if m not in METHODS]
+        if unknown or not self.methods:
+            raise ValueError(
+                f"compare.methods must be a non-empty subset of {METHODS}, got {unknown}"
+            )
+        if self.barrier not in BARRIERS:
+            raise ValueError(f"compare.barrier must be one of {BARRIERS}, got {self.barrier!r}")
+        if self.n_random < 1 or self.duration_s <= 0:
+            raise ValueError("compare.n_random must be >= 1 and compare.duration_s > 0")
+        SimConfig(mode=self.mode, control_dt=self.control_dt, physics_dt=self.physics_dt)
+
+
+@dataclass
 class PipelineConfig:
     """The main job: every capability's stage, CPU-sized by default."""
 
@@ -136,7 +187,8 @@ def from_hydra(cls, cfg) -> Any:
 
 
 _DATACLASSES = {
-    c.__name__: c for c in (RobotConfig, GeometryStageConfig, FilterStageConfig, PipelineConfig)
+    c.__name__: c
+    for c in (RobotConfig, GeometryStageConfig, FilterStageConfig, CompareConfig, PipelineConfig)
 }
 
 
@@ -146,4 +198,5 @@ def register_configs() -> None:
 
     cs = ConfigStore.instance()
     cs.store(name="pipeline_schema", node=PipelineConfig)
+    cs.store(name="compare_schema", node=CompareConfig)
     cs.store(group="robot", name="robot_schema", node=RobotConfig)

@@ -58,6 +58,9 @@ class RolloutConfig:
             raise ValueError("rollout.noise_std must be >= 0 and rollout.dropout in [0, 1)")
 
 
+DEFAULT_ROLLOUT = RolloutConfig()
+
+
 @struct.dataclass
 class StepRecord:
     """Per-step record (stacked over time when `record=True`)."""
@@ -76,7 +79,9 @@ class StepRecord:
 
 
 @struct.dataclass
-class _Carry:
+class RolloutCarry:
+    """What the scan carries between control steps."""
+
     q: jax.Array
     data: object
     q_cmd: jax.Array
@@ -109,33 +114,36 @@ def physics_step(scene: Scene, data, q_cmd):
     return data, data.qpos[jnp.asarray(scene.robot.qpos_adr)]
 
 
-def rollout(
-    scene: Scene,
-    controller: Controller,
-    params: QPParams,
-    scenario: Scenario,
-    key: jax.Array,
-    n_steps: int,
-    cfg: RolloutConfig = RolloutConfig(),
-) -> tuple[StepRecord | None, RolloutMetrics]:
-    """Runs one rollout of `n_steps` control steps (static).
-
-    Returns:
-        (per-step `StepRecord` stacked over time if cfg.record else None, `RolloutMetrics`).
-    """
+def init_carry(
+    scene: Scene, controller: Controller, scenario: Scenario, key: jax.Array
+) -> RolloutCarry:
+    """The rollout state before the first control step (at rest at scenario.q0)."""
     robot = scene.robot
-    dt = scene.cfg.control_dt
-    physics = scene.cfg.mode == "physics"
     dtype = robot.dtype
     q0 = scenario.q0.astype(dtype)
     tcp0, _ = tcp_pose(robot, q0)
-    carry = _Carry(
+    physics = scene.cfg.mode == "physics"
+    return RolloutCarry(
         q=q0, data=initial_data(scene, q0) if physics else None, q_cmd=q0,
         ctrl=controller.init(dtype), tcp_prev=tcp0, tcp_prev2=tcp0,
         metrics=init_metrics(dtype), key=key,
     )  # fmt: skip
 
-    def step(c: _Carry, k):
+
+def make_step(
+    scene: Scene,
+    controller: Controller,
+    params: QPParams,
+    scenario: Scenario,
+    cfg: RolloutConfig = DEFAULT_ROLLOUT,
+):
+    """The scan body: step(carry, k) -> (carry, StepRecord | None) for control step k."""
+    robot = scene.robot
+    dt = scene.cfg.control_dt
+    physics = scene.cfg.mode == "physics"
+    dtype = robot.dtype
+
+    def step(c: RolloutCarry, k):
         t = k.astype(dtype) * dt
         key, k_obs = jax.random.split(c.key)
         target_pos, target_rot = targets_at(scenario, t)
@@ -171,10 +179,29 @@ def rollout(
             record = StepRecord(t=t, q=c.q, tcp=tcp, target=target_pos, obstacles=centres,
                                 obstacle_valid=valid, d_env=d_env, d_self=d_self, points=points,
                                 mask=mask, info=info)  # fmt: skip
-        new = _Carry(q=q_next, data=data, q_cmd=q_cmd, ctrl=ctrl, tcp_prev=tcp,
+        new = RolloutCarry(q=q_next, data=data, q_cmd=q_cmd, ctrl=ctrl, tcp_prev=tcp,
                      tcp_prev2=c.tcp_prev, metrics=metrics, key=key)  # fmt: skip
         return new, record
 
+    return step
+
+
+def rollout(
+    scene: Scene,
+    controller: Controller,
+    params: QPParams,
+    scenario: Scenario,
+    key: jax.Array,
+    n_steps: int,
+    cfg: RolloutConfig = DEFAULT_ROLLOUT,
+) -> tuple[StepRecord | None, RolloutMetrics]:
+    """Runs one rollout of `n_steps` control steps (static).
+
+    Returns:
+        (per-step `StepRecord` stacked over time if cfg.record else None, `RolloutMetrics`).
+    """
+    step = make_step(scene, controller, params, scenario, cfg)
+    carry = init_carry(scene, controller, scenario, key)
     carry, records = jax.lax.scan(step, carry, jnp.arange(n_steps))
     return records, carry.metrics
 

@@ -1,5 +1,17 @@
-"""Figures (matplotlib). Nothing here imports rerun-sdk at module import time."""
+"""Figures (matplotlib) and rerun recordings (`recording`, imports rerun-sdk lazily)."""
 
-from gms_jax.viz.figures import draw_capsules, histogram_figure, scene_figure
+from gms_jax.viz.figures import (
+    distance_figure,
+    draw_capsules,
+    histogram_figure,
+    scene_figure,
+    trajectory_figure,
+)
 
-__all__ = ["draw_capsules", "histogram_figure", "scene_figure"]
+__all__ = [
+    "distance_figure",
+    "draw_capsules",
+    "histogram_figure",
+    "scene_figure",
+    "trajectory_figure",
+]

@@ -89,3 +89,56 @@ def histogram_figure(path: Path, series: dict[str, np.ndarray], xlabel: str, tit
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path
+
+
+def distance_figure(path: Path, traces: dict[str, dict[str, np.ndarray]], dt: float,
+                    lam: float, mu: float) -> Path:  # fmt: skip
+    """Minimum robot-obstacle and arm-arm distance over time per method, the band below the
+    threshold shaded (the paper's distance figure). traces[method] has `d_env` (T, 2), `d_self`
+    (T,)."""
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4), sharex=True)
+    for label, tr in traces.items():
+        t = np.arange(len(tr["d_self"])) * dt
+        axes[0].plot(t, np.min(tr["d_env"], axis=1), label=label, lw=1.2)
+        axes[1].plot(t, tr["d_self"], label=label, lw=1.2)
+    for ax, thr, name in ((axes[0], lam, "d_env"), (axes[1], mu, "d_self")):
+        ax.axhspan(min(0.0, ax.get_ylim()[0]), thr, color="tab:red", alpha=0.08)
+        ax.axhline(thr, color="k", ls="--", lw=1)
+        ax.axhline(0.0, color="tab:red", lw=1)
+        ax.set(
+            xlabel="time [s]", ylabel=f"min {name} [m] (exact)", title=f"{name}; shaded: < {thr} m"
+        )
+    axes[0].legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def trajectory_figure(path: Path, traces: dict[str, np.ndarray], targets: np.ndarray,
+                      obstacles: np.ndarray, valid: np.ndarray) -> Path:  # fmt: skip
+    """Top view (x-y) and side view (x-z) of TCP paths per method (traces[m]: (T, 2, 3)),
+    the targets (T, 2, 3) and the obstacle centres (T, 4, 3)."""
+    fig, axes = plt.subplots(1, 2, figsize=(12, 5))
+    for i, (a, b) in enumerate(((0, 1), (0, 2))):
+        ax = axes[i]
+        for arm in range(2):
+            ax.plot(
+                targets[:, arm, a],
+                targets[:, arm, b],
+                "k--",
+                lw=1,
+                label="target" if arm == 0 else None,
+            )
+        for label, tcp in traces.items():
+            for arm in range(2):
+                ax.plot(tcp[:, arm, a], tcp[:, arm, b], lw=1, label=label if arm == 0 else None)
+        for s in np.nonzero(valid)[0]:
+            ax.plot(obstacles[:, s, a], obstacles[:, s, b], ":", color="tab:red", lw=1.5,
+                    label="obstacle" if s == 0 else None)  # fmt: skip
+        ax.set(xlabel="xyz"[a] + " [m]", ylabel="xyz"[b] + " [m]", aspect="equal")
+    axes[0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path

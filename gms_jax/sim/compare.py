@@ -1,0 +1,231 @@
+"""Table I (paper, Table I; FACTS 7): every method on the `paper` scenario and on N randomised
+scenarios, from the same run, with 95 % intervals; figures and rerun recordings.
+
+"Forced contact" (randomised scenarios): a scenario whose TCP targets alone put a hand into an
+obstacle (a target within the obstacle radius + FORCED_MARGIN of its centre at some time) or the
+two hands into each other (targets closer than FORCED_MARGIN). Tracking such a target is
+impossible without contact for any controller that tracks it; the paper's QP must be
+collision-free in every other rollout, and the table reports the two groups separately.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from gms_jax.config import CompareConfig
+from gms_jax.control import Controller, QPParams
+from gms_jax.geometry import ExactCapsuleDistance
+from gms_jax.sim.evaluate import (
+    evaluate,
+    mean_ci,
+    obstacle_tracks,
+    rate_ci,
+    step_wall_time_us,
+    target_tracks,
+    trace,
+)
+from gms_jax.sim.rollout import RolloutConfig
+from gms_jax.sim.scenario import obstacles_at, paper_scenario, randomized_scenario, targets_at
+from gms_jax.sim.scene import SimConfig, make_scene
+from gms_jax.viz import distance_figure, trajectory_figure
+
+FORCED_MARGIN = 0.05  # [m] hand capsule radius (0.04) + 1 cm
+PAPER_METHOD = "log_barrier_qp"
+
+
+def forced_contact(scenarios, times: np.ndarray) -> np.ndarray:
+    """(B,) bool: the scenario's targets force contact by construction (module docstring)."""
+
+    def one(s):
+        targets = jax.vmap(lambda t: targets_at(s, t)[0])(times)
+        centres, radii, valid = jax.vmap(lambda t: obstacles_at(s, t))(times)
+        gap = jnp.linalg.norm(targets[:, :, None] - centres[:, None], axis=-1) - radii[:, None]
+        gap = jnp.where(valid[:, None], gap, jnp.inf)
+        arms = jnp.linalg.norm(targets[:, 0] - targets[:, 1], axis=-1)
+        return (jnp.min(gap) < FORCED_MARGIN) | (jnp.min(arms) < FORCED_MARGIN)
+
+    return np.asarray(jax.jit(jax.vmap(one))(scenarios))
+
+
+def _row(name, m, forced=None):
+    ok = ~m["diverged"]
+    keep = ok if forced is None else ok & ~forced
+    free = rate_ci(m["collision_free"][keep])
+    err = mean_ci(m["mean_pos_error"][keep])
+    acc = mean_ci(m["max_accel"][keep])
+    return {
+        "method": name,
+        "rollouts": int(keep.sum()),
+        "diverged": int((~ok).sum()),
+        "collision_free": free,
+        "mean_pos_error": err,
+        "max_accel": acc,
+        "min_d_env": float(np.min(m["min_d_env"][keep])) if keep.any() else np.nan,
+        "min_d_self": float(np.min(m["min_d_self"][keep])) if keep.any() else np.nan,
+        "under_lambda_s": mean_ci(m["under_lambda_s"][keep])[0],
+        "infeasible_steps": mean_ci(m["infeasible"][keep])[0],
+    }
+
+
+def _fmt(ci, digits=3, pct=False):
+    if pct:
+        return f"{100 * ci[0]:.1f} % [{100 * ci[1]:.1f}, {100 * ci[2]:.1f}]"
+    return f"{ci[0]:.{digits}f} [{ci[1]:.{digits}f}, {ci[2]:.{digits}f}]"
+
+
+def run_compare(cfg: CompareConfig, out_dir: Path) -> dict:
+    """Runs the comparison and writes its artefacts under out_dir (see module docstring)."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    scene = make_scene(
+        SimConfig(mode=cfg.mode, control_dt=cfg.control_dt, physics_dt=cfg.physics_dt)
+    )
+    robot = scene.robot
+    params = QPParams.create(dtype=robot.dtype)
+    model = ExactCapsuleDistance(robot)
+    rcfg = RolloutConfig(points_per_obstacle=cfg.points_per_obstacle, ik_iters=cfg.ik_iters)
+    n_steps = round(cfg.duration_s / cfg.control_dt)
+    paper = paper_scenario(robot, duration_s=cfg.duration_s)
+    keys = jax.random.split(jax.random.PRNGKey(cfg.seed), cfg.n_random)
+    randomized = jax.jit(
+        jax.vmap(lambda k: randomized_scenario(k, robot, duration_s=cfg.duration_s))
+    )(keys)
+    times = np.arange(n_steps) * cfg.control_dt
+    forced = forced_contact(randomized, jnp.asarray(times, robot.dtype))
+
+    paper_rows, random_rows, random_free_rows, traces, tcps = [], [], [], {}, {}
+    recordings = []
+    for method in cfg.methods:
+        ctrl = Controller(robot=robot, distance=model, method=method, barrier=cfg.barrier)
+        rec, m = trace(scene, ctrl, params, paper, jax.random.PRNGKey(cfg.seed), n_steps, rcfg)
+        wall = step_wall_time_us(ctrl, params, rec)
+        paper_rows.append(
+            {
+                "method": method,
+                "collision_free": bool(m["collision_free"]),
+                "min_d_env": float(m["min_d_env"]),
+                "min_d_self": float(m["min_d_self"]),
+                "mean_pos_error": float(m["mean_pos_error"]),
+                "max_accel": float(m["max_accel"]),
+                "under_lambda_s": float(m["under_lambda_s"]),
+                "under_mu_s": float(m["under_mu_s"]),
+                "step_p50_us": wall["p50_us"],
+                "step_p99_us": wall["p99_us"],
+            }
+        )
+        traces[method] = {"d_env": rec.d_env, "d_self": rec.d_self}
+        tcps[method] = rec.tcp
+        if cfg.rerun:
+            try:
+                from gms_jax.viz.recording import record_rollout
+
+                recordings.append(
+                    str(
+                        record_rollout(
+                            out_dir / f"paper_{method}.rrd",
+                            robot,
+                            rec,
+                            np.asarray(paper.obstacle_radius),
+                            method,
+                            cfg.control_dt,
+                        )
+                    )
+                )
+            except ImportError:
+                pass  # rerun-sdk absent (GPU image): figures and tables still written
+        mr = evaluate(scene, ctrl, params, randomized, keys, n_steps, rcfg)
+        random_rows.append(_row(method, mr))
+        random_free_rows.append(_row(method, mr, forced))
+
+    figures = [
+        distance_figure(
+            out_dir / "paper_distances.png",
+            traces,
+            cfg.control_dt,
+            float(params.lambda_env),
+            float(params.mu_self),
+        ),
+        trajectory_figure(
+            out_dir / "paper_trajectories.png",
+            tcps,
+            target_tracks(paper, times),
+            obstacle_tracks(paper, times),
+            np.asarray(paper.obstacle_valid),
+        ),
+    ]
+    lines = [
+        f"# Table I: {cfg.mode} mode, control {1 / cfg.control_dt:.0f} Hz, {n_steps} steps, "
+        f"barrier row `{cfg.barrier}`",
+        "",
+        "## `paper` scenario (exact distances; metrics as in `gms_jax/sim/metrics.py`)",
+        "",
+        "| method | collision-free | min d_env [m] | min d_self [m] | mean pos error [m] | "
+        "max accel [m/s^2] | time < lambda [s] | step p50 / p99 [us] |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in paper_rows:
+        lines.append(
+            f"| {r['method']} | {'yes' if r['collision_free'] else 'NO'} | {r['min_d_env']:.4f} | "
+            f"{r['min_d_self']:.4f} | {r['mean_pos_error']:.4f} | {r['max_accel']:.2f} | "
+            f"{r['under_lambda_s']:.2f} | {r['step_p50_us']:.0f} / {r['step_p99_us']:.0f} |"
+        )
+    for title, rows in (
+        (f"{cfg.n_random} randomised scenarios (all)", random_rows),
+        (
+            f"randomised, without forced contact ({int((~forced).sum())} of {cfg.n_random})",
+            random_free_rows,
+        ),
+    ):
+        lines += [
+            "",
+            f"## {title}; mean [95 % CI]",
+            "",
+            "| method | rollouts | collision-free | mean pos error [m] | max accel [m/s^2] | "
+            "min d_env [m] | min d_self [m] | diverged |",
+            "|---|---|---|---|---|---|---|---|",
+        ]
+        for r in rows:
+            lines.append(
+                f"| {r['method']} | {r['rollouts']} | {_fmt(r['collision_free'], pct=True)} | "
+                f"{_fmt(r['mean_pos_error'])} | {_fmt(r['max_accel'], 2)} | {r['min_d_env']:.4f} | "
+                f"{r['min_d_self']:.4f} | {r['diverged']} |"
+            )
+    lines += [
+        "",
+        f"Forced contact: a target within obstacle radius + {FORCED_MARGIN} m of an obstacle, "
+        f"or the two targets closer than {FORCED_MARGIN} m.",
+        "",
+    ]
+    lines += [f"![{p.stem}]({p.name})" for p in figures]
+    (out_dir / "table.md").write_text("\n".join(lines) + "\n")
+    with open(out_dir / "table.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["group", "method", "metric", "mean", "ci_lo", "ci_hi"])
+        for r in paper_rows:
+            for k, v in r.items():
+                if k != "method":
+                    w.writerow(["paper", r["method"], k, float(v), "", ""])
+        for group, rows in (("random_all", random_rows), ("random_not_forced", random_free_rows)):
+            for r in rows:
+                for k in ("collision_free", "mean_pos_error", "max_accel"):
+                    w.writerow([group, r["method"], k, *r[k]])
+    paper_qp = next((r for r in paper_rows if r["method"] == PAPER_METHOD), None)
+    qp_free = next((r for r in random_free_rows if r["method"] == PAPER_METHOD), None)
+    result = {
+        "paper": paper_rows,
+        "random_all": random_rows,
+        "random_not_forced": random_free_rows,
+        "forced_contact": int(forced.sum()),
+        "recordings": recordings,
+        "paper_qp_collision_free": None if paper_qp is None else paper_qp["collision_free"],
+        "paper_qp_random_not_forced_collision_free_rate": None
+        if qp_free is None
+        else qp_free["collision_free"][0],
+    }
+    (out_dir / "summary.json").write_text(json.dumps(result, indent=2, default=float))
+    return result

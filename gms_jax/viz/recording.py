@@ -1,0 +1,73 @@
+"""rerun recordings of recorded rollouts. rerun-sdk is imported here only, inside the function,
+so the package runs where it is absent (GPU machines)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from gms_jax.robot import DualArm, capsules_world
+
+ARM_RGB = ((255, 140, 0), (31, 119, 180))
+
+
+def record_rollout(
+    path: Path, robot: DualArm, record, obstacle_radius: np.ndarray, name: str, dt: float
+) -> Path:
+    """Writes an .rrd of one rollout: capsules, obstacles, masked cloud, targets, distances.
+
+    Args:
+        record: a `StepRecord` stacked over time (numpy).
+        obstacle_radius: (4,) sphere radii [m].
+    """
+    import jax
+    import jax.numpy as jnp
+    import rerun as rr
+
+    rec = rr.RecordingStream(application_id="gms_jax", recording_id=name)
+    caps = jax.jit(jax.vmap(lambda q: capsules_world(robot, q)))(jnp.asarray(record.q))
+    for k in range(record.q.shape[0]):
+        rec.set_time("t", duration=float(k * dt))
+        for arm in range(2):
+            rec.log(
+                f"robot/arm{arm}",
+                rr.Capsules3D(
+                    translations=np.asarray(caps.a[k, arm]),
+                    lengths=np.linalg.norm(np.asarray(caps.b[k, arm] - caps.a[k, arm]), axis=-1),
+                    radii=np.asarray(caps.radius[k, arm]),
+                    quaternions=_segment_quats(
+                        np.asarray(caps.a[k, arm]), np.asarray(caps.b[k, arm])
+                    ),
+                    colors=ARM_RGB[arm],
+                ),
+            )
+        valid = record.obstacle_valid[k]
+        rec.log(
+            "world/obstacles",
+            rr.Ellipsoids3D(
+                centers=record.obstacles[k][valid],
+                half_sizes=np.repeat(obstacle_radius[valid, None], 3, 1),
+                colors=(220, 40, 40),
+            ),
+        )
+        rec.log("world/cloud", rr.Points3D(record.points[k][record.mask[k]], radii=0.003))
+        rec.log("world/targets", rr.Points3D(record.target[k], radii=0.01, colors=(0, 200, 0)))
+        rec.log("distance/d_env_left", rr.Scalars(float(record.d_env[k, 0])))
+        rec.log("distance/d_env_right", rr.Scalars(float(record.d_env[k, 1])))
+        rec.log("distance/d_self", rr.Scalars(float(record.d_self[k])))
+    rec.save(str(path))
+    return path
+
+
+def _segment_quats(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(K, 4) xyzw quaternions turning +z onto each segment a -> b."""
+    d = b - a
+    n = np.linalg.norm(d, axis=-1, keepdims=True)
+    z = np.where(n > 1e-9, d / np.maximum(n, 1e-12), [0.0, 0.0, 1.0])
+    axis = np.cross([0.0, 0.0, 1.0], z)
+    w = 1.0 + z[:, 2]
+    q = np.concatenate([axis, w[:, None]], axis=-1)
+    flip = w < 1e-9  # z == -z_hat: any perpendicular axis
+    q[flip] = [1.0, 0.0, 0.0, 0.0]
+    return q / np.linalg.norm(q, axis=-1, keepdims=True)

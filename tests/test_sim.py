@@ -1,0 +1,81 @@
+"""MJX scene, rollouts and metrics: every controller runs, scan == step loop, bad configs."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gms_jax.control import METHODS, Controller, QPParams
+from gms_jax.geometry import ExactCapsuleDistance
+from gms_jax.sim.metrics import summary
+from gms_jax.sim.rollout import RolloutConfig, init_carry, make_step, rollout
+from gms_jax.sim.scenario import paper_scenario
+from gms_jax.sim.scene import SimConfig, make_scene
+
+N_STEPS = 12
+CFG = RolloutConfig(points_per_obstacle=8, ik_iters=2)  # small: compile time on 2 cores
+
+
+@pytest.fixture(scope="module")
+def kinematic():
+    scene = make_scene(SimConfig(mode="kinematic"), dtype=jnp.float32)
+    return scene, paper_scenario(scene.robot, dtype=jnp.float32)
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_short_rollout_per_method(kinematic, method):
+    scene, scn = kinematic
+    ctrl = Controller(robot=scene.robot, distance=ExactCapsuleDistance(scene.robot), method=method)
+    params = QPParams.create(dtype=jnp.float32)
+    _, m = jax.jit(lambda k: rollout(scene, ctrl, params, scn, k, N_STEPS, CFG))(
+        jax.random.PRNGKey(0)
+    )
+    s = {k: np.asarray(v) for k, v in summary(m).items()}
+    assert not s["diverged"] and int(m.steps) == N_STEPS
+    assert s["solved"] + s["infeasible"] + s["max_iter"] + s["invalid_input"] == N_STEPS
+    assert s["invalid_input"] == 0
+    for name in ("min_d_env", "min_d_self", "mean_pos_error", "max_accel", "under_lambda_s"):
+        assert np.isfinite(s[name]), name
+    # The paper's start: arms 0.40 m apart, spheres far; the TCPs head for the ellipses.
+    assert 0.05 < s["min_d_self"] <= 0.401 and s["mean_pos_error"] > 0.1
+
+
+def test_scan_equals_step_by_step_loop(kinematic):
+    scene, scn = kinematic
+    ctrl = Controller(robot=scene.robot, distance=ExactCapsuleDistance(scene.robot))
+    params = QPParams.create(dtype=jnp.float32)
+    cfg = RolloutConfig(points_per_obstacle=8, ik_iters=2, record=True)
+    key = jax.random.PRNGKey(3)
+    records, metrics = jax.jit(lambda k: rollout(scene, ctrl, params, scn, k, 6, cfg))(key)
+    step = jax.jit(make_step(scene, ctrl, params, scn, cfg))
+    carry = init_carry(scene, ctrl, scn, key)
+    for k in range(6):
+        carry, rec = step(carry, jnp.int32(k))
+        np.testing.assert_allclose(rec.q, records.q[k], atol=1e-6)
+        np.testing.assert_allclose(rec.d_env, records.d_env[k], atol=1e-6)
+    np.testing.assert_allclose(carry.metrics.min_d_env, metrics.min_d_env, atol=1e-6)
+    np.testing.assert_allclose(carry.metrics.sum_pos_error, metrics.sum_pos_error, rtol=1e-5)
+
+
+def test_physics_rollout_runs_and_moves(kinematic):
+    _, scn = kinematic
+    scene = make_scene(SimConfig(mode="physics"), dtype=jnp.float32)
+    ctrl = Controller(robot=scene.robot, distance=ExactCapsuleDistance(scene.robot))
+    cfg = RolloutConfig(points_per_obstacle=8, ik_iters=2, record=True)
+    rec, m = jax.jit(
+        lambda k: rollout(scene, ctrl, QPParams.create(dtype=jnp.float32), scn, k, 8, cfg)
+    )(jax.random.PRNGKey(0))
+    assert not bool(m.diverged)
+    moved = np.abs(np.asarray(rec.q[-1] - rec.q[0])).max()
+    assert 1e-3 < moved < 8 * 0.01 + 1e-6  # servos follow, never faster than the dq clamp
+
+
+def test_bad_sim_config_names_the_field():
+    with pytest.raises(ValueError, match="whole multiple"):
+        SimConfig(control_dt=0.025, physics_dt=0.002)
+    with pytest.raises(ValueError, match=r"sim\.mode"):
+        SimConfig(mode="fast")
+    with pytest.raises(ValueError, match=r"sim\.gains"):
+        SimConfig(gains="medium")
+    with pytest.raises(ValueError, match="points_per_obstacle"):
+        RolloutConfig(points_per_obstacle=0)
