@@ -16,6 +16,12 @@ filter:
   n_points: 64
   n_steps: 25
   recover_within: 10
+compare:
+  methods: [log_barrier_qp, cbf_qp, dawn_ik, collision_ik, unfiltered]
+  n_random: 2
+  mode: kinematic
+  duration_s: 18.0
+  rerun: false
 
 hydra:
   run:

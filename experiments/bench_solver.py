@@ -36,24 +36,8 @@ import numpy as np
 from jaxopt import BoxOSQP
 
 from gms_jax.bench import merge_results, platform_info, time_fn
+from gms_jax.bench.qp_problems import random_feasible
 from gms_jax.control import solver as S
-
-
-def random_feasible(rng, count, n=14, m=3):
-    """Same distribution as tests/test_solver.py::random_feasible."""
-    h = 10.0 ** rng.uniform(-2, 2, (count, n))
-    half = rng.uniform(0.05, 1.0, (count, n))
-    ctr = rng.uniform(-0.5, 0.5, (count, n))
-    lo, hi = ctr - half, ctr + half
-    x0 = lo + (hi - lo) * rng.uniform(0.1, 0.9, (count, n))
-    A = rng.normal(size=(count, m, n))
-    A = np.where(rng.uniform(size=(count, m, n)) < rng.uniform(0, 0.6, (count, m, 1)), 0.0, A)
-    A *= 10.0 ** rng.uniform(-1, 1, (count, m, 1))
-    slack = rng.uniform(0.01, 0.5, (count, m)) * np.linalg.norm(A, axis=2)
-    b = np.einsum("kmn,kn->km", A, x0) - slack
-    spread = 10.0 ** rng.uniform(-1, 1, (count, 1))
-    g = -h * (x0 + rng.normal(size=(count, n)) * spread * (hi - lo))
-    return h, g, A, b, lo, hi
 
 
 def boxosqp_solve(h, g, A, b, lo, hi, *, tol, maxiter):
@@ -170,7 +154,7 @@ def main():
         **info,
         "dtype": dtype,
         "cpu_affinity": sorted(os.sched_getaffinity(0)),
-        "problem": {"n": 14, "m": 3, "generator": "tests/test_solver.py::random_feasible"},
+        "problem": {"n": 14, "m": 3, "generator": "gms_jax.bench.qp_problems.random_feasible"},
         "single_p50_us": single["p50"],
         "single_p99_us": single["p99"],
         "single_min_us": single["min"],

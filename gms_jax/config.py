@@ -152,6 +152,7 @@ class PipelineConfig:
     robot: RobotConfig = field(default_factory=RobotConfig)
     geometry: GeometryStageConfig = field(default_factory=GeometryStageConfig)
     filter: FilterStageConfig = field(default_factory=FilterStageConfig)
+    compare: CompareConfig = field(default_factory=lambda: CompareConfig(n_random=2, rerun=False))
     seed: int = 0
     profile: str = "cpu"
 

@@ -4,12 +4,23 @@ import json
 
 import pytest
 
-from gms_jax.config import GeometryStageConfig, PipelineConfig, RobotConfig, from_dict
+from gms_jax.config import (
+    CompareConfig,
+    FilterStageConfig,
+    GeometryStageConfig,
+    PipelineConfig,
+    RobotConfig,
+    from_dict,
+)
 from gms_jax.pipeline import run_pipeline
 
 
 def test_pipeline_runs_end_to_end(tmp_path):
-    cfg = PipelineConfig(geometry=GeometryStageConfig(n_random=8, n_points=16, sphere_points=8))
+    cfg = PipelineConfig(
+        geometry=GeometryStageConfig(n_random=8, n_points=16, sphere_points=8),
+        filter=FilterStageConfig(n_points=16, n_steps=12),
+        compare=CompareConfig(methods=["log_barrier_qp"], n_random=1, duration_s=6.0, rerun=False),
+    )
     results = run_pipeline(cfg, tmp_path)
     assert all(r.ok for r in results), [r.checks for r in results]
     summary = json.loads((tmp_path / "summary.json").read_text())

@@ -20,6 +20,7 @@ from hypothesis import strategies as st
 from jax.test_util import check_grads
 from scipy.optimize import linprog, minimize
 
+from gms_jax.bench.qp_problems import random_feasible
 from gms_jax.control import solver as S
 from gms_jax.control.dense import solve_dense_qp
 
@@ -39,26 +40,6 @@ RTOL_GRAD = 1e-5  # central finite differences (eps 1e-6) vs the implicit deriva
 
 
 # --- instances -----------------------------------------------------------------------------
-
-
-def random_feasible(rng, count, n=N_VARS, m=N_ROWS):
-    """Feasible by construction: every row holds with slack at an interior point x0.
-
-    h spans 1e-2..1e2, rows are partly sparse (like per-arm rows) with norms 0.1..10, and the
-    unconstrained target is spread so that 0-3 rows and many box coordinates are active."""
-    h = 10.0 ** rng.uniform(-2, 2, (count, n))
-    half = rng.uniform(0.05, 1.0, (count, n))
-    ctr = rng.uniform(-0.5, 0.5, (count, n))
-    lo, hi = ctr - half, ctr + half
-    x0 = lo + (hi - lo) * rng.uniform(0.1, 0.9, (count, n))
-    A = rng.normal(size=(count, m, n))
-    A = np.where(rng.uniform(size=(count, m, n)) < rng.uniform(0, 0.6, (count, m, 1)), 0.0, A)
-    A *= 10.0 ** rng.uniform(-1, 1, (count, m, 1))
-    slack = rng.uniform(0.01, 0.5, (count, m)) * np.linalg.norm(A, axis=2)
-    b = np.einsum("kmn,kn->km", A, x0) - slack
-    spread = 10.0 ** rng.uniform(-1, 1, (count, 1))
-    g = -h * (x0 + rng.normal(size=(count, n)) * spread * (hi - lo))
-    return h, g, A, b, lo, hi
 
 
 def random_infeasible(rng, count, n=N_VARS, m=N_ROWS):

@@ -12,10 +12,10 @@ from rich.console import Console
 import gms_jax
 from gms_jax import constants as C
 from gms_jax.config import PipelineConfig
-from gms_jax.pipeline import filter_stage, geometry_stage
+from gms_jax.pipeline import compare_stage, filter_stage, geometry_stage
 from gms_jax.pipeline.stage import StageResult, write_report
 
-STAGES = {"geometry": geometry_stage.run, "filter": filter_stage.run}
+STAGES = {"geometry": geometry_stage.run, "filter": filter_stage.run, "compare": compare_stage.run}
 
 
 def git_revision() -> str:

@@ -30,6 +30,13 @@ class StageResult:
         return all(self.checks.values())
 
 
+def _relative(path: Path, root: Path) -> str:
+    try:
+        return str(path.relative_to(root))
+    except ValueError:
+        return str(path)
+
+
 def write_report(out_dir: Path, results: list[StageResult], header: dict) -> Path:
     """Writes `report.md` and `summary.json` under out_dir; returns the report path."""
     lines = ["# gms_jax pipeline report", ""]
@@ -38,7 +45,7 @@ def write_report(out_dir: Path, results: list[StageResult], header: dict) -> Pat
         lines += ["", f"## {res.name}", "", "| quantity | value |", "|---|---|"]
         lines += [f"| {k} | {v} |" for k, v in res.rows]
         lines += [""] + [f"- [{'x' if ok else ' '}] {claim}" for claim, ok in res.checks.items()]
-        lines += [""] + [f"![{p.stem}]({p.name})" for p in res.figures]
+        lines += [""] + [f"![{p.stem}]({_relative(p, out_dir)})" for p in res.figures]
     report = out_dir / "report.md"
     report.write_text("\n".join(lines) + "\n")
     summary = {

@@ -15,7 +15,6 @@ from dataclasses import dataclass
 import jax
 import jax.numpy as jnp
 from flax import struct
-from mujoco import mjx
 
 from gms_jax import constants as C
 from gms_jax.control.controllers import Controller, ControllerState, Observation, StepInfo
@@ -30,7 +29,7 @@ from gms_jax.sim.metrics import (
     update_metrics,
 )
 from gms_jax.sim.scenario import Scenario, obstacles_at, targets_at
-from gms_jax.sim.scene import Scene
+from gms_jax.sim.scene import Scene, mjx
 
 
 @dataclass(frozen=True)

@@ -7,11 +7,16 @@ are real); kinematic mode sets q <- q_cmd and skips MuJoCo entirely (fast sweeps
 
 from __future__ import annotations
 
+import contextlib
+import io
 from dataclasses import dataclass
 
 import mujoco
 import numpy as np
-from mujoco import mjx
+
+# mjx prints a line when its optional warp backend is absent; keep the job's output clean.
+with contextlib.redirect_stdout(io.StringIO()):
+    from mujoco import mjx
 
 from gms_jax import constants as C
 from gms_jax.robot import DualArm, dual_arm_from_mj, load_mj_model
