@@ -77,9 +77,20 @@ class FilterStageConfig:
         n_points: points sampled on the sphere.
         n_steps: kinematic control steps.
         recover_within: steps within which the paper's QP must lift d_env above lambda.
+        variants: which controllers to step (`gms_jax.pipeline.filter_stage.VARIANTS`); the
+            paper's row and `unfiltered` carry the stage's checks.
     """
 
     obstacle_below_tcp: float = 0.10
+    variants: list[str] = field(
+        default_factory=lambda: [
+            "log_barrier_qp (paper row)",
+            "log_barrier_qp (log row)",
+            "cbf_qp",
+            "dawn_ik",
+            "unfiltered",
+        ]
+    )
     n_points: int = 64
     n_steps: int = 25
     recover_within: int = 10

@@ -84,8 +84,7 @@ def test_home_tcp_is_the_known_franka_ready_pose(robot):
 
 
 def test_jacobian_matches_finite_differences(robot, random_q):
-    def tcp(q):
-        return R.tcp_pose(robot, q)
+    tcp = jax.jit(lambda q: R.tcp_pose(robot, q))
 
     for q in random_q[:20]:
         jac = np.asarray(R.jacobian(robot, q))

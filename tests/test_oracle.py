@@ -161,6 +161,7 @@ def test_smooth_min_is_a_lower_bound_that_converges(robot, random_q):
     q = random_q[300]
     hard = O.d_env(robot, q, points).d
     prev = None
+    soft_d = jax.jit(lambda x, t: O.d_env(robot, x, points, smooth=t).d, static_argnums=1)
     for t in (0.05, 0.01, 0.001):
         soft = O.d_env(robot, q, points, smooth=t)
         assert np.all(soft.d <= hard + 1e-12)
@@ -169,7 +170,7 @@ def test_smooth_min_is_a_lower_bound_that_converges(robot, random_q):
         if prev is not None:
             assert np.all(gap <= prev + 1e-12)
         prev = gap
-        fd = _fd(lambda x, t=t: np.asarray(O.d_env(robot, x, points, smooth=t).d), q)
+        fd = _fd(lambda x, t=t: np.asarray(soft_d(x, t)), q)
         np.testing.assert_allclose(soft.grad_q, fd, atol=1e-5)
 
 

@@ -18,7 +18,9 @@ from gms_jax.pipeline import run_pipeline
 def test_pipeline_runs_end_to_end(tmp_path):
     cfg = PipelineConfig(
         geometry=GeometryStageConfig(n_random=8, n_points=16, sphere_points=8),
-        filter=FilterStageConfig(n_points=16, n_steps=12),
+        filter=FilterStageConfig(
+            n_points=16, n_steps=12, variants=["log_barrier_qp (paper row)", "unfiltered"]
+        ),
         compare=CompareConfig(methods=["log_barrier_qp"], n_random=1, duration_s=6.0, rerun=False),
     )
     results = run_pipeline(cfg, tmp_path)

@@ -58,7 +58,13 @@ def run(cfg: PipelineConfig, out_dir: Path) -> StageResult:
     )
     lam = float(params.lambda_env)
     traces, rows, first_above, statuses = {}, [], {}, {}
-    for label, (method, barrier) in VARIANTS.items():
+    unknown = set(f.variants) - set(VARIANTS)
+    if unknown:
+        raise ValueError(
+            f"filter.variants: unknown {sorted(unknown)}; choose from {list(VARIANTS)}"
+        )
+    for label in f.variants:
+        method, barrier = VARIANTS[label]
         ctrl = Controller(robot=robot, distance=model, method=method, barrier=barrier)
         _, infos = jax.jit(kinematic_steps, static_argnums=3)(ctrl, params, obs, f.n_steps)
         d = np.asarray(infos.d[:, 0], np.float64)  # left-arm env distance at each step's q_c
@@ -91,18 +97,24 @@ def run(cfg: PipelineConfig, out_dir: Path) -> StageResult:
     fig.savefig(figure, dpi=110)
     plt.close(fig)
     paper = "log_barrier_qp (paper row)"
-    first = first_above[paper]
-    recovered = first is not None and first <= f.recover_within
-    checks = {
-        f"paper's QP lifts d_env above lambda within {f.recover_within} steps": recovered,
-        "start is inside lambda (the scenario tests something)": bool(traces[paper][0] < lam),
+    checks = {}
+    if paper in traces:
+        first = first_above[paper]
+        checks[f"paper's QP lifts d_env above lambda within {f.recover_within} steps"] = (
+            first is not None and first <= f.recover_within
+        )
+    checks |= {
+        "start is inside lambda (the scenario tests something)": bool(
+            min(d[0] for d in traces.values()) < lam
+        ),
         "no hold on bad input in any variant": all(
             s[solver.INVALID_INPUT] == 0 for s in statuses.values()
         ),
-        "unfiltered stays inside lambda (the filter is what moves the arm)": bool(
-            traces["unfiltered"].max() < lam
-        ),
     }
+    if "unfiltered" in traces:
+        checks["unfiltered stays inside lambda (the filter is what moves the arm)"] = bool(
+            traces["unfiltered"].max() < lam
+        )
     metrics = {
         "lambda_m": lam,
         "first_step_above_lambda": first_above,
