@@ -39,7 +39,7 @@ FORCED_MARGIN = 0.05  # [m] hand capsule radius (0.04) + 1 cm
 PAPER_METHOD = "log_barrier_qp"
 
 
-def forced_contact(scenarios, times: np.ndarray) -> np.ndarray:
+def forced_contact(scenarios, times: jax.Array) -> np.ndarray:
     """(B,) bool: the scenario's targets force contact by construction (module docstring)."""
 
     def one(s):
@@ -209,7 +209,7 @@ def run_compare(cfg: CompareConfig, out_dir: Path) -> dict:
         for r in paper_rows:
             for k, v in r.items():
                 if k != "method":
-                    w.writerow(["paper", r["method"], k, float(v), "", ""])
+                    w.writerow(["paper", r["method"], k, v, "", ""])
         for group, rows in (("random_all", random_rows), ("random_not_forced", random_free_rows)):
             for r in rows:
                 for k in ("collision_free", "mean_pos_error", "max_accel"):

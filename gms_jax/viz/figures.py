@@ -91,7 +91,7 @@ def histogram_figure(path: Path, series: dict[str, np.ndarray], xlabel: str, tit
     return path
 
 
-def distance_figure(path: Path, traces: dict[str, dict[str, np.ndarray]], dt: float,
+def distance_figure(path: Path, traces: dict, dt: float,
                     lam: float, mu: float) -> Path:  # fmt: skip
     """Minimum robot-obstacle and arm-arm distance over time per method, the band below the
     threshold shaded (the paper's distance figure). traces[method] has `d_env` (T, 2), `d_self`
@@ -115,7 +115,7 @@ def distance_figure(path: Path, traces: dict[str, dict[str, np.ndarray]], dt: fl
     return path
 
 
-def trajectory_figure(path: Path, traces: dict[str, np.ndarray], targets: np.ndarray,
+def trajectory_figure(path: Path, traces: dict, targets: np.ndarray,
                       obstacles: np.ndarray, valid: np.ndarray) -> Path:  # fmt: skip
     """Top view (x-y) and side view (x-z) of TCP paths per method (traces[m]: (T, 2, 3)),
     the targets (T, 2, 3) and the obstacle centres (T, 4, 3)."""
