@@ -13,12 +13,12 @@ from jax.scipy.linalg import cho_factor, cho_solve
 
 from gms_jax.control.solver import (
     INFEASIBLE,
-    INVALID_INPUT,
     MAX_ITER,
     SOLVED,
     QPSolution,
     _check_static,
     _default_penalty,
+    _solution,
     _validate,
     solve_box_qp,
 )
@@ -135,12 +135,4 @@ def solve_dense_qp(
     feas_tol = jnp.where(ok, pol_tol, tol)
     infeasible = jnp.any(row_viol > feas_tol * scale) | jnp.any((ys >= rho) & (r > 0))
     status = jnp.where(ok | (res <= tol), jnp.where(infeasible, INFEASIBLE, SOLVED), MAX_ITER)
-    inf = jnp.asarray(jnp.inf, dtype)
-    return QPSolution(
-        x=jnp.where(valid, x, x_hold),
-        y=jnp.where(valid, y, 0.0),
-        status=jnp.where(valid, status, INVALID_INPUT).astype(jnp.int32),
-        iterations=k,
-        kkt_residual=jnp.where(valid, kkt, inf),
-        max_violation=jnp.where(valid, jnp.max(row_viol), inf),
-    )
+    return _solution(valid, x, x_hold, y, status, k, kkt, jnp.max(row_viol))

@@ -337,6 +337,19 @@ def _default_tol(dtype, tol):
     return 100 * float(jnp.finfo(dtype).eps) if tol is None else tol
 
 
+def _solution(valid, x, x_hold, y, status, k, kkt, viol) -> QPSolution:
+    """Packs a solve's outcome; invalid input becomes the hold command with inf diagnostics."""
+    inf = jnp.asarray(jnp.inf, x.dtype)
+    return QPSolution(
+        x=jnp.where(valid, x, x_hold),
+        y=jnp.where(valid, y, 0.0),
+        status=jnp.where(valid, status, INVALID_INPUT).astype(jnp.int32),
+        iterations=k,
+        kkt_residual=jnp.where(valid, kkt, inf),
+        max_violation=jnp.where(valid, viol, inf),
+    )
+
+
 def solve_box_qp(
     h,
     g,
@@ -408,15 +421,7 @@ def solve_box_qp(
     capped = _rowmax(((s.y >= stop(rho)) & (s.r > 0)).astype(h.dtype)) > 0
     infeasible = (s.viol > tol) | capped
     status = jnp.where(s.pg <= tol, jnp.where(infeasible, INFEASIBLE, SOLVED), MAX_ITER)
-    inf = jnp.asarray(jnp.inf, h.dtype)
-    return QPSolution(
-        x=jnp.where(valid, x, x_hold),
-        y=jnp.where(valid, y, 0.0),
-        status=jnp.where(valid, status, INVALID_INPUT).astype(jnp.int32),
-        iterations=k,
-        kkt_residual=jnp.where(valid, kkt, inf),
-        max_violation=jnp.where(valid, viol, inf),
-    )
+    return _solution(valid, x, x_hold, y, status, k, kkt, viol)
 
 
 # --- dense fallback ------------------------------------------------------------------------
