@@ -11,9 +11,16 @@ mode: kinematic
 control_dt: 0.025
 physics_dt: 0.005
 duration_s: 18.0
-barrier: paper
-points_per_obstacle: 32
+tracking: interpolated   # physics mode: ramped reference + velocity feed-forward (FR3 interface)
+barrier: log             # gms_jax rows; the paper's literal QP runs beside them (paper_form)
+env_rows: 3              # rows per arm: the 3 capsules nearest the cloud
+self_rows: 4             # arm-arm rows: the 4 closest capsule pairs
+paper_form: true         # also run log_barrier_qp[paper]: barrier paper, one row each
+points_per_obstacle: 128
 ik_iters: 5
+distance: exact          # exact | learned | both (learned needs the two checkpoints below)
+env_checkpoint: null     # e.g. outputs/distance/env/<run>
+self_checkpoint: null    # e.g. outputs/distance/self/<run>
 rerun: true
 
 hydra:

@@ -93,7 +93,7 @@ def main():
     data = jax.vmap(lambda q: initial_data(scene, q))(q)
 
     def physics(data, q):
-        return physics_step(scene, data, q + 0.001)[1]
+        return physics_step(scene, data, q, q + 0.001)[1]
 
     d = jax.jit(jax.vmap(dist))(q, points, mask)
     split = {

@@ -105,6 +105,36 @@ class FilterStageConfig:
                 raise ValueError(f"filter.{name} must be >= 1, got {getattr(self, name)}")
 
 
+DISTANCES = ("exact", "learned", "both")
+
+
+@dataclass
+class DistanceStageConfig:
+    """Pipeline stage: train and evaluate both distance networks (CPU-sized by default).
+
+    Attributes:
+        hidden: hidden widths of both networks.
+        steps: optimiser steps per network.
+        env_batch: configurations per env step (each with 1,320 points).
+        self_batch: configurations per self step.
+        eval_env, eval_self: held-out set sizes (configurations / samples).
+    """
+
+    hidden: list[int] = field(default_factory=lambda: [64, 64])
+    steps: int = 600
+    env_batch: int = 4
+    self_batch: int = 1024
+    eval_env: int = 16
+    eval_self: int = 5000
+
+    def __post_init__(self):
+        for name in ("steps", "env_batch", "self_batch", "eval_env", "eval_self"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"distance.{name} must be >= 1, got {getattr(self, name)}")
+        if not self.hidden or min(self.hidden) < 1:
+            raise ValueError(f"distance.hidden must be widths >= 1, got {self.hidden}")
+
+
 @dataclass
 class CompareConfig:
     """Table I (`experiments/compare.py`).
@@ -115,8 +145,18 @@ class CompareConfig:
         mode: `kinematic` or `physics` (`gms_jax.sim.SimConfig`).
         control_dt, physics_dt: control period and MuJoCo timestep [s].
         duration_s: rollout length [s] (the paper's 18 s).
+        tracking: physics-mode servo model (`gms_jax.sim.SimConfig.tracking`).
         barrier: `paper` or `log` barrier row (`gms_jax.control.problem.barrier_rows`).
+        env_rows, self_rows: constraint rows per arm / arm-arm (`Controller.env_rows`); every
+            method gets the same rows. The default (log rows, 3 + 4 rows) is gms_jax's
+            formulation; barrier=paper env_rows=1 self_rows=1 is the paper's literal one.
+        paper_form: also run the paper's QP in its literal form (barrier `paper`, one row per
+            constraint) as the extra method `log_barrier_qp[paper]`.
         points_per_obstacle, ik_iters: perception and IK budget per step.
+        distance: `exact` (capsule geometry), `learned` (the networks of env_checkpoint and
+            self_checkpoint) or `both` (every method with each; learned rows are suffixed
+            `@learned`, side by side with the exact ones).
+        env_checkpoint, self_checkpoint: checkpoint directories of the learned networks.
         rerun: write one .rrd per method of the `paper` rollout (needs rerun-sdk).
     """
 
@@ -135,14 +175,20 @@ class CompareConfig:
     control_dt: float = 0.025
     physics_dt: float = 0.005
     duration_s: float = 18.0
-    barrier: str = "paper"
-    points_per_obstacle: int = 32
+    tracking: str = "interpolated"
+    barrier: str = "log"
+    env_rows: int = 3
+    self_rows: int = 4
+    paper_form: bool = True
+    points_per_obstacle: int = 128
     ik_iters: int = 5
+    distance: str = "exact"
+    env_checkpoint: str | None = None
+    self_checkpoint: str | None = None
     rerun: bool = True
 
     def __post_init__(self):
         from gms_jax.control import BARRIERS, METHODS
-        from gms_jax.sim.scene import SimConfig
 
         unknown = [m for m in self.methods if m not in METHODS]
         if unknown or not self.methods:
@@ -153,7 +199,27 @@ class CompareConfig:
             raise ValueError(f"compare.barrier must be one of {BARRIERS}, got {self.barrier!r}")
         if self.n_random < 1 or self.duration_s <= 0:
             raise ValueError("compare.n_random must be >= 1 and compare.duration_s > 0")
-        SimConfig(mode=self.mode, control_dt=self.control_dt, physics_dt=self.physics_dt)
+        if self.env_rows < 1 or self.self_rows < 1:
+            raise ValueError("compare.env_rows and compare.self_rows must be >= 1")
+        if self.distance not in DISTANCES:
+            raise ValueError(f"compare.distance must be one of {DISTANCES}, got {self.distance!r}")
+        if self.distance != "exact" and not (self.env_checkpoint and self.self_checkpoint):
+            raise ValueError(
+                f"compare.distance={self.distance} needs compare.env_checkpoint and "
+                "compare.self_checkpoint (directories written by experiments/train_distance.py)"
+            )
+        self.sim_config()
+
+    def sim_config(self):
+        """The `SimConfig` of this comparison (validated)."""
+        from gms_jax.sim.scene import SimConfig
+
+        return SimConfig(
+            mode=self.mode,
+            control_dt=self.control_dt,
+            physics_dt=self.physics_dt,
+            tracking=self.tracking,
+        )
 
 
 @dataclass
@@ -163,6 +229,7 @@ class PipelineConfig:
     robot: RobotConfig = field(default_factory=RobotConfig)
     geometry: GeometryStageConfig = field(default_factory=GeometryStageConfig)
     filter: FilterStageConfig = field(default_factory=FilterStageConfig)
+    distance: DistanceStageConfig = field(default_factory=DistanceStageConfig)
     compare: CompareConfig = field(default_factory=lambda: CompareConfig(n_random=2, rerun=False))
     seed: int = 0
     profile: str = "cpu"
@@ -200,7 +267,14 @@ def from_hydra(cls, cfg) -> Any:
 
 _DATACLASSES = {
     c.__name__: c
-    for c in (RobotConfig, GeometryStageConfig, FilterStageConfig, CompareConfig, PipelineConfig)
+    for c in (
+        RobotConfig,
+        GeometryStageConfig,
+        FilterStageConfig,
+        DistanceStageConfig,
+        CompareConfig,
+        PipelineConfig,
+    )
 }
 
 

@@ -177,6 +177,35 @@ def test_each_method_steps_without_nan(robot, jitted, steps, method):
         assert d_last > 0.09  # recovered to (about) lambda = 0.1 m within 12 steps
 
 
+def test_multi_row_controller_keeps_every_nearby_capsule_safe(robot, model):
+    """env_rows / self_rows > 1: one row per nearby capsule (pair); every row holds, the first
+    rows equal the single-row controller's, and a model without per-part rows is refused."""
+    ctrl = Controller(robot=robot, distance=model, barrier="log", env_rows=3, self_rows=4)
+    q = jnp.asarray(C.Q_HOME)
+    p, _ = R.tcp_pose(robot, q)
+    # The hand is pulled 5 cm towards a sphere 10.4 cm away (as in the SQP test below).
+    obs = _obs(robot, q, p[0] + jnp.array([0.0, 0.0, -0.15]), target_offset=(0.0, 0.0, -0.05))
+    params = QPParams.create(task_clip=0.05, dq_min=-0.05, dq_max=0.05)
+    dq, (state, info) = jax.jit(ctrl.step)(params, ctrl.init(), obs)
+    assert state.y.shape == (10,) and info.d.shape == (10,) and info.active.shape == (10,)
+    assert int(info.status) == solver.SOLVED and float(jnp.abs(dq).max()) > 0.01
+    assert np.all(np.asarray(info.slack)[np.asarray(info.active)] >= -1e-9)
+    assert float(np.min(info.slack[:3])) < 1e-6  # a hand row binds
+    single = Controller(robot=robot, distance=model, barrier="log")
+    _, (_, info1) = jax.jit(single.step)(params, single.init(), obs)
+    np.testing.assert_allclose(
+        np.asarray(info.d)[[0, 3, 6]], info1.d, atol=1e-12
+    )  # left, right, self
+
+    class MinOnly:  # a DistanceModel with only the per-arm minimum (like a scalar network)
+        d_env, d_self = model.d_env, model.d_self
+
+    with pytest.raises(ValueError, match="env_rows=1"):
+        Controller(robot=robot, distance=MinOnly(), env_rows=2).step(
+            QPParams.create(), ctrl.init(), obs
+        )
+
+
 def test_sqp_mode_and_bad_input(robot, model):
     ctrl = Controller(robot=robot, distance=model, mode="sqp", sqp_iters=4, barrier="log")
     step = jax.jit(ctrl.step)

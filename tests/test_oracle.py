@@ -108,6 +108,35 @@ def test_gradients_match_finite_differences(robot, random_q):
         np.testing.assert_allclose(s.grad_q, _fd(lambda x: np.asarray(slf(x).d), q), atol=ATOL_FD)
 
 
+def test_k_nearest_rows_match_brute_force_and_finite_differences(robot, random_q):
+    """d_env_rows / d_self_rows: the k smallest per-capsule (per-pair) distances, ascending,
+    the first equal to d_env / d_self, each gradient that of its own capsule (pair)."""
+    rng = np.random.default_rng(5)
+    points = jnp.asarray(rng.uniform(-0.5, 0.8, size=(40, 3)))
+    k = 4
+    env = jax.jit(lambda q: O.d_env_rows(robot, q, points, None, k))
+    slf = jax.jit(lambda q: O.d_self_rows(robot, q, k))
+    per_capsule = jax.jit(
+        lambda q: jax.vmap(O.arm_point_distances, in_axes=(0, 0, None))(
+            robot.arms, q.reshape(2, -1), points
+        ).min(-1)
+    )
+    matrix = jax.jit(lambda q: O.self_distance_matrix(robot, q))
+    for q in random_q[120:130]:
+        d, g = env(q)
+        np.testing.assert_allclose(d, np.sort(np.asarray(per_capsule(q)), -1)[:, :k], atol=1e-12)
+        np.testing.assert_allclose(d[:, 0], O.d_env(robot, q, points).d, atol=1e-12)
+        np.testing.assert_allclose(g, _fd(lambda x: np.asarray(env(x)[0]), q), atol=ATOL_FD)
+        assert not np.asarray(g)[0, :, 7:].any() and not np.asarray(g)[1, :, :7].any()
+        ds, gs = slf(q)
+        np.testing.assert_allclose(ds, np.sort(np.asarray(matrix(q)).ravel())[:k], atol=1e-12)
+        np.testing.assert_allclose(gs, _fd(lambda x: np.asarray(slf(x)[0]), q), atol=ATOL_FD)
+    with pytest.raises(ValueError, match="k must be"):
+        O.d_env_rows(robot, random_q[0], points, None, 0)
+    d, g = O.d_env_rows(robot, random_q[0], points, jnp.zeros(40, bool), 2)  # empty cloud
+    assert np.all(np.isinf(d)) and not np.asarray(g).any()
+
+
 def test_closest_points_are_consistent(robot, random_q):
     points = jnp.asarray(np.random.default_rng(4).uniform(-0.5, 0.8, size=(20, 3)))
     for q in random_q[200:210]:

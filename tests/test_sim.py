@@ -57,17 +57,25 @@ def test_scan_equals_step_by_step_loop(kinematic):
     np.testing.assert_allclose(carry.metrics.sum_pos_error, metrics.sum_pos_error, rtol=1e-5)
 
 
-def test_physics_rollout_runs_and_moves(kinematic):
-    _, scn = kinematic
-    scene = make_scene(SimConfig(mode="physics"), dtype=jnp.float32)
-    ctrl = Controller(robot=scene.robot, distance=ExactCapsuleDistance(scene.robot))
+def test_physics_tracks_kinematic_on_a_slow_trajectory(kinematic):
+    """The FR3 servo model (ramped reference, velocity feed-forward) follows the commands:
+    physics and kinematic mode move the TCPs alike when the motion is slow."""
+    scene_k, scn = kinematic
+    scene_p = make_scene(SimConfig(mode="physics"), dtype=jnp.float32)
+    params = QPParams.create(dtype=jnp.float32, dq_min=-0.005, dq_max=0.005)  # 0.2 rad/s
     cfg = RolloutConfig(points_per_obstacle=8, ik_iters=2, record=True)
-    rec, m = jax.jit(
-        lambda k: rollout(scene, ctrl, QPParams.create(dtype=jnp.float32), scn, k, 8, cfg)
-    )(jax.random.PRNGKey(0))
-    assert not bool(m.diverged)
-    moved = np.abs(np.asarray(rec.q[-1] - rec.q[0])).max()
-    assert 1e-3 < moved < 8 * 0.01 + 1e-6  # servos follow, never faster than the dq clamp
+    tcp = {}
+    for name, scene in (("kinematic", scene_k), ("physics", scene_p)):
+        ctrl = Controller(robot=scene.robot, distance=ExactCapsuleDistance(scene.robot))
+        rec, m = jax.jit(lambda k, s=scene, c=ctrl: rollout(s, c, params, scn, k, 40, cfg))(
+            jax.random.PRNGKey(0)
+        )
+        assert not bool(m.diverged)
+        tcp[name] = np.asarray(rec.tcp)
+    travelled = np.linalg.norm(tcp["kinematic"][-1] - tcp["kinematic"][0], axis=-1).min()
+    gap = np.linalg.norm(tcp["physics"] - tcp["kinematic"], axis=-1).max()
+    assert travelled > 0.05  # both TCPs really move ...
+    assert gap < 0.004, gap  # ... and physics stays within 4 mm of it (measured: 2.4 mm)
 
 
 def test_bad_sim_config_names_the_field():
@@ -77,5 +85,7 @@ def test_bad_sim_config_names_the_field():
         SimConfig(mode="fast")
     with pytest.raises(ValueError, match=r"sim\.gains"):
         SimConfig(gains="medium")
+    with pytest.raises(ValueError, match=r"sim\.tracking"):
+        SimConfig(tracking="ideal")
     with pytest.raises(ValueError, match="points_per_obstacle"):
         RolloutConfig(points_per_obstacle=0)

@@ -18,12 +18,12 @@ from gms_jax.control import solver
 from gms_jax.control.params import QPParams
 from gms_jax.control.problem import (
     BARRIERS,
-    N_ROWS,
     assemble,
     barrier_rows,
     cbf_rows,
     evaluate_distances,
     joint_box,
+    n_rows,
     objective_terms,
     task_increment,
 )
@@ -67,9 +67,10 @@ class StepInfo:
         status: solver status (`solver.SOLVED`, ...); INVALID_INPUT for a hold on bad input.
         iterations: solver or optimiser iterations.
         kkt_residual, max_violation: from the last QP (0 for the penalty methods' KKT).
-        active: (3,) rows switched on (env left, env right, self).
-        slack: (3,) row value at dq (ln(d/lambda) + grad . dq for the barrier); +inf if off.
-        d: (3,) distances at q_c [m].
+        active: (R,) rows switched on (env left, env right, self; R = 3 for the paper's one
+            row per constraint, 2 env_rows + self_rows in general).
+        slack: (R,) row value at dq (ln(d/lambda) + grad . dq for the barrier); +inf if off.
+        d: (R,) distances at q_c [m].
         dq_task: (14,) the task increment J+ v_de.
     """
 
@@ -87,6 +88,9 @@ def _finite(*xs) -> jax.Array:
     return jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in xs]))
 
 
+PENALTY_CAP = 1e8  # bound on the penalty baselines' derivatives (see `_bounded_penalty`)
+
+
 @struct.dataclass
 class Controller:
     """A safety-filter controller for the dual arm.
@@ -97,6 +101,12 @@ class Controller:
         method: one of METHODS (static).
         mode: `linearized` (one QP at q_c) or `sqp` (rows re-linearised at q_c + dq) (static).
         barrier: `paper` or `log` form of the barrier row (`problem.barrier_rows`) (static).
+        env_rows: rows per arm for the obstacles: 1 (the paper) is the arm's minimum distance;
+            k > 1 gives one row to each of the k capsules nearest the cloud (static).
+        self_rows: arm-arm rows: 1 (the paper) is the minimum; k > 1 gives one row to each of
+            the k closest capsule pairs (static). More rows keep the linearised constraints
+            valid when the closest part changes between steps (no chattering); they need a
+            `DistanceModel` with `env_rows` / `self_rows`.
         sqp_iters: QPs solved per step in `sqp` mode (static).
         solver_iters: Newton iteration budget of each QP (static).
         penalty_iters: Gauss-Newton steps of the penalty baselines (static).
@@ -107,6 +117,8 @@ class Controller:
     method: str = struct.field(pytree_node=False, default="log_barrier_qp")
     mode: str = struct.field(pytree_node=False, default="linearized")
     barrier: str = struct.field(pytree_node=False, default="paper")
+    env_rows: int = struct.field(pytree_node=False, default=1)
+    self_rows: int = struct.field(pytree_node=False, default=1)
     sqp_iters: int = struct.field(pytree_node=False, default=3)
     solver_iters: int = struct.field(pytree_node=False, default=20)
     penalty_iters: int = struct.field(pytree_node=False, default=5)
@@ -118,12 +130,19 @@ class Controller:
             raise ValueError(f"Controller.mode must be one of {MODES}, got {self.mode!r}")
         if self.barrier not in BARRIERS:
             raise ValueError(f"Controller.barrier must be one of {BARRIERS}, got {self.barrier!r}")
-        for name in ("sqp_iters", "solver_iters", "penalty_iters"):
+        for name in ("env_rows", "self_rows", "sqp_iters", "solver_iters", "penalty_iters"):
             if getattr(self, name) < 1:
                 raise ValueError(f"Controller.{name} must be >= 1, got {getattr(self, name)}")
 
     def init(self, dtype=None) -> ControllerState:
-        return ControllerState(y=jnp.zeros(N_ROWS, dtype or self.robot.dtype))
+        rows = n_rows(self.env_rows, self.self_rows)
+        return ControllerState(y=jnp.zeros(rows, dtype or self.robot.dtype))
+
+    def distances(self, q, points, mask):
+        """The controller's rows' distances and gradients at q (`problem.Distances`)."""
+        return evaluate_distances(
+            self.distance, q, points, mask, env_rows=self.env_rows, self_rows=self.self_rows
+        )
 
     def step(
         self, params: QPParams, state: ControllerState, obs: Observation
@@ -134,7 +153,7 @@ class Controller:
         status INVALID_INPUT; dq is never NaN.
         """
         q = check_q(obs.q)
-        dist = evaluate_distances(self.distance, q, obs.points, obs.mask)
+        dist = self.distances(q, obs.points, obs.mask)
         dq_task = task_increment(self.robot, params, q, obs.target_pos, obs.target_rot)
         if self.method in ("dawn_ik", "collision_ik"):
             dq, info = self._penalty_step(params, q, obs.q_de, dq_task, dist)
@@ -171,7 +190,7 @@ class Controller:
         if self.method == "log_barrier_qp" and self.mode == "sqp":
             for _ in range(self.sqp_iters - 1):
                 # Re-linearise the rows at q_c + dq: ln(d_k/lambda) + grad_k . (dq - dq_k) >= 0.
-                dist_k = evaluate_distances(self.distance, q + sol.x, obs.points, obs.mask)
+                dist_k = self.distances(q + sol.x, obs.points, obs.mask)
                 A_k, b_k, _ = barrier_rows(params, dist_k, self.barrier)
                 b_k = b_k + A_k @ sol.x
                 sol = self._solve(problem.replace(A=A_k, b=jnp.where(on, b_k, 0.0)), sol.y)
@@ -187,7 +206,7 @@ class Controller:
     # ---- penalty methods (DawnIK, CollisionIK) ---------------------------------------------
 
     def _penalty(self, params, d):
-        """Penalty on linearised distances d (3,) and its first two derivatives in d."""
+        """Penalty on linearised distances d (R,) and its first two derivatives in d."""
         if self.method == "dawn_ik":
             # weight / d^2 below eps, shifted by its value at eps so the cost is continuous.
             dd = jnp.maximum(d, params.d_floor)
@@ -208,16 +227,25 @@ class Controller:
         curv = jnp.maximum(jax.vmap(jax.grad(jax.grad(groove)))(d), 0.0)
         return value, grad, curv
 
+    def _bounded_penalty(self, params, d):
+        """`_penalty`, its derivatives clipped to +-PENALTY_CAP: near d_floor both penalties
+        grow like d^-4 or faster and overflow float32 (inf * 0 -> NaN in the Newton step)."""
+        return tuple(
+            jnp.clip(jnp.nan_to_num(x, posinf=PENALTY_CAP, neginf=-PENALTY_CAP), -PENALTY_CAP,
+                     PENALTY_CAP)
+            for x in self._penalty(params, d)
+        )  # fmt: skip
+
     def _penalty_step(self, params, q, q_de, dq_task, dist):
         h, g = objective_terms(params, q, q_de, dq_task)
         lo, hi = joint_box(self.robot, params, q)
-        grads = dist.grad  # (3, 14)
+        grads = dist.grad  # (R, 14)
         finite = jnp.isfinite(dist.d)
         d0 = jnp.where(finite, dist.d, 1e3)
 
         def gauss_newton(dq, _):
             d_lin = d0 + grads @ dq
-            _, dp, d2p = self._penalty(params, d_lin)
+            _, dp, d2p = self._bounded_penalty(params, d_lin)
             dp, d2p = jnp.where(finite, dp, 0.0), jnp.where(finite, d2p, 0.0)
             grad = h * dq + g + grads.T @ dp
             hess = jnp.diag(h) + (grads.T * d2p) @ grads
@@ -226,9 +254,11 @@ class Controller:
 
         dq0 = jnp.clip(jnp.zeros_like(g), lo, hi)
         dq, _ = jax.lax.scan(gauss_newton, dq0, None, length=self.penalty_iters)
+        converged = jnp.all(jnp.isfinite(dq))
+        dq = jnp.where(converged, dq, 0.0)  # never NaN: hold, reported as not converged
         on = finite & (d0 < jnp.where(self.method == "dawn_ik", params.dawn_eps, jnp.inf))
         info = StepInfo(
-            status=jnp.int32(solver.SOLVED),
+            status=jnp.where(converged, solver.SOLVED, solver.MAX_ITER).astype(jnp.int32),
             iterations=jnp.int32(self.penalty_iters),
             kkt_residual=jnp.zeros((), h.dtype),
             max_violation=jnp.maximum(jnp.max(jnp.maximum(lo - dq, dq - hi)), 0.0),

@@ -21,7 +21,12 @@ from gms_jax.control.params import QPParams
 from gms_jax.robot import DualArm, arm_fk, arm_point_jacobian, arm_tcp
 from gms_jax.robot.spatial import damped_pinv, rotation_error
 
-N_ROWS = 3  # env left, env right, self
+N_ROWS = 3  # the paper's rows: env left, env right, self
+
+
+def n_rows(env_rows: int = 1, self_rows: int = 1) -> int:
+    """Constraint rows of a controller with env_rows per arm and self_rows arm-arm rows."""
+    return 2 * env_rows + self_rows
 
 
 @struct.dataclass
@@ -29,10 +34,11 @@ class Distances:
     """Distances and gradients at q_c, as a `DistanceModel` gives them.
 
     Attributes:
-        d_env: (2,) per-arm minimum distance to the cloud [m] (+inf: no point).
-        grad_env: (2, 14) gradients w.r.t. q.
-        d_self: () arm-arm minimum distance [m].
-        grad_self: (14,) its gradient.
+        d_env: (2, k_env) per-arm distances to the cloud [m], ascending (+inf: no point);
+            k_env = 1 is the paper's per-arm minimum.
+        grad_env: (2, k_env, 14) gradients w.r.t. q.
+        d_self: (k_self,) arm-arm distances [m], ascending; k_self = 1 is the minimum.
+        grad_self: (k_self, 14) their gradients.
     """
 
     d_env: jax.Array
@@ -42,19 +48,43 @@ class Distances:
 
     @property
     def d(self) -> jax.Array:
-        """(3,) distances in row order (env left, env right, self)."""
-        return jnp.concatenate([self.d_env, self.d_self[None]])
+        """(R,) distances in row order (env left, env right, self)."""
+        return jnp.concatenate([self.d_env.reshape(-1), self.d_self])
 
     @property
     def grad(self) -> jax.Array:
-        """(3, 14) gradients in row order."""
-        return jnp.concatenate([self.grad_env, self.grad_self[None]])
+        """(R, 14) gradients in row order."""
+        return jnp.concatenate([self.grad_env.reshape(-1, self.grad_env.shape[-1]), self.grad_self])
+
+    def per_row(self, env, self_) -> jax.Array:
+        """(R,) row-order vector with `env` on the env rows and `self_` on the self rows."""
+        k_env, k_self = self.d_env.shape[1], self.d_self.shape[0]
+        dtype = self.d_self.dtype
+        return jnp.concatenate([jnp.full(2 * k_env, env, dtype), jnp.full(k_self, self_, dtype)])
 
 
-def evaluate_distances(model, q: jax.Array, points: jax.Array, mask: jax.Array) -> Distances:
-    """Runs a `DistanceModel` at q: (14,) on a masked cloud (N, 3)."""
-    d_env, grad_env = model.d_env(q, points, mask)
-    d_self, grad_self = model.d_self(q)
+def evaluate_distances(
+    model, q: jax.Array, points: jax.Array, mask: jax.Array, env_rows: int = 1, self_rows: int = 1
+) -> Distances:
+    """Runs a `DistanceModel` at q: (14,) on a masked cloud (N, 3).
+
+    env_rows / self_rows > 1 ask the model for its nearest parts as separate rows
+    (`DistanceModel.env_rows` / `self_rows`); 1 is the paper's single minimum per constraint.
+    """
+    if env_rows == 1:
+        d_env, grad_env = model.d_env(q, points, mask)
+        d_env, grad_env = d_env[:, None], grad_env[:, None]
+    elif hasattr(model, "env_rows"):
+        d_env, grad_env = model.env_rows(q, points, mask, env_rows)
+    else:
+        raise ValueError(f"{type(model).__name__} gives one d_env row per arm (env_rows=1)")
+    if self_rows == 1:
+        d_self, grad_self = model.d_self(q)
+        d_self, grad_self = d_self[None], grad_self[None]
+    elif hasattr(model, "self_rows"):
+        d_self, grad_self = model.self_rows(q, self_rows)
+    else:
+        raise ValueError(f"{type(model).__name__} gives one d_self row (self_rows=1)")
     return Distances(d_env=d_env, grad_env=grad_env, d_self=d_self, grad_self=grad_self)
 
 
@@ -121,7 +151,7 @@ BARRIERS = ("paper", "log")
 def barrier_rows(
     params: QPParams, dist: Distances, barrier: str = "paper"
 ) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """Log-barrier rows (Eq. 5): A (3, 14), b (3,), on (3,) bool, in row order.
+    """Log-barrier rows (Eq. 5): A (R, 14), b (R,), on (R,) bool, in row order.
 
     `paper`: ln(d / lambda) + grad d . dq >= 0, as the paper writes it. The log is
     dimensionless and grad d . dq is in metres, so the row lets d fall to about
@@ -136,8 +166,8 @@ def barrier_rows(
     """
     if barrier not in BARRIERS:
         raise ValueError(f"barrier must be one of {BARRIERS}, got {barrier!r}")
-    threshold = jnp.stack([params.lambda_env, params.lambda_env, params.mu_self])
-    activation = jnp.stack([params.activation_env, params.activation_env, params.activation_self])
+    threshold = dist.per_row(params.lambda_env, params.mu_self)
+    activation = dist.per_row(params.activation_env, params.activation_self)
     d = dist.d
     d_safe = jnp.maximum(jnp.where(jnp.isfinite(d), d, 1.0), params.d_floor)
     b = -jnp.log(d_safe / threshold)
@@ -148,9 +178,9 @@ def barrier_rows(
 
 def cbf_rows(params: QPParams, dist: Distances) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Discrete CBF rows of the CBF-QP baseline: b = d - lambda, b(k+1) >= (1 - K) b(k),
-    linearised: grad . dq >= -K (d - lambda). A (3, 14), b (3,), on (3,)."""
-    threshold = jnp.stack([params.lambda_env, params.lambda_env, params.mu_self])
-    activation = jnp.stack([params.activation_env, params.activation_env, params.activation_self])
+    linearised: grad . dq >= -K (d - lambda). A (R, 14), b (R,), on (R,)."""
+    threshold = dist.per_row(params.lambda_env, params.mu_self)
+    activation = dist.per_row(params.activation_env, params.activation_self)
     d = dist.d
     on = jnp.isfinite(d) & (d < activation)
     return dist.grad, jnp.where(on, -params.cbf_k * (d - threshold), 0.0), on

@@ -134,23 +134,34 @@ def env_link_labels(robot: DualArm, q: jax.Array, points: jax.Array) -> jax.Arra
     return jnp.where(onehot[None, :, :, None], dist[:, :, None], jnp.inf).min(axis=1)
 
 
-def _arm_env(arm: ArmModel, q: jax.Array, points: jax.Array, valid: jax.Array, smooth):
-    frames = arm_fk(arm, q)
-    caps = arm_capsules(arm, frames)
-    per_capsule = jax.vmap(point_capsule_distance, in_axes=(None, 0, 0, 0))
-    dist = jax.vmap(per_capsule, in_axes=(0, None, None, None))(points, caps.a, caps.b, caps.radius)
-    dist = jnp.where(valid[:, None], dist, jnp.inf)  # (N, 12)
-    flat = jnp.argmin(dist)
-    n, k = jnp.unravel_index(flat, dist.shape)
-    d = dist[n, k]
-    any_valid = jnp.any(valid)
-    p = points[n]
+def _capsule_point_pair(arm: ArmModel, frames, caps: Capsules, k, p):
+    """Normal, closest axis point and d-gradient (7,) of capsule k of one arm w.r.t. point p."""
     _, c_axis = closest_point_on_segment(p, caps.a[k], caps.b[k])
     offset = p - c_axis
     normal = offset / jnp.maximum(safe_norm(offset), jnp.finfo(p.dtype).tiny)
     frame = jnp.asarray(arm.capsule_frame)[k]
     # Jacobian of the closest axis point held on its frame (envelope theorem, module docstring).
     grad = -normal @ arm_point_jacobian(arm, frames, c_axis, frame)[:3]
+    return normal, c_axis, grad
+
+
+def _arm_cloud_distances(arm: ArmModel, q, points, valid):
+    frames = arm_fk(arm, q)
+    caps = arm_capsules(arm, frames)
+    per_capsule = jax.vmap(point_capsule_distance, in_axes=(None, 0, 0, 0))
+    dist = jax.vmap(per_capsule, in_axes=(0, None, None, None))(points, caps.a, caps.b, caps.radius)
+    return frames, caps, jnp.where(valid[:, None], dist, jnp.inf)  # (N, 12)
+
+
+def _arm_env(arm: ArmModel, q: jax.Array, points: jax.Array, valid: jax.Array, smooth):
+    frames, caps, dist = _arm_cloud_distances(arm, q, points, valid)
+    flat = jnp.argmin(dist)
+    n, k = jnp.unravel_index(flat, dist.shape)
+    d = dist[n, k]
+    any_valid = jnp.any(valid)
+    p = points[n]
+    normal, c_axis, grad = _capsule_point_pair(arm, frames, caps, k, p)
+    frame = jnp.asarray(arm.capsule_frame)[k]
     if smooth is not None:
         d, grad = _smooth_env(arm, q, points, valid, smooth)
     return EnvDistance(
@@ -162,6 +173,18 @@ def _arm_env(arm: ArmModel, q: jax.Array, points: jax.Array, valid: jax.Array, s
         link=jnp.where(any_valid, frame, _NO_INDEX).astype(jnp.int32),
         point=jnp.where(any_valid, n, _NO_INDEX).astype(jnp.int32),
     )
+
+
+def _arm_env_rows(arm: ArmModel, q, points, valid, k: int):
+    """The k capsules of one arm closest to the cloud: distances (k,), gradients (k, 7)."""
+    frames, caps, dist = _arm_cloud_distances(arm, q, points, valid)
+    per_capsule = dist.min(axis=0)  # (12,)
+    neg, idx = jax.lax.top_k(-per_capsule, k)
+    nearest = jnp.argmin(dist[:, idx], axis=0)  # (k,) closest point of each chosen capsule
+    pair = jax.vmap(lambda c, n: _capsule_point_pair(arm, frames, caps, c, points[n])[2])
+    grad = pair(idx, nearest)
+    d = -neg
+    return d, jnp.where(jnp.isfinite(d)[:, None], grad, 0.0)
 
 
 def _smooth_env(arm, q, points, valid, temperature):
@@ -209,6 +232,28 @@ def d_env(
     return res.replace(grad_q=grad_q)
 
 
+def d_env_rows(
+    robot: DualArm, q: jax.Array, points: jax.Array, mask: jax.Array | None = None, k: int = 1
+) -> tuple[jax.Array, jax.Array]:
+    """The k capsules of each arm nearest the cloud, as separate constraint rows.
+
+    Returns (d (2, k) [m], grad (2, k, 14)): per arm, the k smallest per-capsule minimum
+    distances (ascending; d[:, 0] is `d_env`) and their gradients (zero on the other arm's
+    joints). A QP with a row per nearby capsule does not chatter when the closest capsule
+    changes from one step to the next, as a single min row does.
+    """
+    if not 1 <= k <= C.N_CAPSULES:
+        raise ValueError(f"k must be in [1, {C.N_CAPSULES}], got {k}")
+    q = check_q(q)
+    points, valid = check_cloud(points, mask)
+    d, g = jax.vmap(_arm_env_rows, in_axes=(0, 0, None, None, None))(
+        robot.arms, q.reshape(2, -1).astype(robot.dtype), points.astype(robot.dtype), valid, k
+    )
+    zero = jnp.zeros_like(g)
+    grad = jnp.stack([jnp.concatenate([g[0], zero[0]], -1), jnp.concatenate([zero[1], g[1]], -1)])
+    return d, grad
+
+
 def _pair_matrix(caps: Capsules) -> jax.Array:
     row = jax.vmap(capsule_capsule_distance, in_axes=(None, None, None, 0, 0, 0))
     return jax.vmap(row, in_axes=(0, 0, 0, None, None, None))(
@@ -221,16 +266,11 @@ def self_distance_matrix(robot: DualArm, q: jax.Array) -> jax.Array:
     return _pair_matrix(capsules_world(robot, q))
 
 
-def d_self(robot: DualArm, q: jax.Array) -> SelfDistance:
-    """Minimum signed distance between the two arms, with its gradient w.r.t. q (14,)."""
-    q = check_q(q).astype(robot.dtype)
-    frames = jax.vmap(arm_fk)(robot.arms, q.reshape(2, -1))
-    caps = jax.vmap(arm_capsules)(robot.arms, frames)
-    dist = _pair_matrix(caps)
-    i, j = jnp.unravel_index(jnp.argmin(dist), dist.shape)
+def _self_pair(robot: DualArm, frames, caps: Capsules, i, j):
+    """Closest points, normal and d-gradient (14,) of left capsule i and right capsule j."""
     _, _, c_l, c_r = segment_segment_closest(caps.a[0, i], caps.b[0, i], caps.a[1, j], caps.b[1, j])
     offset = c_r - c_l
-    normal = offset / jnp.maximum(safe_norm(offset), jnp.finfo(q.dtype).tiny)
+    normal = offset / jnp.maximum(safe_norm(offset), jnp.finfo(c_l.dtype).tiny)
     frame = jnp.asarray(robot.arms.capsule_frame)
 
     def point_jac(side, c, f):
@@ -240,6 +280,21 @@ def d_self(robot: DualArm, q: jax.Array) -> SelfDistance:
     grad = jnp.concatenate(
         [-normal @ point_jac(0, c_l, frame[i]), normal @ point_jac(1, c_r, frame[j])]
     )
+    return c_l, c_r, normal, grad
+
+
+def _self_geometry(robot: DualArm, q: jax.Array):
+    q = check_q(q).astype(robot.dtype)
+    frames = jax.vmap(arm_fk)(robot.arms, q.reshape(2, -1))
+    caps = jax.vmap(arm_capsules)(robot.arms, frames)
+    return frames, caps, _pair_matrix(caps)
+
+
+def d_self(robot: DualArm, q: jax.Array) -> SelfDistance:
+    """Minimum signed distance between the two arms, with its gradient w.r.t. q (14,)."""
+    frames, caps, dist = _self_geometry(robot, q)
+    i, j = jnp.unravel_index(jnp.argmin(dist), dist.shape)
+    c_l, c_r, normal, grad = _self_pair(robot, frames, caps, i, j)
     return SelfDistance(
         d=dist[i, j],
         grad_q=grad,
@@ -247,6 +302,18 @@ def d_self(robot: DualArm, q: jax.Array) -> SelfDistance:
         p_right=c_r - normal * caps.radius[1, j],
         capsule=jnp.stack([i, j]).astype(jnp.int32),
     )
+
+
+def d_self_rows(robot: DualArm, q: jax.Array, k: int = 1) -> tuple[jax.Array, jax.Array]:
+    """The k closest left-right capsule pairs as separate rows: d (k,) [m] ascending
+    (d[0] is `d_self`) and gradients (k, 14)."""
+    if not 1 <= k <= C.N_CAPSULES**2:
+        raise ValueError(f"k must be in [1, {C.N_CAPSULES**2}], got {k}")
+    frames, caps, dist = _self_geometry(robot, q)
+    neg, flat = jax.lax.top_k(-dist.ravel(), k)
+    i, j = jnp.unravel_index(flat, dist.shape)
+    grad = jax.vmap(lambda a, b: _self_pair(robot, frames, caps, a, b)[3])(i, j)
+    return -neg, grad
 
 
 class DistanceModel(Protocol):
@@ -265,6 +332,11 @@ class DistanceModel(Protocol):
         """() arm-arm minimum distance [m] and its (14,) gradient."""
         ...
 
+    # Optional, for controllers with several rows per constraint (`Controller.env_rows` /
+    # `self_rows` > 1): the k nearest parts, ascending, as `d_env_rows` / `d_self_rows` give.
+    # def env_rows(self, q, points, mask, k) -> ((2, k), (2, k, 14))
+    # def self_rows(self, q, k) -> ((k,), (k, 14))
+
 
 @struct.dataclass
 class ExactCapsuleDistance:
@@ -279,3 +351,9 @@ class ExactCapsuleDistance:
     def d_self(self, q):
         res = d_self(self.robot, q)
         return res.d, res.grad_q
+
+    def env_rows(self, q, points, mask, k):
+        return d_env_rows(self.robot, q, points, mask, k)
+
+    def self_rows(self, q, k):
+        return d_self_rows(self.robot, q, k)

@@ -232,13 +232,14 @@ def load_dual_arm(
 
 
 def geometry_hash(robot: DualArm) -> str:
-    """SHA-256 over bases, chain offsets, TCP and capsules (float64): identifies the geometry
-    that distance labels and networks were made for."""
+    """SHA-256 over bases, chain offsets, TCP and capsules: identifies the geometry that
+    distance labels and networks were made for. Hashed as float32, so a float32 and a float64
+    copy of the same robot share the hash."""
     a = robot.arms
     parts = [a.base_pos, a.base_rot, a.body_pos, a.body_rot, a.joint_axis, a.joint_anchor,
              a.tcp_pos, a.capsule_a, a.capsule_b, a.capsule_radius]  # fmt: skip
     h = hashlib.sha256()
     for p in parts:
-        h.update(np.round(np.asarray(p, np.float64), 9).tobytes())
+        h.update(np.asarray(p, np.float32).tobytes())
     h.update(str(a.capsule_frame).encode())
     return h.hexdigest()

@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import csv
 import json
+import logging
+import time
 from pathlib import Path
 
 import jax
@@ -32,11 +34,44 @@ from gms_jax.sim.evaluate import (
 )
 from gms_jax.sim.rollout import RolloutConfig
 from gms_jax.sim.scenario import obstacles_at, paper_scenario, randomized_scenario, targets_at
-from gms_jax.sim.scene import SimConfig, make_scene
+from gms_jax.sim.scene import make_scene
 from gms_jax.viz import distance_figure, trajectory_figure
+
+log = logging.getLogger(__name__)
 
 FORCED_MARGIN = 0.05  # [m] hand capsule radius (0.04) + 1 cm
 PAPER_METHOD = "log_barrier_qp"
+PAPER_FORM = "log_barrier_qp[paper]"  # the paper's QP as written: `paper` rows, one each
+
+
+def distance_models(cfg: CompareConfig, robot) -> dict[str, object]:
+    """The `DistanceModel`s of the comparison by suffix ('' exact, '@learned')."""
+    models: dict[str, object] = {}
+    if cfg.distance in ("exact", "both"):
+        models[""] = ExactCapsuleDistance(robot)
+    if cfg.distance in ("learned", "both"):
+        from gms_jax.distance import LearnedDistance
+
+        models["@learned"] = LearnedDistance.from_checkpoints(
+            robot, Path(str(cfg.env_checkpoint)), Path(str(cfg.self_checkpoint))
+        )
+    return models
+
+
+def controllers(cfg: CompareConfig, robot, models: dict[str, object]) -> dict[str, Controller]:
+    """The compared controllers by table name: every method with the configured rows for each
+    distance model, and (cfg.paper_form) the paper's QP in its literal form. A model with only
+    a minimum for d_self (the learned network) gets one arm-arm row."""
+    out = {}
+    for suffix, model in models.items():
+        self_rows = cfg.self_rows if hasattr(model, "self_rows") else 1
+        for m in cfg.methods:
+            out[m + suffix] = Controller(robot=robot, distance=model, method=m,
+                                         barrier=cfg.barrier, env_rows=cfg.env_rows,
+                                         self_rows=self_rows)  # fmt: skip
+        if cfg.paper_form:
+            out[PAPER_FORM + suffix] = Controller(robot=robot, distance=model, method=PAPER_METHOD)
+    return out
 
 
 def forced_contact(scenarios, times: jax.Array) -> np.ndarray:
@@ -82,12 +117,10 @@ def _fmt(ci, digits=3, pct=False):
 def run_compare(cfg: CompareConfig, out_dir: Path) -> dict:
     """Runs the comparison and writes its artefacts under out_dir (see module docstring)."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    scene = make_scene(
-        SimConfig(mode=cfg.mode, control_dt=cfg.control_dt, physics_dt=cfg.physics_dt)
-    )
+    scene = make_scene(cfg.sim_config())
     robot = scene.robot
     params = QPParams.create(dtype=robot.dtype)
-    model = ExactCapsuleDistance(robot)
+    models = distance_models(cfg, robot)
     rcfg = RolloutConfig(points_per_obstacle=cfg.points_per_obstacle, ik_iters=cfg.ik_iters)
     n_steps = round(cfg.duration_s / cfg.control_dt)
     paper = paper_scenario(robot, duration_s=cfg.duration_s)
@@ -100,8 +133,9 @@ def run_compare(cfg: CompareConfig, out_dir: Path) -> dict:
 
     paper_rows, random_rows, random_free_rows, traces, tcps = [], [], [], {}, {}
     recordings = []
-    for method in cfg.methods:
-        ctrl = Controller(robot=robot, distance=model, method=method, barrier=cfg.barrier)
+    entries = controllers(cfg, robot, models)
+    for i, (method, ctrl) in enumerate(entries.items(), 1):
+        t0 = time.perf_counter()
         rec, m = trace(scene, ctrl, params, paper, jax.random.PRNGKey(cfg.seed), n_steps, rcfg)
         wall = step_wall_time_us(ctrl, params, rec)
         paper_rows.append(
@@ -138,7 +172,10 @@ def run_compare(cfg: CompareConfig, out_dir: Path) -> dict:
                 )
             except ImportError:
                 pass  # rerun-sdk absent (GPU image): figures and tables still written
+        t1 = time.perf_counter()
         mr = evaluate(scene, ctrl, params, randomized, keys, n_steps, rcfg)
+        log.info("[%d/%d] %s: paper scenario %.0f s, %d randomised rollouts %.0f s", i,
+                 len(entries), method, t1 - t0, cfg.n_random, time.perf_counter() - t1)  # fmt: skip
         random_rows.append(_row(method, mr))
         random_free_rows.append(_row(method, mr, forced))
 
@@ -159,8 +196,16 @@ def run_compare(cfg: CompareConfig, out_dir: Path) -> dict:
         ),
     ]
     lines = [
-        f"# Table I: {cfg.mode} mode, control {1 / cfg.control_dt:.0f} Hz, {n_steps} steps, "
-        f"barrier row `{cfg.barrier}`",
+        f"# Table I: {cfg.mode} mode"
+        + (f" ({cfg.tracking} tracking)" if cfg.mode == "physics" else "")
+        + f", control {1 / cfg.control_dt:.0f} Hz, {n_steps} steps, barrier rows `{cfg.barrier}`"
+        f" ({cfg.env_rows} per arm, {cfg.self_rows} arm-arm), {cfg.points_per_obstacle} cloud "
+        "points per obstacle"
+        + (
+            f"; `{PAPER_FORM}`: the paper's rows as written, one per constraint"
+            if cfg.paper_form
+            else ""
+        ),
         "",
         "## `paper` scenario (exact distances; metrics as in `gms_jax/sim/metrics.py`)",
         "",

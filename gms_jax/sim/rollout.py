@@ -4,8 +4,9 @@ Each control step at t_k = k control_dt: the scenario gives TCP targets and obst
 perception turns the spheres into the masked cloud the controller sees; damped-least-squares IK
 of the targets, warm-started at the last command, gives q_de (as the paper); the controller
 returns dq; the command q_c + dq goes to the position servos for `n_substeps` MJX steps (physics
-mode) or becomes the next q (kinematic mode). Metrics accumulate in the carry from exact
-geometry (`metrics`). Batching over scenarios and parameters is `vmap` by the caller.
+mode, as `SimConfig.tracking` describes) or becomes the next q (kinematic mode). Metrics
+accumulate in the carry from exact geometry (`metrics`). Batching over scenarios and parameters
+is `vmap` by the caller.
 """
 
 from __future__ import annotations
@@ -103,13 +104,29 @@ def initial_data(scene: Scene, q0: jax.Array):
     return data.replace(qpos=qpos, ctrl=ctrl)
 
 
-def physics_step(scene: Scene, data, q_cmd):
-    """Commands q_cmd (14,) to the arm servos for one control period; returns (data, q)."""
-    ctrl = data.ctrl.at[jnp.asarray(scene.ctrl_arm)].set(q_cmd.astype(data.ctrl.dtype))
-    data = data.replace(ctrl=ctrl)
-    data = jax.lax.fori_loop(
-        0, scene.cfg.n_substeps, lambda _, d: mjx.step(scene.mjx_model, d), data
-    )
+def physics_step(scene: Scene, data, q_from, q_cmd):
+    """Drives the arm servos from q_from to q_cmd (14,) over one control period.
+
+    `interpolated` tracking ramps the reference q_from -> q_cmd across the substeps with the
+    velocity (q_cmd - q_from) / control_dt fed forward; `step` holds ctrl = q_cmd.
+    Returns (data, q) after the period.
+    """
+    n = scene.cfg.n_substeps
+    arm = jnp.asarray(scene.ctrl_arm)
+    dtype = data.ctrl.dtype
+    q_from, q_cmd = q_from.astype(dtype), q_cmd.astype(dtype)
+    offset = jnp.asarray(scene.feedforward, dtype) * (q_cmd - q_from) / scene.cfg.control_dt
+
+    def substep(j, d):
+        if scene.cfg.tracking == "interpolated":
+            # Zero-order hold of the reference at the substep's start: in steady state the
+            # servo then reaches q_cmd exactly at the period's end (no lead, no drift).
+            ref = q_from + (q_cmd - q_from) * (j / n) + offset
+        else:
+            ref = q_cmd
+        return mjx.step(scene.mjx_model, d.replace(ctrl=d.ctrl.at[arm].set(ref)))
+
+    data = jax.lax.fori_loop(0, n, substep, data)
     return data, data.qpos[jnp.asarray(scene.robot.qpos_adr)]
 
 
@@ -157,7 +174,7 @@ def make_step(
         dq, (ctrl, info) = controller.step(params, c.ctrl, obs)
         q_cmd = c.q + dq
         if physics:
-            data, q_next = physics_step(scene, c.data, q_cmd)
+            data, q_next = physics_step(scene, c.data, c.q, q_cmd)
             q_next = q_next.astype(dtype)
         else:
             data, q_next = None, q_cmd
