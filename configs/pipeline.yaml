@@ -16,6 +16,13 @@ filter:
   n_points: 64
   n_steps: 25
   recover_within: 10
+distance:
+  hidden: [64, 64]
+  steps: 600
+  env_batch: 4
+  self_batch: 1024
+  eval_env: 16
+  eval_self: 5000
 compare:
   methods: [log_barrier_qp, cbf_qp, dawn_ik, collision_ik, unfiltered]
   n_random: 2

@@ -6,6 +6,7 @@ import pytest
 
 from gms_jax.config import (
     CompareConfig,
+    DistanceStageConfig,
     FilterStageConfig,
     GeometryStageConfig,
     PipelineConfig,
@@ -21,7 +22,12 @@ def test_pipeline_runs_end_to_end(tmp_path):
         filter=FilterStageConfig(
             n_points=16, n_steps=12, variants=["log_barrier_qp (paper row)", "unfiltered"]
         ),
-        compare=CompareConfig(methods=["log_barrier_qp"], n_random=1, duration_s=6.0, rerun=False),
+        distance=DistanceStageConfig(
+            hidden=[16], steps=60, env_batch=1, self_batch=128, eval_env=2, eval_self=500
+        ),
+        compare=CompareConfig(
+            methods=["log_barrier_qp"], n_random=1, duration_s=6.0, rerun=False, paper_form=False
+        ),
     )
     results = run_pipeline(cfg, tmp_path)
     assert all(r.ok for r in results), [r.checks for r in results]
@@ -31,6 +37,7 @@ def test_pipeline_runs_end_to_end(tmp_path):
     assert geometry["start_d_self_m"] > 0.3  # the arms start ~0.4 m apart (link4 - link6)
     report = (tmp_path / "report.md").read_text()
     assert "geometry_start.png" in report and (tmp_path / "geometry_start.png").stat().st_size > 0
+    assert (tmp_path / "distance" / "self" / "eval.json").is_file()
 
 
 def test_config_validation_names_the_field():
@@ -40,6 +47,12 @@ def test_config_validation_names_the_field():
         RobotConfig(mjcf="assets/nope.xml")
     with pytest.raises(ValueError, match=r"geometry\.n_random"):
         GeometryStageConfig(n_random=0)
+    with pytest.raises(ValueError, match=r"distance\.steps"):
+        DistanceStageConfig(steps=0)
+    with pytest.raises(ValueError, match=r"compare\.env_checkpoint"):
+        CompareConfig(distance="learned")
+    with pytest.raises(ValueError, match=r"compare\.distance"):
+        CompareConfig(distance="fcl")
     with pytest.raises(ValueError, match=r"robot\.right_base"):
         RobotConfig(right_base=[[1.0, 0.0], [0.0, 1.0]])
     with pytest.raises(ValueError, match=r"unknown GeometryStageConfig field\(s\): \['n_rnadom'\]"):

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import subprocess
 import time
 from pathlib import Path
 
@@ -10,22 +9,17 @@ import jax
 from rich.console import Console
 
 import gms_jax
-from gms_jax import constants as C
 from gms_jax.config import PipelineConfig
-from gms_jax.pipeline import compare_stage, filter_stage, geometry_stage
+from gms_jax.pipeline import compare_stage, distance_stage, filter_stage, geometry_stage
 from gms_jax.pipeline.stage import StageResult, write_report
+from gms_jax.provenance import git_revision
 
-STAGES = {"geometry": geometry_stage.run, "filter": filter_stage.run, "compare": compare_stage.run}
-
-
-def git_revision() -> str:
-    """Short git revision of the project (with `-dirty` for local changes), or `unknown`."""
-    try:
-        rev = subprocess.run(["git", "describe", "--always", "--dirty"], cwd=C.PROJECT_ROOT,
-                             capture_output=True, text=True, check=True).stdout.strip()  # fmt: skip
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-    return rev or "unknown"
+STAGES = {
+    "geometry": geometry_stage.run,
+    "filter": filter_stage.run,
+    "distance": distance_stage.run,
+    "compare": compare_stage.run,
+}
 
 
 def run_pipeline(cfg: PipelineConfig, out_dir: Path) -> list[StageResult]:

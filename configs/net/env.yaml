@@ -1,0 +1,5 @@
+# EnvDistanceNet: one arm's 7 joints + a point in its base frame -> 9 per-link distances.
+kind: env
+hidden: [256, 256, 256, 256]   # the paper's 4 x 256
+activation: silu               # smooth gradients for the QP (relu / leaky_relu available)
+features: sincos               # [x, sin q, cos q] (FACTS 8)

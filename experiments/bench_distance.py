@@ -1,0 +1,91 @@
+"""The cost of each `DistanceModel`: learned networks against the exact capsule geometry.
+
+    python experiments/bench_distance.py                    # CPU -> results/bench_distance.json
+    python experiments/bench_distance.py --out $OUT/bench_distance.json   # on a GPU
+
+Prints one JSON object (merged into the results file under the platform's key). Both models
+are timed in the same run on the same inputs, each as the controller calls it: d_env value and
+gradient w.r.t. q for both arms over a masked cloud (`env_evals_per_s` = configurations x
+points per second; the network runs on every point of each arm, its gradient at the per-link
+minimisers), and d_self value and gradient (`self_evals_per_s`, configurations per second).
+Networks: the paper's 4 x 256 (random weights; the speed does not depend on them) or the
+checkpoints given. `ratio_exact_over_learned` > 1 means the network is faster.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+
+from gms_jax import robot as R
+from gms_jax.bench import merge_results, platform_info, time_fn
+from gms_jax.distance import LearnedDistance, NetConfig, make_net
+from gms_jax.geometry import ExactCapsuleDistance
+
+SIZES = {  # (configurations, points), self configurations
+    "cpu": {"env": [(16, 256), (64, 512)], "self": [4096]},
+    "gpu": {"env": [(1024, 256), (4096, 128), (4096, 1024)], "self": [65536, 1048576]},
+}
+
+
+def random_networks(robot) -> LearnedDistance:
+    key = jax.random.PRNGKey(0)
+    arm = robot.arms
+    env = make_net(NetConfig(kind="env"), arm.q_min[0], arm.q_max[0])
+    slf = make_net(NetConfig(kind="self"), robot.q_min, robot.q_max)
+    return LearnedDistance(robot=robot, env_params=env.init(key, jnp.zeros(7), jnp.zeros(3)),
+                           self_params=slf.init(key, jnp.zeros(14)), env_net=env,
+                           self_net=slf)  # fmt: skip
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--out", type=Path, default=Path("results/bench_distance.json"))
+    parser.add_argument("--env-checkpoint", type=Path, default=None)
+    parser.add_argument("--self-checkpoint", type=Path, default=None)
+    parser.add_argument("--reps", type=int, default=10)
+    args = parser.parse_args()
+    info = platform_info()
+    section = "gpu" if info["platform"] == "gpu" else "cpu"
+    robot = R.load_dual_arm(dtype=jnp.float32)
+    if args.env_checkpoint and args.self_checkpoint:
+        learned = LearnedDistance.from_checkpoints(robot, args.env_checkpoint, args.self_checkpoint)
+    else:
+        learned = random_networks(robot)
+    models = {"learned": learned, "exact": ExactCapsuleDistance(robot)}
+    out = {**info, "dtype": "float32", "networks": learned.env_net.cfg.to_dict(), "env": [],
+           "self": []}  # fmt: skip
+    key = jax.random.PRNGKey(1)
+    for b, n in SIZES[section]["env"]:
+        kq, kp = jax.random.split(jax.random.fold_in(key, b * n))
+        q = jax.random.uniform(kq, (b, 14), minval=robot.q_min, maxval=robot.q_max)
+        points = jax.random.uniform(kp, (b, n, 3), minval=jnp.array([-0.6, -1.2, -0.1]),
+                                    maxval=jnp.array([0.9, 0.6, 1.1]))  # fmt: skip
+        mask = jnp.ones((b, n), bool)
+        row = {"configs": b, "points": n}
+        for name, model in models.items():
+            fn = jax.jit(jax.vmap(model.d_env))
+            t = time_fn(fn, q, points, mask, reps=args.reps)
+            row[f"{name}_env_evals_per_s"] = b * n / t["median_s"]
+            row[f"{name}_time_ms"] = 1e3 * t["median_s"]
+        row["ratio_exact_over_learned"] = row["exact_time_ms"] / row["learned_time_ms"]
+        out["env"].append(row)
+    for b in SIZES[section]["self"]:
+        q = jax.random.uniform(jax.random.fold_in(key, b), (b, 14), minval=robot.q_min,
+                               maxval=robot.q_max)  # fmt: skip
+        row = {"configs": b}
+        for name, model in models.items():
+            t = time_fn(jax.jit(jax.vmap(model.d_self)), q, reps=args.reps)
+            row[f"{name}_self_evals_per_s"] = b / t["median_s"]
+            row[f"{name}_time_ms"] = 1e3 * t["median_s"]
+        row["ratio_exact_over_learned"] = row["exact_time_ms"] / row["learned_time_ms"]
+        out["self"].append(row)
+    print(json.dumps(merge_results(args.out, section, out), indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,194 @@
+"""Accuracy of a distance network on a held-out set, as safety needs it.
+
+Metrics (all in metres unless a rate): on the quantity the QP uses (for `env` the arm-to-point
+distance, the minimum of the per-link outputs; for `self` the arm-arm minimum):
+- mae, rmse, p99_abs_error, max_abs_error: over the whole set;
+- band_mae: over samples whose true distance is below `band` (0.2 m);
+- grad_cosine_band: mean cosine similarity between the network's gradient w.r.t. q and the
+  exact gradient, over (up to `max_grad_samples`) band samples with a nonzero exact gradient;
+- false_safe_rate: P(predicted d >= lambda | true d < lambda - 0.01 m): of the truly unsafe
+  samples, the fraction the network calls safe (with `false_safe_count` and the denominator);
+- link_mae (env): the per-link outputs' MAE.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from gms_jax.distance.data import link_labels, local_arm, self_distance
+from gms_jax.distance.nets import DistanceMLP
+from gms_jax.provenance import atomic_write_text
+from gms_jax.robot.model import DualArm
+
+BAND = 0.2
+LAMBDA = 0.1
+UNSAFE_MARGIN = 0.01
+
+
+def _summary(pred, true, lam, band) -> dict:
+    err = np.abs(pred - true)
+    in_band = true < band
+    unsafe = true < lam - UNSAFE_MARGIN
+    false_safe = unsafe & (pred >= lam)
+    return {
+        "samples": int(true.size),
+        "band_samples": int(in_band.sum()),
+        "mae": float(err.mean()),
+        "band_mae": float(err[in_band].mean()) if in_band.any() else float("nan"),
+        "rmse": float(np.sqrt((err**2).mean())),
+        "p99_abs_error": float(np.percentile(err, 99)),
+        "max_abs_error": float(err.max()),
+        "bias": float((pred - true).mean()),
+        "false_safe_count": int(false_safe.sum()),
+        "unsafe_samples": int(unsafe.sum()),
+        "false_safe_rate": float(false_safe.sum() / max(unsafe.sum(), 1)),
+    }
+
+
+def _cosine(a, b):
+    num = np.sum(a * b, -1)
+    den = np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1)
+    ok = den > 1e-12
+    return float(np.mean(num[ok] / den[ok])) if ok.any() else float("nan")
+
+
+def evaluate_env(
+    net: DistanceMLP, params, robot: DualArm, test: dict, lam=LAMBDA, band=BAND,
+    max_grad_samples: int = 4096, chunk: int = 64,
+) -> tuple[dict, dict]:  # fmt: skip
+    """Metrics (module docstring) and the arrays behind them (true, pred) for figures."""
+    arm = local_arm(robot)
+    q, points, labels = test["q"], test["points"], test["labels"]
+    apply = jax.jit(lambda p, qs, pts: net.apply(p, qs[:, None, :], pts))
+    pred_links = np.concatenate(
+        [np.asarray(apply(params, q[i : i + chunk], points[i : i + chunk]))
+         for i in range(0, len(q), chunk)]
+    )  # fmt: skip
+    true = labels.min(-1).ravel()
+    pred = pred_links.min(-1).ravel()
+    out = _summary(pred, true, lam, band)
+    out["link_mae"] = float(np.abs(pred_links - labels).mean())
+    # Gradient agreement in the band, on a fixed subsample of (configuration, point) pairs.
+    flat = np.flatnonzero(true < band)
+    rng = np.random.default_rng(0)
+    pick = rng.choice(flat, size=min(max_grad_samples, flat.size), replace=False)
+    ci, pi = np.unravel_index(pick, labels.shape[:2])
+    qs, ps = jnp.asarray(q[ci]), jnp.asarray(points[ci, pi])
+
+    def grads(qi, p):
+        g_net = jax.grad(lambda x: jnp.min(net.apply(params, x, p)))(qi)
+        g_true = jax.grad(lambda x: jnp.min(link_labels(arm, x, p[None])))(qi)
+        return g_net, g_true
+
+    g_net, g_true = jax.jit(jax.vmap(grads))(qs.astype(arm.q_min.dtype), ps.astype(arm.q_min.dtype))
+    out["grad_cosine_band"] = _cosine(np.asarray(g_net), np.asarray(g_true))
+    out["grad_samples"] = int(pick.size)
+    return out, {"true": true, "pred": pred}
+
+
+def evaluate_self(
+    net: DistanceMLP, params, robot: DualArm, test: dict, lam=LAMBDA, band=BAND,
+    max_grad_samples: int = 4096,
+) -> tuple[dict, dict]:  # fmt: skip
+    """Metrics (module docstring) of a self network, and (true, pred) for figures."""
+    q, true = test["q"], test["d"]
+    pred = np.asarray(jax.jit(net.apply)(params, q))[:, 0]
+    out = _summary(pred, true, lam, band)
+    flat = np.flatnonzero(true < band)
+    pick = np.random.default_rng(0).choice(flat, size=min(max_grad_samples, flat.size),
+                                           replace=False)  # fmt: skip
+    qs = jnp.asarray(q[pick]).astype(robot.dtype)
+    g_net = jax.vmap(jax.grad(lambda x: net.apply(params, x)[0]))(qs)
+    g_true = jax.vmap(jax.grad(lambda x: self_distance(robot, x)))(qs)
+    out["grad_cosine_band"] = _cosine(np.asarray(g_net), np.asarray(g_true))
+    out["grad_samples"] = int(pick.size)
+    return out, {"true": true, "pred": pred}
+
+
+def error_figure(path: Path, true: np.ndarray, pred: np.ndarray, title: str, band=BAND) -> Path:
+    """Error vs true distance: binned mean / 99th percentile of |error| and the bias."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    edges = np.linspace(min(true.min(), -0.05), min(true.max(), 1.2), 41)
+    mid = (edges[1:] + edges[:-1]) / 2
+    which = np.digitize(true, edges) - 1
+    err = pred - true
+    stats = np.full((3, mid.size), np.nan)
+    for i in range(mid.size):
+        e = err[which == i]
+        if e.size:
+            stats[:, i] = np.abs(e).mean(), np.percentile(np.abs(e), 99), e.mean()
+    fig, (a0, a1) = plt.subplots(1, 2, figsize=(11, 4))
+    a0.plot(mid, 1e3 * stats[0], label="mean |error|")
+    a0.plot(mid, 1e3 * stats[1], label="99th pct |error|")
+    a0.plot(mid, 1e3 * stats[2], label="mean error (bias)")
+    a0.axvspan(edges[0], band, color="0.9", label=f"band d < {band} m")
+    a0.set(xlabel="true distance [m]", ylabel="error [mm]", title=title)
+    a0.legend()
+    sub = np.random.default_rng(0).choice(true.size, min(20000, true.size), replace=False)
+    a1.scatter(true[sub], pred[sub], s=1, alpha=0.3)
+    a1.plot([edges[0], edges[-1]], [edges[0], edges[-1]], "k--", lw=0.8)
+    a1.set(xlabel="true distance [m]", ylabel="predicted [m]", title="prediction vs truth")
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def write_evaluation(out_dir: Path, kind: str, metrics: dict, figure: Path | None, extra=None):
+    """eval.json and eval.md next to the checkpoint."""
+    out_dir = Path(out_dir)
+    record = {"kind": kind, **(extra or {}), "metrics": metrics}
+    atomic_write_text(out_dir / "eval.json", json.dumps(record, indent=2, default=float))
+    rows = [
+        ("MAE", f"{1e3 * metrics['mae']:.2f} mm"),
+        (f"MAE, d < {BAND} m", f"{1e3 * metrics['band_mae']:.2f} mm"),
+        ("RMSE", f"{1e3 * metrics['rmse']:.2f} mm"),
+        ("99th percentile |error|", f"{1e3 * metrics['p99_abs_error']:.2f} mm"),
+        ("max |error|", f"{1e3 * metrics['max_abs_error']:.2f} mm"),
+        ("gradient cosine in band", f"{metrics['grad_cosine_band']:.4f}"),
+        ("false-safe rate", f"{100 * metrics['false_safe_rate']:.3f} % "
+         f"({metrics['false_safe_count']} of {metrics['unsafe_samples']})"),
+    ]  # fmt: skip
+    lines = [f"# {kind} network evaluation", "", "| metric | value |", "|---|---|"]
+    lines += [f"| {k} | {v} |" for k, v in rows]
+    for k, v in (extra or {}).items():
+        lines.append(f"| {k} | {v} |")
+    if figure is not None:
+        lines += ["", f"![error vs distance]({Path(figure).name})"]
+    atomic_write_text(out_dir / "eval.md", "\n".join(lines) + "\n")
+    return record
+
+
+def evaluate_checkpoint(
+    path: Path, robot: DualArm, size: int, seed: int, testset_dir: Path | None = None,
+    extra: dict | None = None,
+) -> dict:  # fmt: skip
+    """Evaluates a checkpoint on its kind's held-out set; writes eval.json, eval.md and
+    error_vs_distance.png next to it; returns the record."""
+    from gms_jax.distance.checkpoint import load_checkpoint
+    from gms_jax.distance.data import held_out_set
+    from gms_jax.robot import geometry_hash
+
+    robot = robot.astype(jnp.float32)
+    ckpt = load_checkpoint(path, geometry_hash=geometry_hash(robot))
+    kind = ckpt.cfg.kind
+    test, digest = held_out_set(kind, robot, seed, size, testset_dir)
+    fn = evaluate_env if kind == "env" else evaluate_self
+    metrics, arrays = fn(ckpt.net, ckpt.params, robot, test)
+    fig = error_figure(Path(path) / "error_vs_distance.png", arrays["true"], arrays["pred"],
+                       f"{kind} network, held-out set")  # fmt: skip
+    info = {"test_set": {"seed": seed, "size": size, "sha256": digest},
+            "checkpoint_step": ckpt.manifest["step"], "device": jax.devices()[0].device_kind,
+            **(extra or {})}  # fmt: skip
+    return write_evaluation(path, kind, metrics, fig, info)

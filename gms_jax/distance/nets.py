@@ -1,0 +1,126 @@
+"""The distance networks (Flax): d_env per arm and link, d_self between the arms.
+
+`EnvDistanceNet`: one arm's 7 joint angles and a point in that arm's base frame -> one signed
+distance per link (FACTS 8: per-link outputs, as Koptev et al., give better gradients than one
+minimum); the arm-to-point distance is their minimum. Both FR3 arms are the same robot in their
+own base frames, so one network serves both (the base transforms live in the `DualArm`).
+`SelfDistanceNet`: the 14 joint angles -> the minimum arm-arm distance, specific to the robot's
+base transform (its geometry hash is in every checkpoint manifest).
+
+Joint inputs are normalised by the limits to [-1, 1] (x = 2 (q - lo) / (hi - lo) - 1) and, with
+`features="sincos"`, expanded to [x, sin q, cos q] (FACTS 8). Points enter in metres.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+
+from gms_jax import constants as C
+
+ACTIVATIONS = {
+    "relu": nn.relu,
+    "leaky_relu": nn.leaky_relu,
+    "silu": nn.silu,
+    "gelu": nn.gelu,
+    "softplus": nn.softplus,
+    "tanh": nn.tanh,
+}
+FEATURES = ("raw", "sincos")
+KINDS = ("env", "self")
+
+
+@dataclass(frozen=True)
+class NetConfig:
+    """Architecture of a distance network (static; stored in every manifest).
+
+    Attributes:
+        kind: `env` (per-link d_env of one arm) or `self` (arm-arm d_self).
+        hidden: widths of the hidden layers (the paper: 4 x 256).
+        activation: one of ACTIVATIONS. `silu` by default: smooth, so the gradient the QP uses
+            is continuous (ReLU networks have piecewise-constant input gradients).
+        features: `raw` (normalised joints) or `sincos` ([x, sin q, cos q], FACTS 8).
+    """
+
+    kind: str = "env"
+    hidden: Sequence[int] = field(default_factory=lambda: (256, 256, 256, 256))
+    activation: str = "silu"
+    features: str = "sincos"
+
+    def __post_init__(self):
+        if self.kind not in KINDS:
+            raise ValueError(f"net.kind must be one of {KINDS}, got {self.kind!r}")
+        if self.activation not in ACTIVATIONS:
+            raise ValueError(
+                f"net.activation must be one of {tuple(ACTIVATIONS)}, got {self.activation!r}"
+            )
+        if self.features not in FEATURES:
+            raise ValueError(f"net.features must be one of {FEATURES}, got {self.features!r}")
+        hidden = tuple(int(h) for h in self.hidden)
+        if not hidden or min(hidden) < 1:
+            raise ValueError(f"net.hidden must be a non-empty list of widths >= 1, got {hidden}")
+        object.__setattr__(self, "hidden", hidden)
+
+    @property
+    def n_joints(self) -> int:
+        return 7 if self.kind == "env" else C.N_JOINTS
+
+    @property
+    def n_outputs(self) -> int:
+        return C.N_FRAMES if self.kind == "env" else 1
+
+    def to_dict(self) -> dict:
+        return {**asdict(self), "hidden": list(self.hidden)}
+
+
+def joint_features(q: jax.Array, q_lo: jax.Array, q_hi: jax.Array, features: str) -> jax.Array:
+    """(..., n) joint angles -> network input features (..., n or 3n)."""
+    x = 2.0 * (q - q_lo) / (q_hi - q_lo) - 1.0
+    if features == "sincos":
+        return jnp.concatenate([x, jnp.sin(q), jnp.cos(q)], axis=-1)
+    return x
+
+
+class DistanceMLP(nn.Module):
+    """MLP on [joint features, point]: `EnvDistanceNet` (point given) or `SelfDistanceNet`.
+
+    Attributes:
+        cfg: the `NetConfig`.
+        q_lo, q_hi: joint normalisation bounds (tuples, static) [rad].
+    """
+
+    cfg: NetConfig
+    q_lo: tuple[float, ...]
+    q_hi: tuple[float, ...]
+
+    @nn.compact
+    def __call__(self, q: jax.Array, point: jax.Array | None = None) -> jax.Array:
+        """q (..., n_joints) [rad], point (..., 3) [m] for `env` -> (..., n_outputs) [m]."""
+        lo = jnp.asarray(self.q_lo, q.dtype)
+        hi = jnp.asarray(self.q_hi, q.dtype)
+        x = joint_features(q, lo, hi, self.cfg.features)
+        if self.cfg.kind == "env":
+            if point is None:
+                raise ValueError("EnvDistanceNet needs a point (..., 3) in the arm's base frame")
+            batch = jnp.broadcast_shapes(x.shape[:-1], point.shape[:-1])
+            x = jnp.concatenate(
+                [jnp.broadcast_to(x, (*batch, x.shape[-1])), jnp.broadcast_to(point, (*batch, 3))],
+                axis=-1,
+            )
+        act = ACTIVATIONS[self.cfg.activation]
+        for width in self.cfg.hidden:
+            x = act(nn.Dense(width)(x))
+        return nn.Dense(self.cfg.n_outputs)(x)
+
+
+def make_net(cfg: NetConfig, q_lo, q_hi) -> DistanceMLP:
+    """The network of `cfg` with joint normalisation bounds q_lo, q_hi (sequences) [rad]."""
+    lo = tuple(float(v) for v in q_lo)
+    hi = tuple(float(v) for v in q_hi)
+    if len(lo) != cfg.n_joints or len(hi) != cfg.n_joints:
+        raise ValueError(f"q_lo / q_hi must have {cfg.n_joints} entries for a {cfg.kind} net")
+    return DistanceMLP(cfg=cfg, q_lo=lo, q_hi=hi)

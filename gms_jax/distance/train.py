@@ -1,0 +1,299 @@
+"""Training of the distance networks (optax), data generated inside the jitted step.
+
+Loss: L1 on every output (env: each link's distance; self: the minimum), weighted by
+1 + band_weight below `band` (the region the QP acts in); optionally + grad_weight x the L1
+error of the directional derivative along a random joint direction v (one JVP of the network
+and one of the exact geometry per sample: gradient matching at the cost of a forward pass).
+Schedule: linear warm-up then cosine decay from lr to lr_end (Adam), over `steps` or over what
+fits `time_budget_s`. The random stream of step
+k is fold_in(seed, k), so a resumed run draws exactly the batches of an uninterrupted one.
+Checkpoints every `checkpoint_every` steps and at the end (`checkpoint.py`); `resume=True`
+continues from the directory's checkpoint.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from gms_jax.distance import data as D
+from gms_jax.distance.checkpoint import load_checkpoint, load_opt_state, save_checkpoint
+from gms_jax.distance.nets import NetConfig, make_net
+from gms_jax.robot import geometry_hash
+from gms_jax.robot.model import DualArm
+
+CALIBRATION_STEPS = 200  # steps timed (after compilation) to size a time-budgeted run
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Training options (see the module docstring).
+
+    Attributes:
+        steps: optimiser steps.
+        batch: configurations per step (env: each with 12 x 110 points) or samples (self).
+        lr, lr_end, warmup: Adam schedule.
+        band, band_weight: loss weight 1 + band_weight where the label < band [m].
+        grad_weight: weight of the directional-derivative term (0: off).
+        eval_every, checkpoint_every: in steps.
+        val_size: validation configurations (env) or samples (self), fixed from seed + 1.
+        seed: data and initialisation seed.
+        time_budget_s: if set, the run's length is fixed after CALIBRATION_STEPS steps to what
+            fits the budget (at most `steps`), and the schedule decays to lr_end at its end.
+    """
+
+    steps: int = 2000
+    batch: int = 8
+    lr: float = 2e-3
+    lr_end: float = 2e-5
+    warmup: int = 100
+    band: float = 0.2
+    band_weight: float = 4.0
+    grad_weight: float = 0.0
+    eval_every: int = 250
+    checkpoint_every: int = 1000
+    val_size: int = 16
+    seed: int = 0
+    time_budget_s: float | None = None
+    env_sampling: D.EnvSampling = field(default_factory=D.EnvSampling)
+    self_sampling: D.SelfSampling = field(default_factory=D.SelfSampling)
+
+    def __post_init__(self):
+        for name, cls in (("env_sampling", D.EnvSampling), ("self_sampling", D.SelfSampling)):
+            value = getattr(self, name)
+            if isinstance(value, dict):  # from a config file or `to_dict`
+                object.__setattr__(self, name, cls(**value))
+        for name in ("steps", "batch", "eval_every", "checkpoint_every", "val_size"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"train.{name} must be >= 1, got {getattr(self, name)}")
+        if not 0 < self.lr_end <= self.lr:
+            raise ValueError(f"train.lr must be >= train.lr_end > 0, got {self.lr}, {self.lr_end}")
+        if self.time_budget_s is not None and self.time_budget_s <= 0:
+            raise ValueError(f"train.time_budget_s must be > 0, got {self.time_budget_s}")
+        if self.warmup < 0 or self.band <= 0 or self.band_weight < 0 or self.grad_weight < 0:
+            raise ValueError("train.warmup, band_weight, grad_weight must be >= 0 and band > 0")
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def learning_rate(cfg: TrainConfig, step: int, total: int) -> float:
+    """Linear warm-up to cfg.lr, then cosine decay to cfg.lr_end at step `total`."""
+    warmup = min(cfg.warmup, max(total - 1, 0))
+    if step < warmup:
+        return cfg.lr_end + (cfg.lr - cfg.lr_end) * step / max(warmup, 1)
+    frac = min(1.0, (step - warmup) / max(total - warmup, 1))
+    return cfg.lr_end + 0.5 * (cfg.lr - cfg.lr_end) * (1 + np.cos(np.pi * frac))
+
+
+def optimizer(cfg: TrainConfig) -> optax.GradientTransformation:
+    """Adam whose learning rate is a state hyperparameter, set every step from the host
+    (`learning_rate`), so a time budget can fix the run's length after it has started."""
+    return optax.inject_hyperparams(optax.adam)(learning_rate=cfg.lr)
+
+
+def _weights(labels, cfg: TrainConfig):
+    return 1.0 + cfg.band_weight * (labels < cfg.band)
+
+
+def make_batch_fn(kind: str, robot: DualArm, cfg: TrainConfig):
+    arm = D.local_arm(robot) if kind == "env" else None
+
+    def batch(key):
+        if kind == "env":
+            return D.env_batch(key, arm, cfg.batch, cfg.env_sampling)
+        return D.self_batch(key, robot, cfg.batch, cfg.self_sampling)
+
+    return batch
+
+
+def make_loss(net, kind: str, robot: DualArm, cfg: TrainConfig):
+    arm = D.local_arm(robot) if kind == "env" else None
+
+    def loss(params, batch, key):
+        if kind == "env":
+            pred = net.apply(params, batch.q[:, None, :], batch.points)  # (B, P, 9)
+            label = batch.labels
+        else:
+            pred, label = net.apply(params, batch.q)[:, 0], batch.d
+        w = _weights(label, cfg)
+        value = jnp.mean(w * jnp.abs(pred - label))
+        if cfg.grad_weight > 0:
+            v = jax.random.normal(key, batch.q.shape, batch.q.dtype)
+            v = v / jnp.linalg.norm(v, axis=-1, keepdims=True)
+            if kind == "env":
+                f_net = lambda q: net.apply(params, q[:, None, :], batch.points)  # noqa: E731
+                f_true = jax.vmap(lambda q, p: D.link_labels(arm, q, p))
+                dn = jax.jvp(f_net, (batch.q,), (v,))[1]
+                dt = jax.jvp(lambda q: f_true(q, batch.points), (batch.q,), (v,))[1]
+            else:
+                dn = jax.jvp(lambda q: net.apply(params, q)[:, 0], (batch.q,), (v,))[1]
+                dt = jax.jvp(jax.vmap(lambda q: D.self_distance(robot, q)), (batch.q,), (v,))[1]
+            value = value + cfg.grad_weight * jnp.mean(w * jnp.abs(dn - jax.lax.stop_gradient(dt)))
+        return value
+
+    return loss
+
+
+def _validation_fn(net, kind: str, cfg: TrainConfig):
+    def metrics(params, val):
+        if kind == "env":
+            pred = net.apply(params, val["q"][:, None, :], val["points"]).min(-1)
+            true = val["labels"].min(-1)
+        else:
+            pred, true = net.apply(params, val["q"])[:, 0], val["d"]
+        err = jnp.abs(pred - true)
+        band = true < cfg.band
+        return {
+            "val_mae": err.mean(),
+            "val_band_mae": jnp.sum(err * band) / jnp.maximum(band.sum(), 1),
+        }
+
+    return jax.jit(metrics)
+
+
+def train(
+    net_cfg: NetConfig,
+    cfg: TrainConfig,
+    robot: DualArm,
+    out_dir: Path,
+    resume: bool = False,
+    progress: bool = True,
+    config_record: dict | None = None,
+    stop_after: int | None = None,
+) -> dict:
+    """Trains a network, checkpointing into out_dir; returns the training record.
+
+    stop_after: end this call (with a checkpoint) after that many steps; a later call with
+    resume=True continues the same run. Ctrl-C also checkpoints the current step first.
+
+    The record holds the final validation metrics, the wall time of the steps run here, the
+    label histogram of one training batch, and the loss history (every eval_every steps).
+    """
+    out_dir = Path(out_dir)
+    kind = net_cfg.kind
+    robot = robot.astype(jnp.float32)  # networks train and run in float32
+    lo, hi = (
+        (robot.arms.q_min[0], robot.arms.q_max[0]) if kind == "env" else (robot.q_min, robot.q_max)
+    )
+    net = make_net(net_cfg, np.asarray(lo), np.asarray(hi))
+    tx = optimizer(cfg)
+    ghash = geometry_hash(robot)
+    dtype = robot.dtype
+    root = jax.random.PRNGKey(cfg.seed)
+    q0 = jnp.zeros(net_cfg.n_joints, dtype)
+    params = net.init(jax.random.fold_in(root, -1 & 0x7FFFFFFF), q0,
+                      jnp.zeros(3, dtype) if kind == "env" else None)  # fmt: skip
+    opt_state = tx.init(params)
+    start, manifest_total = 0, None
+    if resume and (out_dir / "manifest.json").exists():
+        ckpt = load_checkpoint(out_dir, kind, ghash)
+        if ckpt.cfg != net_cfg:
+            raise ValueError(
+                f"{out_dir}: checkpoint architecture {ckpt.cfg} != requested {net_cfg}"
+            )
+        params = jax.tree.map(lambda x: x.astype(dtype), ckpt.params)
+        opt_state = load_opt_state(out_dir, opt_state)
+        start = int(ckpt.manifest["step"])
+        manifest_total = ckpt.manifest["config"].get("total_steps")
+    batch_fn = make_batch_fn(kind, robot, cfg)
+    loss_fn = make_loss(net, kind, robot, cfg)
+
+    @jax.jit
+    def step(params, opt_state, k, lr):
+        opt_state.hyperparams["learning_rate"] = lr
+        key = jax.random.fold_in(root, k)
+        kb, kl = jax.random.split(key)
+        value, grads = jax.value_and_grad(loss_fn)(params, batch_fn(kb), kl)
+        updates, opt_state = tx.update(grads, opt_state, params)
+        return optax.apply_updates(params, updates), opt_state, value
+
+    val, _ = D.held_out_set(kind, robot, cfg.seed + 1, cfg.val_size)
+    val = {k: jnp.asarray(v, dtype) for k, v in val.items()}
+    validate = _validation_fn(net, kind, cfg)
+    hist_batch = jax.jit(batch_fn)(jax.random.fold_in(root, -2 & 0x7FFFFFFF))
+    labels = np.asarray(hist_batch.labels.min(-1) if kind == "env" else hist_batch.d, np.float64)
+    labels = labels.ravel()
+    # Labels clipped into [-0.1, 1.5] m so that every sample is counted.
+    counts, edges = np.histogram(np.clip(labels, -0.1, 1.5), bins=np.linspace(-0.1, 1.5, 33))
+
+    metrics = {k: float(v) for k, v in validate(params, val).items()}
+    history = [{"step": start, **metrics}]
+    record_cfg = {"net": net_cfg.to_dict(), "train": cfg.to_dict(), **(config_record or {})}
+
+    def save(k, metrics):
+        save_checkpoint(out_dir, net, params, geometry_hash=ghash, opt_state=opt_state, step=k,
+                        config={**record_cfg, "total_steps": total}, metrics=metrics)  # fmt: skip
+
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(
+            total=int(manifest_total or cfg.steps), initial=start, desc=f"train {kind}", unit="step"
+        )
+    t0 = time.perf_counter()
+    value = jnp.nan
+    total = int(manifest_total) if manifest_total else cfg.steps
+    end = total if stop_after is None else min(total, start + stop_after)
+    done = start
+    t_half = t0
+    try:
+        k = start - 1
+        while k + 1 < end:
+            k += 1
+            lr = learning_rate(cfg, k, total)
+            params, opt_state, value = step(params, opt_state, jnp.int32(k), jnp.float32(lr))
+            if cfg.time_budget_s is not None and k + 1 - start == CALIBRATION_STEPS:
+                jax.block_until_ready(value)  # steps per second after compilation
+                rate = CALIBRATION_STEPS / 2 / (time.perf_counter() - t_half)
+                fits = int(rate * (cfg.time_budget_s - (time.perf_counter() - t0)))
+                total = min(total, k + 1 + max(fits, 0))
+                end = min(end, total)
+                if bar is not None:
+                    bar.total = total
+                    bar.refresh()
+            elif cfg.time_budget_s is not None and k + 1 - start == CALIBRATION_STEPS // 2:
+                jax.block_until_ready(value)
+                t_half = time.perf_counter()
+            done = k + 1
+            if done % cfg.eval_every == 0 or done == end:
+                metrics = {k_: float(v) for k_, v in validate(params, val).items()}
+                metrics["loss"] = float(value)
+                history.append({"step": done, **metrics})
+                if not np.isfinite(metrics["loss"]):
+                    raise FloatingPointError(f"training diverged at step {done} (loss {value})")
+            if done % cfg.checkpoint_every == 0 or done == end:
+                save(done, metrics)
+            if bar is not None:
+                bar.update(1)
+                if done % cfg.eval_every == 0:
+                    bar.set_postfix(loss=f"{float(value):.2e}",
+                                    val_mae_mm=f"{1e3 * metrics['val_mae']:.2f}")  # fmt: skip
+    except KeyboardInterrupt:
+        save(done, metrics)  # nothing lost: resume=True continues from here
+        raise
+    jax.block_until_ready(params)
+    wall = time.perf_counter() - t0
+    if bar is not None:
+        bar.close()
+    if start >= end:
+        save(done, metrics)
+    return {
+        "kind": kind,
+        "steps": done,
+        "total_steps": total,
+        "resumed_from": start,
+        "train_time_s": wall,
+        "final": metrics,
+        "history": history,
+        "label_histogram": {"edges": edges.tolist(), "counts": counts.tolist()},
+        "geometry_hash": ghash,
+        "checkpoint": str(out_dir),
+    }

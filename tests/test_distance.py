@@ -1,0 +1,194 @@
+"""Learned distances: data, training, checkpoints, the LearnedDistance model in the QP."""
+
+import json
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gms_jax import constants as C
+from gms_jax.control import Controller, QPParams
+from gms_jax.distance import (
+    CheckpointError,
+    LearnedDistance,
+    NetConfig,
+    TrainConfig,
+    env_batch,
+    held_out_set,
+    load_checkpoint,
+    make_net,
+    save_checkpoint,
+    self_batch,
+    train,
+)
+from gms_jax.distance.data import local_arm
+from gms_jax.robot import geometry_hash
+
+SMALL = (32, 32)
+
+
+@pytest.fixture(scope="module")
+def trained(robot32, tmp_path_factory):
+    """A tiny self network and a tiny env network, trained briefly (shared by the tests)."""
+    root = tmp_path_factory.mktemp("nets")
+    out = {}
+    for kind, batch in (("self", 512), ("env", 2)):
+        cfg = TrainConfig(steps=300, batch=batch, lr=5e-3, eval_every=300, checkpoint_every=300,
+                          val_size=512 if kind == "self" else 4, warmup=20)  # fmt: skip
+        net = NetConfig(kind=kind, hidden=SMALL)
+        record = train(net, cfg, robot32, root / kind, progress=False)
+        out[kind] = (root / kind, record, net, cfg)
+    return out
+
+
+def test_tiny_training_reduces_validation_error(trained):
+    """300 steps of a 2 x 32 network. Measured: self 0.158 -> 0.094 m, env 0.319 -> 0.188 m
+    validation MAE (the full models need GPU-scale data; see README)."""
+    limits = {"self": 0.11, "env": 0.25}
+    for kind, (_, record, _, _) in trained.items():
+        initial, final = record["history"][0], record["final"]
+        assert record["steps"] == 300 and np.isfinite(final["loss"])
+        assert final["val_mae"] < 0.7 * initial["val_mae"], (kind, initial, final)
+        assert final["val_mae"] < limits[kind], (kind, final)
+    counts = np.asarray(trained["self"][1]["label_histogram"]["counts"])
+    assert counts.sum() == 512 and counts[:12].sum() > 0.3 * counts.sum()  # near contact
+
+
+def test_checkpoint_round_trip_is_bit_identical_and_tampering_is_refused(
+    trained, robot32, tmp_path
+):
+    path = trained["self"][0]
+    ckpt = load_checkpoint(path, "self", geometry_hash(robot32))
+    manifest = json.loads((path / "manifest.json").read_text())
+    assert manifest["joint_order"][0] == "left/joint1" and manifest["units"]["distance"]
+    assert manifest["net"]["hidden"] == list(SMALL) and manifest["step"] == 300
+    q = jnp.asarray(np.random.default_rng(0).uniform(-1, 1, (64, 14)), jnp.float32)
+    out = ckpt.net.apply(ckpt.params, q)
+    save_checkpoint(tmp_path / "copy", ckpt.net, ckpt.params, geometry_hash=geometry_hash(robot32))
+    again = load_checkpoint(tmp_path / "copy")
+    np.testing.assert_array_equal(np.asarray(again.net.apply(again.params, q)), np.asarray(out))
+    with pytest.raises(CheckpointError, match="not 'env'"):
+        load_checkpoint(tmp_path / "copy", "env")
+    with pytest.raises(CheckpointError, match="geometry"):
+        load_checkpoint(tmp_path / "copy", geometry_hash="0" * 64)
+    weights = tmp_path / "copy" / "params.safetensors"
+    data = bytearray(weights.read_bytes())
+    data[-3] ^= 0xFF  # flip bits in a weight
+    weights.write_bytes(bytes(data))
+    with pytest.raises(CheckpointError, match="SHA-256"):
+        load_checkpoint(tmp_path / "copy")
+    weights.write_bytes(bytes(data[: len(data) // 2]))  # truncated
+    with pytest.raises(CheckpointError, match="SHA-256"):
+        load_checkpoint(tmp_path / "copy")
+    with pytest.raises(CheckpointError, match="no manifest"):
+        load_checkpoint(tmp_path / "nothing_here")
+
+
+def test_resumed_training_equals_an_uninterrupted_run(robot32, tmp_path):
+    net = NetConfig(kind="self", hidden=(16,))
+    full = TrainConfig(steps=40, batch=64, eval_every=20, checkpoint_every=20, val_size=64)
+    train(net, full, robot32, tmp_path / "a", progress=False)
+    assert TrainConfig(**full.to_dict()) == full
+    train(net, full, robot32, tmp_path / "b", progress=False, stop_after=13)  # interrupted
+    record = train(net, full, robot32, tmp_path / "b", resume=True, progress=False)
+    assert record["resumed_from"] == 13 and record["steps"] == 40
+    a, b = load_checkpoint(tmp_path / "a"), load_checkpoint(tmp_path / "b")
+    for x, y in zip(jax.tree.leaves(a.params), jax.tree.leaves(b.params), strict=True):
+        np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=0, atol=1e-6)
+
+
+def test_data_is_deterministic_and_labels_are_exact(robot32, tmp_path):
+    arm = local_arm(robot32)
+    b1 = jax.jit(env_batch, static_argnums=2)(jax.random.PRNGKey(4), arm, 2)
+    b2 = jax.jit(env_batch, static_argnums=2)(jax.random.PRNGKey(4), arm, 2)
+    np.testing.assert_array_equal(np.asarray(b1.points), np.asarray(b2.points))
+    assert b1.points.shape == (2, 12 * 110, 3) and b1.labels.shape == (2, 12 * 110, 9)
+    inside = np.asarray(b1.labels.min(-1))[:, :25]  # the first 25 points lie inside capsule 0
+    assert np.all(inside <= 1e-6)
+    s1 = self_batch(jax.random.PRNGKey(1), robot32, 256)
+    s2 = self_batch(jax.random.PRNGKey(1), robot32, 256)
+    np.testing.assert_array_equal(np.asarray(s1.q), np.asarray(s2.q))
+    a, h1 = held_out_set("self", robot32, 7, 128, tmp_path)
+    b, h2 = held_out_set("self", robot32, 7, 128, tmp_path)  # reloaded from the cache
+    assert h1 == h2 and len(list(tmp_path.glob("self_7_128_*.npz"))) == 1
+    np.testing.assert_array_equal(a["d"], b["d"])
+
+
+def _fd(f, q, h=1e-6):
+    return np.stack([(f(q + e * h) - f(q - e * h)) / (2 * h) for e in np.eye(q.shape[0])], -1)
+
+
+def test_learned_model_gradients_match_finite_differences(robot):
+    """float64 networks (random weights, smooth activation): autodiff rows == central FD."""
+    arm = robot.arms
+    env_net = make_net(NetConfig(kind="env", hidden=(32, 32)), arm.q_min[0], arm.q_max[0])
+    self_net = make_net(NetConfig(kind="self", hidden=(32, 32)), robot.q_min, robot.q_max)
+    key = jax.random.PRNGKey(0)
+    q0 = jnp.zeros(7)
+    model = LearnedDistance(
+        robot=robot,
+        env_params=env_net.init(key, q0, jnp.zeros(3)),
+        self_params=self_net.init(key, jnp.zeros(14)),
+        env_net=env_net,
+        self_net=self_net,
+    )
+    rng = np.random.default_rng(2)
+    points = jnp.asarray(rng.uniform(-0.5, 0.8, (24, 3)))
+    mask = jnp.asarray(rng.uniform(size=24) > 0.2)
+    q = jnp.asarray(C.Q_HOME) + 0.1
+    d, g = jax.jit(model.d_env)(q, points, mask)
+    np.testing.assert_allclose(g, _fd(lambda x: np.asarray(model.d_env(x, points, mask)[0]), q),
+                               atol=1e-6)  # fmt: skip
+    d3, g3 = jax.jit(lambda x: model.env_rows(x, points, mask, 3))(q)
+    np.testing.assert_allclose(d3[:, 0], d, atol=1e-12)
+    np.testing.assert_allclose(g3, _fd(lambda x: np.asarray(model.env_rows(x, points, mask, 3)[0]),
+                                       q), atol=1e-6)  # fmt: skip
+    _, gs = model.d_self(q)
+    np.testing.assert_allclose(gs, _fd(lambda x: np.asarray(model.d_self(x)[0]), q), atol=1e-6)
+    # An empty cloud: +inf and zero gradient, as the exact model.
+    d, g = model.d_env(q, points, jnp.zeros(24, bool))
+    assert np.all(np.isinf(d)) and not np.asarray(g).any()
+
+
+def test_learned_model_in_the_qp_and_a_rollout(trained, robot32):
+    from gms_jax.sim.rollout import RolloutConfig, rollout
+    from gms_jax.sim.scenario import paper_scenario
+    from gms_jax.sim.scene import SimConfig, make_scene
+
+    model = LearnedDistance.from_checkpoints(robot32, trained["env"][0], trained["self"][0])
+    scene = make_scene(SimConfig(mode="kinematic"), dtype=jnp.float32)
+    ctrl = Controller(robot=scene.robot, distance=model, barrier="log", env_rows=2)
+    scn = paper_scenario(scene.robot, dtype=jnp.float32)
+    cfg = RolloutConfig(points_per_obstacle=8, ik_iters=2)
+    params = QPParams.create(dtype=jnp.float32)
+    _, m = jax.jit(lambda k: rollout(scene, ctrl, params, scn, k, 8, cfg))(jax.random.PRNGKey(0))
+    assert not bool(m.diverged) and int(m.steps) == 8
+    assert np.isfinite(float(m.min_d_env)) and int(m.status_counts[3]) == 0
+    with pytest.raises(ValueError, match="self_rows=1"):
+        Controller(robot=scene.robot, distance=model, self_rows=2).step(
+            params, ctrl.init(), _obs_for(scene.robot)
+        )
+
+
+def _obs_for(robot):
+    from gms_jax.control import Observation
+    from gms_jax.robot import tcp_pose
+
+    q = jnp.asarray(C.Q_HOME, robot.dtype)
+    p, r = tcp_pose(robot, q)
+    return Observation(q=q, q_de=q, target_pos=p, target_rot=r,
+                       points=jnp.zeros((4, 3), robot.dtype), mask=jnp.zeros(4, bool))  # fmt: skip
+
+
+def test_bad_configs_name_the_field():
+    with pytest.raises(ValueError, match=r"net\.kind"):
+        NetConfig(kind="both")
+    with pytest.raises(ValueError, match=r"net\.activation"):
+        NetConfig(activation="swish2")
+    with pytest.raises(ValueError, match=r"net\.hidden"):
+        NetConfig(hidden=())
+    with pytest.raises(ValueError, match=r"train\.steps"):
+        TrainConfig(steps=0)
+    with pytest.raises(ValueError, match=r"train\.lr"):
+        TrainConfig(lr=1e-5, lr_end=1e-3)
