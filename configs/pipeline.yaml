@@ -23,6 +23,17 @@ distance:
   self_batch: 1024
   eval_env: 16
   eval_self: 5000
+sweep:
+  held_out: 4
+  spec:
+    design: grid
+    axes:
+      - {name: lambda_env, values: [0.06, 0.1]}
+      - {name: alpha, values: [1.0, 5.0]}
+    scenario: randomized
+    seeds: 2
+    duration_s: 3.0
+    points_per_obstacle: 32
 compare:
   methods: [log_barrier_qp, cbf_qp, dawn_ik, collision_ik, unfiltered]
   n_random: 2

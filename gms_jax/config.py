@@ -108,6 +108,40 @@ class FilterStageConfig:
 DISTANCES = ("exact", "learned", "both")
 
 
+def _cpu_sweep() -> dict[str, Any]:
+    return {
+        "design": "grid",
+        "axes": [
+            {"name": "lambda_env", "values": [0.06, 0.1]},
+            {"name": "alpha", "values": [1.0, 5.0]},
+        ],
+        "scenario": "randomized",
+        "seeds": 2,
+        "duration_s": 3.0,
+        "points_per_obstacle": 32,
+    }
+
+
+@dataclass
+class SweepStageConfig:
+    """Pipeline stage: a CPU-sized parameter sweep and its report (`gms_jax.sweep`).
+
+    Attributes:
+        spec: a `SweepSpec` as a mapping (as in `configs/sweep/*.yaml`).
+        held_out: held-out seeds on which the best set is re-evaluated.
+    """
+
+    spec: dict[str, Any] = field(default_factory=_cpu_sweep)
+    held_out: int = 4
+
+    def __post_init__(self):
+        from gms_jax.sweep import SweepSpec
+
+        if self.held_out < 1:
+            raise ValueError(f"sweep.held_out must be >= 1, got {self.held_out}")
+        SweepSpec(**self.spec)  # validates the specification before anything compiles
+
+
 @dataclass
 class DistanceStageConfig:
     """Pipeline stage: train and evaluate both distance networks (CPU-sized by default).
@@ -230,6 +264,7 @@ class PipelineConfig:
     geometry: GeometryStageConfig = field(default_factory=GeometryStageConfig)
     filter: FilterStageConfig = field(default_factory=FilterStageConfig)
     distance: DistanceStageConfig = field(default_factory=DistanceStageConfig)
+    sweep: SweepStageConfig = field(default_factory=SweepStageConfig)
     compare: CompareConfig = field(default_factory=lambda: CompareConfig(n_random=2, rerun=False))
     seed: int = 0
     profile: str = "cpu"
@@ -272,6 +307,7 @@ _DATACLASSES = {
         GeometryStageConfig,
         FilterStageConfig,
         DistanceStageConfig,
+        SweepStageConfig,
         CompareConfig,
         PipelineConfig,
     )

@@ -11,6 +11,7 @@ from gms_jax.config import (
     GeometryStageConfig,
     PipelineConfig,
     RobotConfig,
+    SweepStageConfig,
     from_dict,
 )
 from gms_jax.pipeline import run_pipeline
@@ -23,10 +24,27 @@ def test_pipeline_runs_end_to_end(tmp_path):
             n_points=16, n_steps=12, variants=["log_barrier_qp (paper row)", "unfiltered"]
         ),
         distance=DistanceStageConfig(
-            hidden=[16], steps=60, env_batch=1, self_batch=128, eval_env=2, eval_self=500
+            hidden=[16], steps=40, env_batch=1, self_batch=128, eval_env=2, eval_self=500
         ),
         compare=CompareConfig(
-            methods=["log_barrier_qp"], n_random=1, duration_s=6.0, rerun=False, paper_form=False
+            methods=["log_barrier_qp"],
+            n_random=1,
+            duration_s=6.0,
+            rerun=False,
+            paper_form=False,
+            points_per_obstacle=16,
+            ik_iters=2,
+        ),
+        sweep=SweepStageConfig(
+            spec={
+                "axes": [{"name": "alpha", "values": [1.0, 5.0]}],
+                "seeds": 1,
+                "scenario": "randomized",
+                "duration_s": 0.5,
+                "points_per_obstacle": 8,
+                "ik_iters": 2,
+            },
+            held_out=1,
         ),
     )
     results = run_pipeline(cfg, tmp_path)
@@ -38,6 +56,8 @@ def test_pipeline_runs_end_to_end(tmp_path):
     report = (tmp_path / "report.md").read_text()
     assert "geometry_start.png" in report and (tmp_path / "geometry_start.png").stat().st_size > 0
     assert (tmp_path / "distance" / "self" / "eval.json").is_file()
+    assert (tmp_path / "sweep" / "report.md").is_file()
+    assert (tmp_path / "sweep" / "best_params.json").is_file()
 
 
 def test_config_validation_names_the_field():
@@ -53,6 +73,8 @@ def test_config_validation_names_the_field():
         CompareConfig(distance="learned")
     with pytest.raises(ValueError, match=r"compare\.distance"):
         CompareConfig(distance="fcl")
+    with pytest.raises(ValueError, match=r"sweep\.axes\.alpha"):
+        SweepStageConfig(spec={"axes": [{"name": "alpha", "values": [0.0]}]})
     with pytest.raises(ValueError, match=r"robot\.right_base"):
         RobotConfig(right_base=[[1.0, 0.0], [0.0, 1.0]])
     with pytest.raises(ValueError, match=r"unknown GeometryStageConfig field\(s\): \['n_rnadom'\]"):

@@ -16,7 +16,10 @@ def run(cfg: PipelineConfig, out_dir: Path) -> StageResult:
     d = cfg.distance
     robot = load_dual_arm()
     rows, metrics, checks, figures = [], {}, {}, []
-    for kind, batch, size in (("env", d.env_batch, d.eval_env), ("self", d.self_batch, d.eval_self)):
+    for kind, batch, size in (
+        ("env", d.env_batch, d.eval_env),
+        ("self", d.self_batch, d.eval_self),
+    ):
         path = out_dir / "distance" / kind
         train_cfg = TrainConfig(steps=d.steps, batch=batch, lr=3e-3, warmup=50,
                                 eval_every=max(d.steps // 4, 1), checkpoint_every=d.steps,
@@ -29,7 +32,8 @@ def run(cfg: PipelineConfig, out_dir: Path) -> StageResult:
                      f"val MAE {1e3 * first:.0f} -> {1e3 * last:.0f} mm in "
                      f"{record['train_time_s']:.0f} s; held-out MAE {1e3 * ev['mae']:.1f} mm, "
                      f"band {1e3 * ev['band_mae']:.1f} mm, grad cosine "
-                     f"{ev['grad_cosine_band']:.3f}, false-safe {100 * ev['false_safe_rate']:.2f} %"))  # fmt: skip
+                     f"{ev['grad_cosine_band']:.3f}, false-safe "
+                     f"{100 * ev['false_safe_rate']:.2f} %"))  # fmt: skip
         rows.append((f"{kind} checkpoint", f"[{path.name}](distance/{kind}/eval.md)"))
         metrics[kind] = {"train": {k: record[k] for k in ("steps", "train_time_s", "final")},
                          "eval": ev}  # fmt: skip

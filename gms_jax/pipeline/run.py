@@ -10,7 +10,13 @@ from rich.console import Console
 
 import gms_jax
 from gms_jax.config import PipelineConfig
-from gms_jax.pipeline import compare_stage, distance_stage, filter_stage, geometry_stage
+from gms_jax.pipeline import (
+    compare_stage,
+    distance_stage,
+    filter_stage,
+    geometry_stage,
+    sweep_stage,
+)
 from gms_jax.pipeline.stage import StageResult, write_report
 from gms_jax.provenance import git_revision
 
@@ -19,6 +25,7 @@ STAGES = {
     "filter": filter_stage.run,
     "distance": distance_stage.run,
     "compare": compare_stage.run,
+    "sweep": sweep_stage.run,
 }
 
 

@@ -1,0 +1,38 @@
+"""Runs (or resumes) a parameter sweep: one jitted, vmapped, sharded function over
+(parameter set x scenario seed), chunk by chunk (`gms_jax.sweep.run`).
+
+    python experiments/sweep.py                          # CPU default (configs/sweep/cpu.yaml)
+    python experiments/sweep.py sweep=paper4             # 625 sets x 16 seeds on a GPU
+    python experiments/sweep.py sweep=paper4 out=outputs/sweep/<run>   # resume a sweep
+
+Writes manifest.json, chunks/, results.csv and aggregate.csv; then the analysis
+(`experiments/analyze_sweep.py`: report.md with the figures) into the same directory.
+"""
+
+import json
+from pathlib import Path
+
+import hydra
+from hydra.core.hydra_config import HydraConfig
+from omegaconf import OmegaConf
+
+from gms_jax.sweep import SweepSpec, run_sweep
+from gms_jax.sweep.analysis import analyze
+
+
+@hydra.main(config_path="../configs", config_name="sweep", version_base="1.3")
+def main(cfg) -> None:
+    data = OmegaConf.to_container(cfg.sweep, resolve=True)
+    try:
+        spec = SweepSpec(**data)
+    except TypeError as e:
+        raise ValueError(f"sweep: {e}") from e
+    out_dir = Path(cfg.out) if cfg.out else Path(HydraConfig.get().runtime.output_dir)
+    result = run_sweep(spec, out_dir, progress=cfg.progress)
+    if result["complete"]:
+        result["report"] = str(analyze(out_dir, progress=cfg.progress))
+    print(json.dumps(result, indent=2, default=str))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,131 @@
+"""Sweeps: equal to one-by-one rollouts, resumable without loss, sharding-invariant, validated."""
+
+import csv
+import os
+import subprocess
+import sys
+
+import jax
+import numpy as np
+import pytest
+
+from gms_jax.sim.metrics import summary
+from gms_jax.sim.rollout import RolloutConfig, rollout
+from gms_jax.sim.scenario import paper_scenario
+from gms_jax.sweep import SweepSpec, plan, run_sweep
+
+SPEC = {
+    "axes": [
+        {"name": "lambda_env", "values": [0.05, 0.12]},
+        {"name": "alpha", "values": [1.0, 5.0]},
+    ],
+    "seeds": 2, "duration_s": 1.0, "points_per_obstacle": 8, "ik_iters": 2, "chunk_size": 3,
+    "scenario": "randomized",
+}  # fmt: skip
+
+
+def _rows(path):
+    with open(path, newline="") as f:
+        return list(csv.reader(f))
+
+
+@pytest.fixture(scope="module")
+def spec():
+    return SweepSpec(**SPEC)
+
+
+@pytest.fixture(scope="module")
+def full(spec, tmp_path_factory):
+    out = tmp_path_factory.mktemp("sweep") / "full"
+    result = run_sweep(spec, out, progress=False)
+    assert result["complete"] and result["n_rollouts"] == 8 and result["n_chunks"] == 3
+    return out
+
+
+def test_sweep_equals_rollouts_run_one_by_one(spec, full):
+    from gms_jax.sim.scenario import randomized_scenario
+
+    p = plan(spec)
+    rows = _rows(full / "results.csv")
+    header, body = rows[0], rows[1:]
+    col = {k: i for i, k in enumerate(header)}
+    robot = p.scene.robot
+    rcfg = RolloutConfig(points_per_obstacle=8, ik_iters=2)
+
+    @jax.jit
+    def one(params, seed):
+        key = jax.random.PRNGKey(seed)
+        scn = randomized_scenario(jax.random.fold_in(key, 1), robot, duration_s=1.0)
+        return summary(rollout(p.scene, p.controller, params, scn, key, p.n_steps, rcfg)[1])
+
+    for r in (0, 5):
+        row = body[r]
+        params = p.base.replace(lambda_env=np.float32(row[col["lambda_env"]]),
+                                alpha=np.float32(row[col["alpha"]]))  # fmt: skip
+        m = one(params, np.uint32(int(row[col["seed"]])))
+        for k in ("min_d_env", "min_d_self", "mean_pos_error", "max_accel", "under_lambda_s"):
+            np.testing.assert_allclose(float(row[col[k]]), float(m[k]), rtol=1e-5, atol=1e-6)
+    agg = _rows(full / "aggregate.csv")
+    assert len(agg) == 1 + 4 and agg[0][:3] == ["set", "lambda_env", "alpha"]
+    # The unused variant's paper scenario is never built for `randomized`; paper shape holds.
+    assert paper_scenario(robot).q0.shape == (14,)
+
+
+def test_interrupted_sweep_resumes_with_exactly_the_same_rows(spec, full, tmp_path):
+    out = tmp_path / "resumed"
+    first = run_sweep(spec, out, progress=False, max_chunks=1)  # killed after one chunk
+    assert not first["complete"] and first["computed"] == 1
+    again = run_sweep(spec, out, progress=False)
+    assert again["complete"] and again["skipped"] == 1 and again["computed"] == 2
+    assert _rows(out / "results.csv") == _rows(full / "results.csv")
+    with pytest.raises(ValueError, match="another sweep"):
+        run_sweep(SweepSpec(**{**SPEC, "seeds": 3}), out, progress=False)
+
+
+def test_two_fake_devices_give_the_same_rows(full, tmp_path):
+    code = (
+        "import json, sys, jax; jax.config.update('jax_enable_x64', True); "  # as conftest
+        "from gms_jax.sweep import SweepSpec, run_sweep; "
+        "assert jax.device_count() == 2; "
+        "r = run_sweep(SweepSpec(**json.loads(sys.argv[1])), sys.argv[2], progress=False); "
+        "assert r['complete']"
+    )
+    import json
+
+    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2",
+           "JAX_PLATFORMS": "cpu"}  # fmt: skip
+    subprocess.run([sys.executable, "-c", code, json.dumps(SPEC), str(tmp_path / "two")],
+                   check=True, env=env, timeout=900)  # fmt: skip
+    manifest = json.loads((tmp_path / "two" / "manifest.json").read_text())
+    assert manifest["devices"] == 2 and manifest["chunk_size"] == 4  # padded to 2 devices
+    ours, theirs = _rows(full / "results.csv"), _rows(tmp_path / "two" / "results.csv")
+    assert ours[0] == theirs[0]
+    np.testing.assert_allclose(np.asarray(ours[1:], float), np.asarray(theirs[1:], float),
+                               rtol=1e-5, atol=1e-6)  # fmt: skip
+
+
+def test_bad_specs_give_clear_errors():
+    ax = [{"name": "lambda_env", "values": [0.1]}]
+    with pytest.raises(ValueError, match="not a QPParams field"):
+        SweepSpec(axes=[{"name": "lamda", "values": [0.1]}])
+    with pytest.raises(ValueError, match="empty list"):
+        SweepSpec(axes=[{"name": "alpha", "values": []}])
+    with pytest.raises(ValueError, match=r"sweep\.axes\.lambda_env = -0\.1"):
+        SweepSpec(axes=[{"name": "lambda_env", "values": [0.1, -0.1]}])
+    with pytest.raises(ValueError, match="log axis needs low > 0"):
+        SweepSpec(axes=[{"name": "beta", "low": 0.0, "high": 1.0, "log": True}], design="sobol",
+                  n_samples=4)  # fmt: skip
+    with pytest.raises(ValueError, match="n_samples"):
+        SweepSpec(axes=[{"name": "beta", "low": 0.1, "high": 1.0}], design="lhs")
+    with pytest.raises(ValueError, match="needs `values` or `num`"):
+        SweepSpec(axes=[{"name": "beta", "low": 0.1, "high": 1.0}])
+    with pytest.raises(ValueError, match=r"sweep\.design"):
+        SweepSpec(axes=ax, design="bayes")
+    with pytest.raises(ValueError, match="at least one axis"):
+        SweepSpec(axes=[])
+    s = SweepSpec(axes=[{"name": "mu_self", "low": 0.01, "high": 0.2, "log": True}],
+                  design="sobol", n_samples=8)  # fmt: skip
+    v = s.parameter_sets()["mu_self"]
+    assert v.shape == (8,) and v.min() >= 0.01 and v.max() <= 0.2
+    g = SweepSpec(axes=[{"name": "alpha", "low": 1, "high": 100, "num": 3, "log": True}])
+    np.testing.assert_allclose(g.parameter_sets()["alpha"], [1, 10, 100])
