@@ -18,9 +18,13 @@ from gms_jax import robot as R  # noqa: E402
 def pytest_collection_modifyitems(config, items):
     has_gpu = any(d.platform == "gpu" for d in jax.devices())
     skip_gpu = pytest.mark.skip(reason="needs a CUDA device")
+    run_slow = os.environ.get("GMS_SLOW") == "1"
+    skip_slow = pytest.mark.skip(reason="slow: set GMS_SLOW=1 to run")
     for item in items:
         if "gpu" in item.keywords and not has_gpu:
             item.add_marker(skip_gpu)
+        if "slow" in item.keywords and not run_slow:
+            item.add_marker(skip_slow)
 
 
 @pytest.fixture(scope="session")

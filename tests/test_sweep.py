@@ -129,3 +129,14 @@ def test_bad_specs_give_clear_errors():
     assert v.shape == (8,) and v.min() >= 0.01 and v.max() <= 0.2
     g = SweepSpec(axes=[{"name": "alpha", "low": 1, "high": 100, "num": 3, "log": True}])
     np.testing.assert_allclose(g.parameter_sets()["alpha"], [1, 10, 100])
+
+
+@pytest.mark.slow  # the gradient through a whole rollout compiles for ~3 min on 2 cores
+def test_gradient_tuning_lowers_the_smooth_objective():
+    from gms_jax.sweep.tune import TuneConfig, tune
+
+    r = tune(TuneConfig(steps=3, scenarios=1, duration_s=1.0, points_per_obstacle=8,
+                        ik_iters=2), progress=False)  # fmt: skip
+    first, last = r["history"][0]["objective"], r["history"][-1]["objective"]
+    assert np.isfinite(last) and last < first
+    assert r["tuned"]["alpha"] != 5.0  # the parameters moved

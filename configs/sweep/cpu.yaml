@@ -7,3 +7,17 @@ scenario: randomized
 seeds: 2
 duration_s: 3.0
 points_per_obstacle: 32
+
+# Controller and rollout (shape-changing: vary them with hydra -m, not as axes)
+method: log_barrier_qp
+mode: kinematic
+barrier: log
+env_rows: 3
+self_rows: 4
+control_dt: 0.025
+ik_iters: 5
+noise_std: 0.0
+dropout: 0.0
+seed0: 0
+chunk_size: null
+fixed: {}

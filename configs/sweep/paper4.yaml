@@ -9,3 +9,18 @@ axes:
 scenario: paper
 seeds: 16
 noise_std: 0.002       # cloud noise [m]: the seeds of the paper scenario differ in perception
+
+# Controller and rollout (shape-changing: vary them with hydra -m, not as axes)
+method: log_barrier_qp
+mode: kinematic
+barrier: log
+env_rows: 3
+self_rows: 4
+control_dt: 0.025
+duration_s: 18.0
+points_per_obstacle: 128
+ik_iters: 5
+dropout: 0.0
+seed0: 0
+chunk_size: null
+fixed: {}

@@ -20,6 +20,7 @@ import json
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -94,7 +95,8 @@ def rollout_inputs(p: SweepPlan, rows: np.ndarray):
     return params, seeds
 
 
-_RUNNERS: dict[str, object] = {}  # spec digest -> jitted runner (reruns in one process reuse it)
+_RUNNERS: dict[str, Any] = {}  # spec digest -> jitted runner (reruns in one process reuse it)
+_COMPILED: dict[tuple, Any] = {}  # (digest, chunk, devices) -> executable from sizing
 
 
 def make_runner(p: SweepPlan):
@@ -141,8 +143,9 @@ def derive_chunk_size(p: SweepPlan, runner, n_dev: int) -> tuple[int, dict]:
     limit = stats.get("bytes_limit")
     info: dict = {"device_memory_bytes": limit}
     while True:
-        args = rollout_inputs(p, np.zeros(chunk, np.int64))
+        args = _shard(rollout_inputs(p, np.zeros(chunk, np.int64)), n_dev)
         compiled = runner.lower(*args).compile()
+        _COMPILED[(p.spec.digest(), chunk, n_dev)] = compiled  # reused by run_sweep
         mem = compiled.memory_analysis()
         total = None
         if mem is not None:
@@ -223,7 +226,8 @@ def run_sweep(spec: SweepSpec, out_dir: Path, progress: bool = True,
         rows = np.arange(c * chunk, min((c + 1) * chunk, p.n_rollouts))
         padded = np.concatenate([rows, np.full(chunk - rows.size, rows[-1])])
         params, seeds = _shard(rollout_inputs(p, padded), n_dev)
-        out = {k: np.asarray(v)[: rows.size] for k, v in runner(params, seeds).items()}
+        fn = _COMPILED.get((digest, chunk, n_dev), runner)
+        out = {k: np.asarray(v)[: rows.size] for k, v in fn(params, seeds).items()}
         table = []
         for i, r in enumerate(rows):
             s = int(r // spec.seeds)
