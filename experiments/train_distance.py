@@ -29,7 +29,7 @@ def build(cfg):
     data = OmegaConf.to_container(cfg, resolve=True)
     net = NetConfig(**data["net"])
     try:
-        train_cfg = TrainConfig(**data["train"][net.kind])
+        train_cfg = TrainConfig(**{"seed": data["seed"], **data["train"][net.kind]})
     except TypeError as e:
         raise ValueError(f"train.{net.kind}: {e}") from e
     return net, train_cfg, int(data["eval_size"][net.kind])
@@ -43,7 +43,7 @@ def main(cfg) -> None:
     (out_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg))
     robot = load_dual_arm()
     record = train(net, train_cfg, robot, out_dir, resume=bool(cfg.resume),
-                   progress=cfg.progress, config_record={"seed": cfg.seed})  # fmt: skip
+                   progress=cfg.progress)  # fmt: skip
     atomic_write_text(out_dir / "train.json", json.dumps(record, indent=2, default=float))
     ev = evaluate_checkpoint(out_dir, robot, eval_size, cfg.eval_seed, Path(cfg.testset_dir),
                              extra={"train_time_s": round(record["train_time_s"], 1)})  # fmt: skip

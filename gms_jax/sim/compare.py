@@ -199,7 +199,9 @@ def run_compare(cfg: CompareConfig, out_dir: Path) -> dict:
         f"# Table I: {cfg.mode} mode"
         + (f" ({cfg.tracking} tracking)" if cfg.mode == "physics" else "")
         + f", control {1 / cfg.control_dt:.0f} Hz, {n_steps} steps, barrier rows `{cfg.barrier}`"
-        f" ({cfg.env_rows} per arm, {cfg.self_rows} arm-arm), {cfg.points_per_obstacle} cloud "
+        f" ({cfg.env_rows} per arm, {cfg.self_rows} arm-arm"
+        + ("; `@learned`: 1 arm-arm row, the network's minimum" if cfg.distance != "exact" else "")
+        + f"), {cfg.points_per_obstacle} cloud "
         "points per obstacle"
         + (
             f"; `{PAPER_FORM}`: the paper's rows as written, one per constraint"
