@@ -23,7 +23,8 @@ def run(cfg: PipelineConfig, out_dir: Path) -> StageResult:
     axes = [a.name for a in spec.axes]
     rows = [
         ("sweep", f"{result['n_rollouts']} rollouts ({len(agg['set'])} sets x {spec.seeds} "
-                  f"seeds, {spec.scenario}, {spec.duration_s} s) in {result['wall_s']:.0f} s"),
+                  f"seeds, {spec.scenario}, {spec.duration_s} s) in {result['wall_s']:.2f} s "
+                  "after compilation"),
         ("best set", ", ".join(f"{k} = {held[k][0]:.4g}" for k in axes)
          + f"; held-out mean pos error {held['mean_pos_error'][0]:.3f} m, collision-free "
            f"{100 * held['collision_free'][0]:.0f} %"),
