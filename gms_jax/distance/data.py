@@ -29,8 +29,7 @@ import numpy as np
 from flax import struct
 
 from gms_jax import constants as C
-from gms_jax.geometry.oracle import self_distance_matrix
-from gms_jax.geometry.primitives import point_capsule_distance
+from gms_jax.geometry.oracle import arm_point_distances, per_link_min, self_distance_matrix
 from gms_jax.robot.kinematics import arm_capsules, arm_fk
 from gms_jax.robot.model import ArmModel, DualArm
 
@@ -120,12 +119,7 @@ def _unit(key, shape, dtype):
 
 def link_labels(arm: ArmModel, q: jax.Array, points: jax.Array) -> jax.Array:
     """Exact per-link distances (P, 9) [m] from one arm at q (7,) to points (P, 3)."""
-    caps = arm_capsules(arm, arm_fk(arm, q))
-    per_capsule = jax.vmap(point_capsule_distance, in_axes=(None, 0, 0, 0))
-    dist = jax.vmap(per_capsule, in_axes=(0, None, None, None))(points, caps.a, caps.b, caps.radius)
-    frames = jnp.asarray(arm.capsule_frame)
-    onehot = frames[:, None] == jnp.arange(C.N_FRAMES)[None]  # (12, 9)
-    return jnp.where(onehot[None], dist[:, :, None], jnp.inf).min(axis=1)
+    return per_link_min(arm.capsule_frame, arm_point_distances(arm, q, points)).T
 
 
 def _env_points(key, arm: ArmModel, q, s: EnvSampling):

@@ -124,14 +124,19 @@ def env_labels(robot: DualArm, q: jax.Array, points: jax.Array) -> jax.Array:
     return dist(robot.arms, check_q(q).reshape(2, -1), points).min(axis=1)
 
 
+def per_link_min(capsule_frame, dist: jax.Array) -> jax.Array:
+    """Per-capsule distances (..., 12, N) -> per-link minima (..., 9, N) over each link's
+    capsules (capsule_frame: the static frame index of each capsule)."""
+    onehot = jnp.asarray(capsule_frame)[:, None] == jnp.arange(C.N_FRAMES)[None]  # (12, 9)
+    return jnp.where(onehot[..., None], dist[..., :, None, :], jnp.inf).min(axis=-3)
+
+
 def env_link_labels(robot: DualArm, q: jax.Array, points: jax.Array) -> jax.Array:
     """Exact per-link minimum distances (2, 9, N) [m] (a link's min over its capsules)."""
     dist = jax.vmap(arm_point_distances, in_axes=(0, 0, None))(
         robot.arms, check_q(q).reshape(2, -1), points
     )
-    frames = jnp.asarray(robot.arms.capsule_frame)
-    onehot = frames[:, None] == jnp.arange(C.N_FRAMES)[None]  # (12, 9)
-    return jnp.where(onehot[None, :, :, None], dist[:, :, None], jnp.inf).min(axis=1)
+    return per_link_min(robot.arms.capsule_frame, dist)
 
 
 def _capsule_point_pair(arm: ArmModel, frames, caps: Capsules, k, p):
