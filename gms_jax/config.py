@@ -170,6 +170,30 @@ class DistanceStageConfig:
 
 
 @dataclass
+class ExportStageConfig:
+    """Pipeline stage: export the stage's networks and the sweep's best parameters to a bundle
+    and run it in the real-time loop (C MuJoCo, wall clock, the paper scenario).
+
+    Attributes:
+        duration_s: scenario time of the 40 Hz run [s].
+        fast_rate_hz, fast_duration_s: a second, short run at this rate whose deadline misses
+            are reported (the 1 kHz capability check).
+        candidates: env network candidates per link (`realtime.Controller`).
+    """
+
+    duration_s: float = 6.0
+    fast_rate_hz: float = 1000.0
+    fast_duration_s: float = 1.0
+    candidates: int = 4
+
+    def __post_init__(self):
+        if min(self.duration_s, self.fast_rate_hz, self.fast_duration_s) <= 0:
+            raise ValueError("export: duration_s, fast_rate_hz and fast_duration_s must be > 0")
+        if self.candidates < 1:
+            raise ValueError(f"export.candidates must be >= 1, got {self.candidates}")
+
+
+@dataclass
 class CompareConfig:
     """Table I (`experiments/compare.py`).
 
@@ -266,6 +290,7 @@ class PipelineConfig:
     distance: DistanceStageConfig = field(default_factory=DistanceStageConfig)
     sweep: SweepStageConfig = field(default_factory=SweepStageConfig)
     compare: CompareConfig = field(default_factory=lambda: CompareConfig(n_random=2, rerun=False))
+    export: ExportStageConfig = field(default_factory=ExportStageConfig)
     seed: int = 0
     profile: str = "cpu"
 
@@ -308,6 +333,7 @@ _DATACLASSES = {
         FilterStageConfig,
         DistanceStageConfig,
         SweepStageConfig,
+        ExportStageConfig,
         CompareConfig,
         PipelineConfig,
     )

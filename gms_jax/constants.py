@@ -72,4 +72,9 @@ T_LEFT_RIGHT_PAPER = np.array(
     ]
 )
 
+# `ArmModel` fields that define the geometry distance labels and networks are made for (hashed
+# into `geometry_hash` of checkpoints and bundles).
+GEOMETRY_FIELDS = ("base_pos", "base_rot", "body_pos", "body_rot", "joint_axis", "joint_anchor",
+                   "tcp_pos", "capsule_a", "capsule_b", "capsule_radius")  # fmt: skip
+
 R_CAP = 0.25  # [m] vicinity capsule radius of the paper's point filter (FACTS 5c)

@@ -5,7 +5,10 @@ from __future__ import annotations
 import hashlib
 import os
 import subprocess
+from collections.abc import Sequence
 from pathlib import Path
+
+import numpy as np
 
 from gms_jax import constants as C
 
@@ -43,3 +46,13 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
 
 def atomic_write_text(path: Path, text: str) -> None:
     atomic_write_bytes(path, text.encode())
+
+
+def geometry_digest(parts: Sequence, capsule_frame: Sequence[int]) -> str:
+    """SHA-256 over arrays (hashed as float32, so float32 and float64 copies agree) and the
+    capsule-to-frame layout: the robot geometry hash of checkpoints and bundles."""
+    h = hashlib.sha256()
+    for p in parts:
+        h.update(np.asarray(p, np.float32).tobytes())
+    h.update(str(tuple(int(f) for f in capsule_frame)).encode())
+    return h.hexdigest()

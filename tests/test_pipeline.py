@@ -7,6 +7,7 @@ import pytest
 from gms_jax.config import (
     CompareConfig,
     DistanceStageConfig,
+    ExportStageConfig,
     FilterStageConfig,
     GeometryStageConfig,
     PipelineConfig,
@@ -46,6 +47,7 @@ def test_pipeline_runs_end_to_end(tmp_path):
             },
             held_out=1,
         ),
+        export=ExportStageConfig(duration_s=1.0, fast_duration_s=0.2),
     )
     results = run_pipeline(cfg, tmp_path)
     assert all(r.ok for r in results), [r.checks for r in results]
@@ -58,6 +60,9 @@ def test_pipeline_runs_end_to_end(tmp_path):
     assert (tmp_path / "distance" / "self" / "eval.json").is_file()
     assert (tmp_path / "sweep" / "report.md").is_file()
     assert (tmp_path / "sweep" / "best_params.json").is_file()
+    assert (tmp_path / "export" / "bundle" / "env.onnx").is_file()
+    loop = summary["stages"]["Export + real-time loop"]["metrics"]["loop_40hz"]
+    assert loop["steps"] == 40 and loop["deadline_misses"] == 0
 
 
 def test_config_validation_names_the_field():

@@ -13,6 +13,7 @@ from gms_jax.config import PipelineConfig
 from gms_jax.pipeline import (
     compare_stage,
     distance_stage,
+    export_stage,
     filter_stage,
     geometry_stage,
     sweep_stage,
@@ -26,6 +27,7 @@ STAGES = {
     "distance": distance_stage.run,
     "compare": compare_stage.run,
     "sweep": sweep_stage.run,
+    "export": export_stage.run,
 }
 
 

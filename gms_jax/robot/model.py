@@ -7,7 +7,6 @@ bookkeeping (which frame a capsule hangs on, MuJoCo addresses) is static.
 
 from __future__ import annotations
 
-import hashlib
 import itertools
 from pathlib import Path
 
@@ -18,6 +17,7 @@ import numpy as np
 from flax import struct
 
 from gms_jax import constants as C
+from gms_jax.provenance import geometry_digest
 
 
 @struct.dataclass
@@ -206,21 +206,34 @@ def dual_arm_from_mj(m: mujoco.MjModel, dtype=None) -> DualArm:
         dtype: float dtype of the leaves; default float64 if jax x64 is enabled, else float32.
     """
     dtype = dtype or jnp.asarray(0.0).dtype
+    arrays, frames, qpos_adr, dof_adr = robot_arrays(m)
+    return DualArm(
+        arms=ArmModel(**{k: jnp.asarray(v, dtype) for k, v in arrays.items()},
+                      capsule_frame=frames),
+        qpos_adr=qpos_adr,
+        dof_adr=dof_adr,
+    )  # fmt: skip
+
+
+def robot_arrays(m: mujoco.MjModel):
+    """The `ArmModel` leaves of a compiled model as float64 numpy arrays (leading axis 2), the
+    capsule frames and the qpos / dof addresses: the robot without JAX (used by the export)."""
     d = mujoco.MjData(m)
     mujoco.mj_kinematics(m, d)  # link0 poses: welded, so any qpos gives the bases
     per_arm = [_arm_from_mj(m, d, arm) for arm in C.ARMS]
     if per_arm[0][0]["capsule_frame"] != per_arm[1][0]["capsule_frame"]:
         raise ValueError("left and right arms must have the same capsule layout")
     frames = per_arm[0][0]["capsule_frame"]
-    leaves = {
-        k: jnp.asarray(np.stack([f[k] for f, _, _ in per_arm]), dtype)
+    arrays = {
+        k: np.stack([f[k] for f, _, _ in per_arm]).astype(np.float64)
         for k in per_arm[0][0]
         if k != "capsule_frame"
     }
-    return DualArm(
-        arms=ArmModel(**leaves, capsule_frame=frames),
-        qpos_adr=tuple(per_arm[0][1] + per_arm[1][1]),
-        dof_adr=tuple(per_arm[0][2] + per_arm[1][2]),
+    return (
+        arrays,
+        frames,
+        tuple(per_arm[0][1] + per_arm[1][1]),
+        tuple(per_arm[0][2] + per_arm[1][2]),
     )
 
 
@@ -232,14 +245,8 @@ def load_dual_arm(
 
 
 def geometry_hash(robot: DualArm) -> str:
-    """SHA-256 over bases, chain offsets, TCP and capsules: identifies the geometry that
-    distance labels and networks were made for. Hashed as float32, so a float32 and a float64
-    copy of the same robot share the hash."""
+    """SHA-256 over bases, chain offsets, TCP and capsules (`constants.GEOMETRY_FIELDS`):
+    identifies the geometry that distance labels and networks were made for. Hashed as
+    float32, so a float32 and a float64 copy of the same robot share the hash."""
     a = robot.arms
-    parts = [a.base_pos, a.base_rot, a.body_pos, a.body_rot, a.joint_axis, a.joint_anchor,
-             a.tcp_pos, a.capsule_a, a.capsule_b, a.capsule_radius]  # fmt: skip
-    h = hashlib.sha256()
-    for p in parts:
-        h.update(np.asarray(p, np.float32).tobytes())
-    h.update(str(a.capsule_frame).encode())
-    return h.hexdigest()
+    return geometry_digest([getattr(a, f) for f in C.GEOMETRY_FIELDS], a.capsule_frame)

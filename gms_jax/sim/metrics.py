@@ -23,6 +23,7 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import struct
 
 from gms_jax.geometry import capsule_capsule_distance, sphere_capsule_distance
@@ -133,3 +134,34 @@ def summary(m: RolloutMetrics) -> dict[str, jax.Array]:
         "max_iterations": m.max_iterations,
         "diverged": m.diverged,
     }
+
+
+def trajectory_metrics(robot, q, targets, centres, radii, valid, dt, lam, mu, status,
+                       iterations) -> dict[str, np.ndarray]:  # fmt: skip
+    """The rollout metrics (same definitions, `update_metrics`) of a recorded trajectory, e.g.
+    from the real-time loop: q (T, 14) where the controller acted, targets (T, 2, 3),
+    obstacles centres (T, S, 3), radii (S,), valid (S,), statuses and iterations (T,) (status
+    codes beyond the solver's four count as invalid input)."""
+    from gms_jax.robot import capsules_world, tcp_pose
+
+    q, targets, centres = jnp.asarray(q), jnp.asarray(targets), jnp.asarray(centres)
+    status, iterations = jnp.asarray(status, jnp.int32), jnp.asarray(iterations, jnp.int32)
+    dtype = q.dtype
+    tcp = jax.vmap(lambda x: tcp_pose(robot, x)[0])(q)  # (T, 2, 3)
+
+    def body(c, k):
+        m, prev, prev2 = c
+        caps = capsules_world(robot, q[k])
+        accel = jnp.max(jnp.linalg.norm(tcp[k] - 2 * prev + prev2, axis=-1)) / dt**2
+        m = update_metrics(
+            m, t=k * dt, dt=dt, d_env=true_env_distance(caps, centres[k], radii, valid),
+            d_self=true_self_distance(caps), lam=lam, mu=mu,
+            pos_error=jnp.sum(jnp.linalg.norm(tcp[k] - targets[k], axis=-1)), accel=accel,
+            accel_valid=k >= 2, status=jnp.minimum(status[k], 3), iterations=iterations[k],
+            q=q[k],
+        )  # fmt: skip
+        return (m, tcp[k], prev), None
+
+    init = (init_metrics(dtype), tcp[0], tcp[0])
+    (m, _, _), _ = jax.lax.scan(body, init, jnp.arange(q.shape[0]))
+    return {k: np.asarray(v) for k, v in summary(m).items()}

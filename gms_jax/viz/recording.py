@@ -71,3 +71,42 @@ def _segment_quats(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     flip = w < 1e-9  # z == -z_hat: any perpendicular axis
     q[flip] = [1.0, 0.0, 0.0, 0.0]
     return q / np.linalg.norm(q, axis=-1, keepdims=True)
+
+
+def record_loop(path: Path, robot, res, scenario, dt: float) -> Path | None:
+    """An .rrd of a real-time loop run (`sim.realtime_loop.LoopResult`), at most 40 frames per
+    second; None where rerun-sdk is absent."""
+    try:
+        import rerun  # noqa: F401
+    except ImportError:
+        return None
+    from types import SimpleNamespace
+
+    from gms_jax.viz.recording import record_rollout
+
+    n = max(len(p) for p in res.points)
+    points = np.zeros((res.steps, max(n, 1), 3))
+    mask = np.zeros((res.steps, max(n, 1)), bool)
+    for k, p in enumerate(res.points):
+        points[k, : len(p)], mask[k, : len(p)] = p, True
+    import jax
+    import jax.numpy as jnp
+
+    from gms_jax.robot import capsules_world
+    from gms_jax.sim.metrics import true_env_distance, true_self_distance
+
+    radii, valid = jnp.asarray(scenario.obstacle_radius), jnp.asarray(scenario.obstacle_valid)
+
+    def dist(q, c):
+        caps = capsules_world(robot, q)
+        return true_env_distance(caps, c, radii, valid), true_self_distance(caps)
+
+    d_env, d_self = jax.jit(jax.vmap(dist))(jnp.asarray(res.q, robot.dtype),
+                                            jnp.asarray(res.obstacles, robot.dtype))  # fmt: skip
+    step = max(1, round(0.025 / dt))  # record at most 40 frames per second
+    sl = slice(None, None, step)
+    valid_k = np.broadcast_to(np.asarray(valid), res.obstacles[sl].shape[:2])
+    rec = SimpleNamespace(q=res.q[sl], obstacles=res.obstacles[sl], obstacle_valid=valid_k,
+                          points=points[sl], mask=mask[sl], target=res.targets[sl],
+                          d_env=np.asarray(d_env)[sl], d_self=np.asarray(d_self)[sl])  # fmt: skip
+    return record_rollout(path, robot, rec, np.asarray(radii), path.stem, dt * step)

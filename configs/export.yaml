@@ -1,0 +1,26 @@
+# Export trained weights and QP parameters to a bundle for the real-time controller:
+#   python experiments/export.py env_checkpoint=D1 self_checkpoint=D2 [params=best_params.json]
+env_checkpoint: ???      # a distance checkpoint directory (net=env)
+self_checkpoint: ???     # a distance checkpoint directory (net=self)
+params: null             # a QPParams file (a sweep's best_params.json); null: the paper's setting
+out: outputs/bundle      # the bundle directory (overwritten file by file, manifest last)
+export:                  # the controller the bundle describes (gms_jax.export.ExportConfig)
+  method: log_barrier_qp
+  barrier: log
+  mode: linearized
+  env_rows: 3
+  sqp_iters: 3
+  solver_iters: 20
+  control_period_s: 0.025
+  ik_iters: 5
+  ik_damping: 0.05
+  ik_step_clip: 0.2
+  ik_rot_weight: 1.0
+  r_cap: 0.25
+  robot_margin: 0.01
+
+hydra:
+  run:
+    dir: outputs/export/${now:%Y-%m-%d_%H-%M-%S}
+  job:
+    chdir: false

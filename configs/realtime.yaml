@@ -1,0 +1,16 @@
+# The exported controller drives C MuJoCo through the paper scenario in wall-clock time:
+#   python experiments/realtime.py [bundle=outputs/bundle] [rates=[40,1000]]
+bundle: outputs/bundle
+rates: [40, 1000]          # control rates [Hz]; the bundle's per-period bounds are rescaled
+duration_s: 18.0           # scenario time per rate [s]
+candidates: 4              # env network on the 4 points nearest each link (null: every point)
+points_per_obstacle: 128
+seed: 0
+rerun: true                # one .rrd per rate (needs rerun-sdk)
+progress: true
+
+hydra:
+  run:
+    dir: outputs/realtime/${now:%Y-%m-%d_%H-%M-%S}
+  job:
+    chdir: false

@@ -1,0 +1,154 @@
+"""Step latency of the exported real-time controller on one CPU core, against SciPy SLSQP.
+
+    python experiments/bench_realtime.py [--bundle outputs/bundle] [--points 500 2000 10000]
+
+States: the `paper` scenario as the controller drives it in C MuJoCo (40 Hz, 18 s), replayed
+open loop; at each state the cameras' cloud has N points: 1/4 on the obstacles' visible
+surfaces, 1/4 on the robot's own capsules (removed by the filter), 1/2 background (floor and
+walls of the room, outside the arms' vicinity). Per N, over the replayed steps:
+- `ours`: the controller as shipped (`candidates` points per link, float32 networks);
+- `full`: the env network on every filtered point (the JAX controller's semantics);
+- `slsqp`: the same step with the QP solved by SciPy SLSQP from dq = 0, maxiter 2 (the paper);
+latency p50 / p99 / max [us], the mean time per stage, `ratio_vs_slsqp` = slsqp p50 / ours
+p50, and the effect of the candidates (largest |dq_ours - dq_full| and the share of steps where
+they differ by more than 1e-6 rad). Pinned to one core with one BLAS thread. Prints one JSON
+object and writes results/bench_realtime.json.
+"""
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ[_var] = "1"
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import platform  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from gms_jax.provenance import atomic_write_text, git_revision  # noqa: E402
+from gms_jax.realtime import Controller  # noqa: E402
+
+
+def cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
+
+
+def clouds_for(rt: Controller, states, n: int, seed: int) -> list[np.ndarray]:
+    """Per state, n camera points (module docstring)."""
+    import jax
+    import jax.numpy as jnp
+
+    from gms_jax.perception.cloud import sample_obstacle_cloud
+
+    rng = np.random.default_rng(seed)
+    n_obs, n_robot = n // 4, n // 4
+    n_bg = n - n_obs - n_robot
+    out = []
+    for k, (q, centres) in enumerate(zip(states["q"], states["obstacles"], strict=True)):
+        pts, mask = sample_obstacle_cloud(
+            jax.random.PRNGKey(seed + k), jnp.asarray(centres[:2]), jnp.full(2, 0.03),
+            jnp.ones(2, bool), n_per_obstacle=n_obs // 2 + 1,
+        )  # fmt: skip
+        obs = np.asarray(pts)[np.asarray(mask)][:n_obs]
+        a, b = rt._capsules(rt.chain.frames(q))
+        a, b = a.reshape(-1, 3), b.reshape(-1, 3)
+        c = rng.integers(0, a.shape[0], n_robot)
+        u = rng.normal(size=(n_robot, 3))
+        u /= np.linalg.norm(u, axis=1, keepdims=True)
+        radius = rt.cap_r_flat[c, 0]
+        robot = a[c] + rng.uniform(0, 1, (n_robot, 1)) * (b[c] - a[c]) + radius[:, None] * u
+        floor = np.column_stack([rng.uniform(-1.0, 2.0, n_bg), rng.uniform(-2.0, 1.5, n_bg),
+                                 np.full(n_bg, -0.75)])  # fmt: skip
+        wall = rng.random(n_bg) < 0.5
+        floor[wall, 0], floor[wall, 2] = 2.0, rng.uniform(-0.75, 1.5, wall.sum())
+        cloud = np.concatenate([obs, robot, floor])
+        out.append(cloud[rng.permutation(cloud.shape[0])])
+    return out
+
+
+def replay(rt: Controller, states, clouds):
+    """Steps through the states; latency [us], dq per step, stage means [us]."""
+    rt.reset()
+    lat, dqs, stages = [], [], {}
+    for q, pose, cloud in zip(states["q"], states["poses"], clouds, strict=True):
+        dq, info = rt.step(q, cloud, pose)
+        lat.append(info.latency_s * 1e6)
+        dqs.append(dq)
+        for name, v in info.stages_s.items():
+            stages[name] = stages.get(name, 0.0) + v * 1e6 / len(clouds)
+    return np.asarray(lat), np.asarray(dqs), {k: round(v, 1) for k, v in stages.items()}
+
+
+def stats(lat: np.ndarray) -> dict:
+    return {"p50_us": float(np.percentile(lat, 50)), "p99_us": float(np.percentile(lat, 99)),
+            "max_us": float(lat.max())}  # fmt: skip
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--bundle", type=Path, default=Path("outputs/bundle"))
+    parser.add_argument("--points", type=int, nargs="+", default=[500, 2000, 10000])
+    parser.add_argument("--states", type=int, default=240, help="replayed steps per N")
+    parser.add_argument("--candidates", type=int, default=4)
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--out", type=Path, default=Path("results/bench_realtime.json"))
+    args = parser.parse_args()
+    cores = sorted(os.sched_getaffinity(0))
+    os.sched_setaffinity(0, {cores[0]})
+
+    from gms_jax.robot import load_dual_arm
+    from gms_jax.sim import paper_scenario
+    from gms_jax.sim.realtime_loop import run_loop
+
+    ours = Controller.from_bundle(args.bundle, candidates=args.candidates, deadline_s=10.0)
+    full = Controller.from_bundle(args.bundle, candidates=None, deadline_s=10.0)
+    slsqp = Controller.from_bundle(args.bundle, candidates=args.candidates, deadline_s=10.0,
+                                   qp_solver="slsqp", slsqp_maxiter=2)  # fmt: skip
+    run = run_loop(ours, paper_scenario(load_dual_arm()), rate_hz=40.0, duration_s=18.0,
+                   realtime=False)  # fmt: skip
+    pick = np.linspace(0, run.steps - 1, args.states).round().astype(int)
+    poses = np.zeros((run.steps, 2, 4, 4))
+    tp, centres = run.targets, run.obstacles
+    from gms_jax.sim.scenario import R_DOWN, base_frames
+
+    rot = base_frames(load_dual_arm())[:, :3, :3] @ R_DOWN  # the paper's tool orientation
+    poses[:, :, :3, :3], poses[:, :, :3, 3], poses[:, :, 3, 3] = rot, tp, 1.0
+    states = {"q": run.q[pick], "poses": poses[pick], "obstacles": centres[pick]}
+    manifest = json.loads((args.bundle / "manifest.json").read_text())
+    result = {
+        "platform": "cpu", "cpu": cpu_name(), "cores_used": 1, "numpy": np.__version__,
+        "git_revision": git_revision(), "bundle": str(args.bundle),
+        "env_net": manifest["networks"]["env"]["net"],
+        "self_net": manifest["networks"]["self"]["net"],
+        "controller": manifest["controller"], "candidates": args.candidates,
+        "states": len(pick), "cloud": "1/4 obstacle surfaces, 1/4 robot surface, 1/2 room",
+        "points": {},
+    }  # fmt: skip
+    for n in args.points:
+        clouds = clouds_for(ours, states, n, args.seed)
+        lat, dq, stages = replay(ours, states, clouds)
+        lat_full, dq_full, _ = replay(full, states, clouds)
+        lat_slsqp, _, _ = replay(slsqp, states, clouds)
+        diff = np.abs(dq - dq_full).max(axis=1)
+        result["points"][str(n)] = {
+            "ours": stats(lat), "full": stats(lat_full), "slsqp_maxiter2": stats(lat_slsqp),
+            "ratio_vs_slsqp": float(np.percentile(lat_slsqp, 50) / np.percentile(lat, 50)),
+            "stages_mean_us": stages,
+            "candidates_max_abs_ddq": float(diff.max()),
+            "candidates_steps_differing_1e-6": float(np.mean(diff > 1e-6)),
+        }  # fmt: skip
+    result["goals"] = {"p99_us_at_2000": 1000.0, "ratio_vs_slsqp": 20.0}
+    atomic_write_text(args.out, json.dumps(result, indent=2))
+    print(json.dumps(result, indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,24 @@
+"""The real-time controller for one physical robot: numpy only (no JAX import anywhere below).
+
+`Controller.from_bundle(path)` loads a bundle written by `gms_jax.export`; `step(q, points,
+targets) -> (dq, StepInfo)` runs one control step (see `controller.py`).
+"""
+
+from gms_jax.realtime.bundle import Bundle, BundleError, read_bundle
+from gms_jax.realtime.controller import (
+    DEADLINE_MISSED,
+    HOLDS,
+    INFEASIBLE,
+    INTERNAL_ERROR,
+    INVALID_INPUT,
+    MAX_ITER,
+    SOLVED,
+    STALE_INPUT,
+    STATUS_NAMES,
+    Controller,
+    StepInfo,
+)
+
+__all__ = ["DEADLINE_MISSED", "HOLDS", "INFEASIBLE", "INTERNAL_ERROR", "INVALID_INPUT",
+           "MAX_ITER", "SOLVED", "STALE_INPUT", "STATUS_NAMES", "Bundle", "BundleError",
+           "Controller", "StepInfo", "read_bundle"]  # fmt: skip

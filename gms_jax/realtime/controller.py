@@ -1,0 +1,432 @@
+"""The real-time controller: one dual-arm robot, one control step at a time, numpy only.
+
+`Controller.from_bundle(path)` loads an exported bundle; `step(q, points, targets)` runs the
+whole pipeline of `gms_jax.sim.rollout`'s control step for one robot:
+
+ 1. input checks (shape, finite q and targets, staleness) -> hold on failure;
+ 2. q_de: damped-least-squares IK of the targets, warm-started at the last command;
+ 3. the paper's point filter: points within r_cap of a vicinity segment (an axis-aligned box
+    around the segments discards far points first), minus points on the robot's capsules;
+ 4. d_env rows (the k links nearest the cloud, per arm) and d_self with their joint
+    gradients from the networks (numpy forward and backward);
+ 5. the QP of paper Eq. 4-5 solved by the dual Newton method of `gms_jax.control.solver`.
+
+The same numbers as the JAX controller (`gms_jax.control.Controller` with a
+`LearnedDistance`) to ~1e-9 rad in float64 (tests/test_realtime.py), except with
+`candidates=c`: the env network then runs only on the c points nearest each link by the exact
+capsule distance, instead of every point in the vicinity (bench_realtime.py measures both).
+
+`step` never raises: invalid input (NaN, wrong shape), stale input, a missed deadline or an
+internal error return the hold command dq = 0 with a status (`STATUS_NAMES`).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from gms_jax.realtime import qp
+from gms_jax.realtime.bundle import Bundle, read_bundle
+from gms_jax.realtime.geometry import Segments, bounding_box, in_box, point_features
+from gms_jax.realtime.kinematics import HAND, ArmChain, damped_pinv_apply, ik_dls, pose_error
+
+SOLVED, INFEASIBLE, MAX_ITER, INVALID_INPUT = (
+    qp.SOLVED,
+    qp.INFEASIBLE,
+    qp.MAX_ITER,
+    qp.INVALID_INPUT,
+)
+DEADLINE_MISSED, STALE_INPUT, INTERNAL_ERROR = 4, 5, 6
+STATUS_NAMES = ("solved", "infeasible", "max_iter", "invalid_input", "deadline_missed",
+                "stale_input", "internal_error")  # fmt: skip
+HOLDS = (INVALID_INPUT, DEADLINE_MISSED, STALE_INPUT, INTERNAL_ERROR)
+
+
+@dataclass
+class StepInfo:
+    """Diagnostics of one step.
+
+    Attributes:
+        status: one of the codes in STATUS_NAMES (0-2 as the QP solver; 3-6 are holds).
+        latency_s: wall time of the step [s].
+        iterations: QP Newton iterations (summed over SQP passes).
+        kkt_residual, max_violation: of the last QP (inf on a hold before the QP).
+        d: (R,) row distances [m] (env left, env right, self).
+        active: (R,) rows switched on.
+        slack: (R,) row values at dq (+inf if off).
+        n_points, n_kept: input points, and points left after the filter.
+        q_de: (14,) the IK solution [rad].
+        stages_s: wall time of each stage [s].
+        message: why a hold was returned ('' otherwise).
+    """
+
+    status: int = SOLVED
+    latency_s: float = 0.0
+    iterations: int = 0
+    kkt_residual: float = np.inf
+    max_violation: float = np.inf
+    d: np.ndarray | None = None
+    active: np.ndarray | None = None
+    slack: np.ndarray | None = None
+    n_points: int = 0
+    n_kept: int = 0
+    q_de: np.ndarray | None = None
+    stages_s: dict[str, float] = field(default_factory=dict)
+    message: str = ""
+
+    @property
+    def status_name(self) -> str:
+        return STATUS_NAMES[self.status]
+
+    @property
+    def hold(self) -> bool:
+        return self.status in HOLDS
+
+
+class _Hold(Exception):
+    def __init__(self, status: int, message: str):
+        super().__init__(message)
+        self.status = status
+
+
+def _array(x, name: str) -> np.ndarray:
+    try:
+        return np.asarray(x, np.float64)
+    except (TypeError, ValueError) as e:
+        raise _Hold(INVALID_INPUT, f"{name} is not a float array ({e})") from None
+
+
+def _targets(targets) -> tuple[np.ndarray, np.ndarray]:
+    """(2, 4, 4) TCP poses or a (pos (2, 3), rot (2, 3, 3)) pair -> pos, rot (finite)."""
+    if isinstance(targets, tuple | list) and len(targets) == 2:
+        pos, rot = _array(targets[0], "targets"), _array(targets[1], "targets")
+    else:
+        T = _array(targets, "targets")
+        if T.shape != (2, 4, 4):
+            raise _Hold(INVALID_INPUT, f"targets must be (2, 4, 4) poses, got {T.shape}")
+        pos, rot = T[:, :3, 3], T[:, :3, :3]
+    if pos.shape != (2, 3) or rot.shape != (2, 3, 3):
+        raise _Hold(INVALID_INPUT, f"targets must be (2, 3) and (2, 3, 3), got {pos.shape} "
+                                   f"and {rot.shape}")  # fmt: skip
+    if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(rot))):
+        raise _Hold(INVALID_INPUT, "targets are not finite")
+    return pos, rot
+
+
+class Controller:
+    """The exported safety-filter controller (module docstring).
+
+    Args:
+        bundle: a validated `Bundle` (see `from_bundle`).
+        candidates: None runs the env network on every filtered point (exactly the JAX
+            controller); an int c runs it on the c points nearest each link (exact capsule
+            distance), at most 9 c points per arm.
+        deadline_s: a step slower than this returns the hold command (default: the bundle's
+            control period).
+        max_age_s: an observation older than this (by its `stamp`) is stale.
+        params: override QP parameters (name -> value), e.g. for another control rate.
+        net_dtype: `float32` (default; the weights' own precision, twice as fast) or
+            `float64` for the networks' arithmetic; the rest is float64.
+        qp_solver: `dual_newton` (the JAX code's solver) or `slsqp`: SciPy SLSQP from dq = 0
+            with `slsqp_maxiter` iterations (the paper: 2) on the nonlinear barrier rows (see
+            `_slsqp`), the baseline of bench_realtime.py (imports scipy).
+    """
+
+    def __init__(self, bundle: Bundle, *, candidates: int | None = None,
+                 deadline_s: float | None = None, max_age_s: float | None = None,
+                 params: dict | None = None, net_dtype: str = "float32",
+                 qp_solver: str = "dual_newton", slsqp_maxiter: int = 2):  # fmt: skip
+        c = bundle.controller
+        self.bundle = bundle
+        self.chain = ArmChain.from_arrays(bundle.robot)
+        if net_dtype not in ("float32", "float64"):
+            raise ValueError(f"net_dtype must be float32 or float64, got {net_dtype!r}")
+        self.env_net = bundle.env_net.astype(net_dtype)
+        self.self_net = bundle.self_net.astype(net_dtype)
+        self.method, self.barrier, self.mode = c["method"], c["barrier"], c["mode"]
+        self.env_rows, self.self_rows = int(c["env_rows"]), int(c["self_rows"])
+        if self.self_rows != 1:
+            raise ValueError("the self network predicts one arm-arm distance: self_rows must be 1")
+        if not 1 <= self.env_rows <= 9:
+            raise ValueError(f"env_rows must be in [1, 9] links, got {self.env_rows}")
+        self.sqp_iters, self.solver_iters = int(c["sqp_iters"]), int(c["solver_iters"])
+        self.control_period_s = float(c["control_period_s"])
+        self.ik = {k: c["ik"][k] for k in ("iters", "damping", "step_clip", "rot_weight")}
+        self.r_cap = float(c["perception"]["r_cap"])
+        self.margin = float(c["perception"]["robot_margin"])
+        self.p = bundle.qp_params | {
+            k: np.asarray(v, np.float64) for k, v in (params or {}).items()
+        }
+        if candidates is not None and candidates < 1:
+            raise ValueError(f"candidates must be None or >= 1, got {candidates}")
+        self.candidates = candidates
+        if qp_solver not in ("dual_newton", "slsqp"):
+            raise ValueError(f"qp_solver must be dual_newton or slsqp, got {qp_solver!r}")
+        self.qp_solver, self.slsqp_maxiter = qp_solver, int(slsqp_maxiter)
+        self.deadline_s = self.control_period_s if deadline_s is None else float(deadline_s)
+        self.max_age_s = max_age_s
+        r = bundle.robot
+        self.base_pos, self.base_rot = r["base_pos"], r["base_rot"]
+        # Capsule endpoints in the joint frame of their link (see kinematics.py).
+        frames = np.asarray(bundle.capsule_frame)
+        fa = self.chain.frame_in_joint[:, frames]  # (2, 12, 4, 4)
+        self.cap_frame = frames
+        self.cap_a = np.einsum("akxy,aky->akx", fa[..., :3, :3], r["capsule_a"]) + fa[..., :3, 3]
+        self.cap_b = np.einsum("akxy,aky->akx", fa[..., :3, :3], r["capsule_b"]) + fa[..., :3, 3]
+        self.cap_r_flat = r["capsule_radius"].reshape(-1, 1)
+        counts = np.bincount(frames, minlength=HAND + 1)
+        if np.any(np.diff(frames) < 0) or counts.min() < 1 or counts.max() > 2:
+            raise ValueError("capsules must be listed by frame, one or two per frame")
+        # Per-link minimum over the 24 capsules: min(d[first], d[second]) (second = first
+        # for one-capsule links).
+        first = np.searchsorted(frames, np.arange(HAND + 1))
+        second = np.searchsorted(frames, np.arange(HAND + 1), side="right") - 1
+        self.link_first = np.concatenate([first, first + len(frames)])
+        self.link_second = np.concatenate([second, second + len(frames)])
+        self.reset()
+
+    @classmethod
+    def from_bundle(cls, path: str | Path, **options) -> Controller:
+        """Loads and validates the bundle at `path` (raises `BundleError` naming the problem)."""
+        return cls(read_bundle(path), **options)
+
+    def reset(self, q_cmd: np.ndarray | None = None) -> None:
+        """Forgets the warm starts (IK at q_cmd, or at the next measured q; QP multipliers)."""
+        self._q_cmd = None if q_cmd is None else np.asarray(q_cmd, np.float64).copy()
+        self._y = np.zeros(2 * self.env_rows + self.self_rows)
+
+    # ---- the step ----------------------------------------------------------------------------
+
+    def step(self, q, points, targets, *, stamp: float | None = None):
+        """One control step: (dq (14,) [rad per period], StepInfo). Never raises.
+
+        Args:
+            q: (14,) measured joints [rad].
+            points: (N, 3) camera points, world frame [m] (N may be 0; non-finite rows are
+                dropped).
+            targets: (2, 4, 4) TCP target poses world <- TCP, or (pos (2, 3), rot (2, 3, 3)).
+            stamp: `time.monotonic()` when the observation was taken (staleness check).
+        """
+        t0 = time.perf_counter()
+        info = StepInfo()
+        try:
+            dq = self._step(q, points, targets, stamp, info, t0)
+        except _Hold as h:
+            dq, info.status, info.message = np.zeros(14), h.status, str(h)
+        except Exception as e:  # never raise inside the control loop
+            dq, info.status = np.zeros(14), INTERNAL_ERROR
+            info.message = f"{type(e).__name__}: {e}"
+        info.latency_s = time.perf_counter() - t0
+        if not info.hold and info.latency_s > self.deadline_s:
+            dq, info.status = np.zeros(14), DEADLINE_MISSED
+            info.message = (
+                f"step took {1e3 * info.latency_s:.2f} ms > {1e3 * self.deadline_s:.2f} ms"
+            )
+        if info.hold:
+            self._y[:] = 0.0
+        q_arr = np.asarray(q, np.float64) if np.shape(q) == (14,) else None
+        if q_arr is not None and np.all(np.isfinite(q_arr)):
+            self._q_cmd = q_arr + dq
+        return dq, info
+
+    def _step(self, q, points, targets, stamp, info: StepInfo, t0: float) -> np.ndarray:
+        q = _array(q, "q")
+        if q.shape != (14,) or not np.all(np.isfinite(q)):
+            raise _Hold(INVALID_INPUT, f"q must be 14 finite joint angles, got shape {q.shape}")
+        if stamp is not None and self.max_age_s is not None:
+            age = time.monotonic() - stamp
+            if not age <= self.max_age_s:
+                raise _Hold(STALE_INPUT, f"observation is {age:.3f} s old (> {self.max_age_s} s)")
+        target_pos, target_rot = _targets(targets)
+        pts = _array(points, "points")
+        if pts.ndim != 2 or pts.shape[1] != 3:
+            raise _Hold(INVALID_INPUT, f"points must be (N, 3), got {pts.shape}")
+        info.n_points = pts.shape[0]
+        stages = info.stages_s
+        clock = time.perf_counter
+
+        t = clock()
+        q_init = q if self._q_cmd is None else self._q_cmd
+        q_de = ik_dls(self.chain, q_init, target_pos, target_rot, **self.ik)
+        info.q_de = q_de
+        stages["ik"] = clock() - t
+
+        t = clock()
+        S = self.chain.frames(q)
+        kept, d_caps = self._filter(S, pts)
+        info.n_kept = kept.shape[0]
+        stages["filter"] = clock() - t
+
+        t = clock()
+        d, grad = self._distances(q, kept, d_caps)
+        stages["distance"] = clock() - t
+
+        t = clock()
+        _, jac, err = pose_error(self.chain, S, target_pos, target_rot)
+        p = self.p
+        dq_task = damped_pinv_apply(jac, float(p["pinv_damping"]), p["task_gain"] * err)
+        dq_task = np.clip(dq_task.reshape(-1), -p["task_clip"], p["task_clip"])
+        h = p["alpha"] + p["beta"] + 2.0 * p["q_diag"]
+        g = -p["alpha"] * dq_task + p["beta"] * (q - q_de)
+        lo = np.maximum(self.chain.q_min - q, p["dq_min"])
+        hi = np.minimum(self.chain.q_max - q, p["dq_max"])
+        lo, hi = np.minimum(lo, p["dq_max"]), np.maximum(hi, p["dq_min"])
+        A, b, on = self._rows(d, grad)
+        if self.qp_solver == "slsqp":
+            sol = self._slsqp(h, g, A, b, lo, hi, on, q, kept, d_caps)
+        else:
+            sol = qp.solve_box_qp(h, g, A, b, lo, hi, on, max_iter=self.solver_iters,
+                                  y_init=self._y)  # fmt: skip
+        iterations = sol.iterations
+        if self.method == "log_barrier_qp" and self.mode == "sqp":
+            for _ in range(self.sqp_iters - 1):
+                d_k, grad_k = self._distances(q + sol.x, kept, d_caps)
+                A_k, b_k, _ = self._rows(d_k, grad_k)
+                b_k = np.where(on, b_k + A_k @ sol.x, 0.0)
+                sol = qp.solve_box_qp(h, g, A_k, b_k, lo, hi, on, max_iter=self.solver_iters,
+                                      y_init=sol.y)  # fmt: skip
+                iterations += sol.iterations
+        stages["qp"] = clock() - t
+        if not (np.all(np.isfinite(grad)) and np.all(np.isfinite(dq_task))
+                and np.all(np.isfinite(q_de)) and not np.any(np.isnan(d))):  # fmt: skip
+            raise _Hold(INVALID_INPUT, "non-finite distance gradient or task term")
+        info.status, info.iterations = sol.status, iterations
+        info.kkt_residual, info.max_violation = sol.kkt_residual, sol.max_violation
+        info.d, info.active = d, on
+        info.slack = np.where(on, A @ sol.x - b, np.inf)
+        self._y = sol.y
+        return sol.x
+
+    # ---- stages ------------------------------------------------------------------------------
+
+    def _capsules(self, S):
+        """World capsule endpoints a, b (2, 12, 3) at joint frames S."""
+        F = S[:, self.cap_frame]
+        rot, pos = F[..., :3, :3], F[..., :3, 3]
+        a = (rot @ self.cap_a[..., None])[..., 0] + pos
+        b = (rot @ self.cap_b[..., None])[..., 0] + pos
+        return a, b
+
+    def _filter(self, S, pts):
+        """The paper's point filter at joint frames S.
+
+        Returns the kept points (K, 3) and their exact signed distances (24, K) [m] to the
+        capsules (left 12, right 12), which the candidate selection reuses."""
+        seg_a, seg_b = self.chain.vicinity_segments(S, self.chain.tcp_pose(S))
+        # Zero-length segments (coinciding anchors) lie inside their neighbours' capsules.
+        seg = np.linalg.norm(seg_b - seg_a, axis=-1).reshape(-1) > 0
+        seg_a, seg_b = seg_a.reshape(-1, 3)[seg], seg_b.reshape(-1, 3)[seg]
+        lo, hi = bounding_box(seg_a, seg_b, self.r_cap)
+        P = pts.T
+        P = P[:, in_box(P, lo, hi)]  # NaN compares False: non-finite points go here
+        X = point_features(P)
+        near = Segments.of(seg_a, seg_b).sq_distances(X).min(axis=0, initial=np.inf)
+        keep = near <= self.r_cap**2
+        P, X = P[:, keep], X[:, keep]
+        a, b = self._capsules(S)
+        d = np.sqrt(Segments.of(a, b).sq_distances(X)) - self.cap_r_flat
+        off = d.min(axis=0, initial=np.inf) >= self.margin
+        return P[:, off].T, d[:, off]
+
+    def _candidates(self, d_caps):
+        """Per arm, the indices of the `candidates` points nearest each link (exact)."""
+        per_link = d_caps[self.link_first]  # (18, K): links of the left arm, then the right
+        np.minimum(per_link, d_caps[self.link_second], out=per_link)
+        n = per_link.shape[1]
+        if n <= self.candidates:
+            return [np.arange(n)] * 2
+        rows = np.arange(per_link.shape[0])
+        picked = []
+        for _ in range(self.candidates):  # c argmin passes beat a partition for small c
+            j = np.argmin(per_link, axis=1)
+            picked.append(j)
+            per_link[rows, j] = np.inf
+        picked = np.stack(picked, 1)  # (18, c)
+        return [np.unique(picked[:9]), np.unique(picked[9:])]
+
+    def _distances(self, q, kept, d_caps):
+        """Row distances (R,) and gradients (R, 14) in row order (env left, env right, self)."""
+        k = self.env_rows
+        grad = np.zeros((2 * k + 1, 14))
+        d = np.full(2 * k + 1, np.inf)
+        if self.candidates is None:
+            index = [np.arange(kept.shape[0])] * 2
+        else:
+            index = self._candidates(d_caps)
+        local = [(kept[i] - self.base_pos[arm]) @ self.base_rot[arm] for arm, i in enumerate(index)]
+        owner = np.repeat([0, 1], [len(i) for i in index])
+        if owner.size:
+            out, cache = self.env_net.forward(q.reshape(2, 7), np.concatenate(local), owner)
+            rows, outs, slots = [], [], []
+            start = 0
+            for arm, i in enumerate(index):
+                if len(i) == 0:
+                    continue
+                block = out[start : start + len(i)]  # (P_arm, 9)
+                idx = np.argmin(block, axis=0)
+                d_link = block[idx, np.arange(block.shape[1])]
+                links = np.argsort(d_link, kind="stable")[:k]
+                d[k * arm : k * arm + k] = d_link[links]
+                rows.append(start + idx[links])
+                outs.append(links)
+                slots.append(arm)
+                start += len(i)
+            g = self.env_net.grad_q(cache, np.concatenate(rows), np.concatenate(outs))
+            for j, arm in enumerate(slots):
+                grad[k * arm : k * arm + k, 7 * arm : 7 * arm + 7] = g[k * j : k * j + k]
+        d[2 * k], grad[2 * k] = self.self_net.value_and_grad(q)
+        return d, grad
+
+    def _slsqp(self, h, g, A, b, lo, hi, on, q, kept, d_caps) -> qp.QPResult:
+        """The step's problem by SciPy SLSQP from dq = 0, as the paper solved it: for the
+        log barrier the nonlinear rows ln(d(q + dq) / threshold) >= 0, every evaluation
+        running the networks at q + dq (cbf_qp keeps its linear rows)."""
+        from scipy.optimize import minimize
+
+        if self.method == "log_barrier_qp":
+            threshold = self._thresholds()[on]
+            cache: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
+
+            def rows(x):
+                key = x.tobytes()
+                if key not in cache:
+                    d, grad = self._distances(q + x, kept, d_caps)
+                    d_safe = np.maximum(np.where(np.isfinite(d), d, 1.0), self.p["d_floor"])[on]
+                    cache.clear()
+                    cache[key] = (np.log(d_safe / threshold), grad[on] / d_safe[:, None])
+                return cache[key]
+
+            fun, jac = (lambda x: rows(x)[0]), (lambda x: rows(x)[1])
+        else:
+            A_on, b_on = A[on], b[on]
+            fun, jac = (lambda x: A_on @ x - b_on), (lambda x: A_on)
+        cons = [{"type": "ineq", "fun": fun, "jac": jac}] if on.any() else []
+        res = minimize(lambda x: 0.5 * x @ (h * x) + g @ x, np.clip(0.0, lo, hi),
+                       jac=lambda x: h * x + g, bounds=list(zip(lo, hi, strict=True)),
+                       constraints=cons, method="SLSQP",
+                       options={"maxiter": self.slsqp_maxiter, "ftol": 1e-10})  # fmt: skip
+        x = np.clip(res.x, lo, hi)
+        viol = float(np.max(np.maximum(b[on] - A[on] @ x, 0.0), initial=0.0))
+        status = SOLVED if res.success else MAX_ITER
+        return qp.QPResult(x, np.zeros_like(b), status, int(res.nit), np.nan, viol)
+
+    def _thresholds(self) -> np.ndarray:
+        n_env = 2 * self.env_rows
+        return np.concatenate([np.full(n_env, self.p["lambda_env"]), [self.p["mu_self"]]])
+
+    def _rows(self, d, grad):
+        """Rows (A, b, on) of the method, as `control.problem.barrier_rows` / `cbf_rows`."""
+        p, n_env = self.p, 2 * self.env_rows
+        threshold = self._thresholds()
+        activation = np.concatenate([np.full(n_env, p["activation_env"]), [p["activation_self"]]])
+        finite = np.isfinite(d)
+        on = finite & (d < activation)
+        if self.method == "cbf_qp":
+            return grad, np.where(on, -p["cbf_k"] * (d - threshold), 0.0), on
+        d_safe = np.maximum(np.where(finite, d, 1.0), p["d_floor"])
+        b = -np.log(d_safe / threshold)
+        A = grad / d_safe[:, None] if self.barrier == "log" else grad
+        return A, np.where(on, b, 0.0), on

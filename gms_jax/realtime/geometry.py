@@ -1,0 +1,84 @@
+"""Point-to-segment and point-to-capsule distances for many points at once, in numpy.
+
+One point against one segment is the formula of `gms_jax.geometry.point_segment_distance`
+(closest parameter t = clip((p - a) . d / |d|^2, 0, 1), t = 0 for a zero-length segment),
+arranged so that the S x N work is one matrix product and a few elementwise passes:
+with the point features X = [p, |p|^2, 1] (5,),
+
+    |p - a|^2   = [-2 a, 1, |a|^2] . X,        (p - a) . d = [d, 0, -a . d] . X,
+    |p - a - t d|^2 = |p - a|^2 - t (2 (p - a) . d - t |d|^2).
+
+Arrays are laid out (segments, points) so reductions over the segments run along the leading
+axis (contiguous, vectorised). In float64 the expansion costs ~1e-16 m^2 of cancellation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+_FLOOR = np.sqrt(np.finfo(np.float64).tiny)  # zero-length threshold of the JAX primitive
+
+
+def point_features(points_t: np.ndarray) -> np.ndarray:
+    """(5, N) features [p, |p|^2, 1] of points given transposed, (3, N)."""
+    X = np.empty((5, points_t.shape[1]))
+    X[:3] = points_t
+    x, y, z = points_t
+    X[3] = x * x + y * y + z * z
+    X[4] = 1.0
+    return X
+
+
+@dataclass(frozen=True)
+class Segments:
+    """S segments prepared for `sq_distances`."""
+
+    coeffs: np.ndarray  # (2S, 5): rows of |p - a|^2, then of (p - a) . d
+    dd: np.ndarray  # (S, 1) |d|^2
+    inv_dd: np.ndarray  # (S, 1) 1 / |d|^2, 0 for zero length
+
+    @classmethod
+    def of(cls, a: np.ndarray, b: np.ndarray) -> Segments:
+        """From endpoints a, b (..., 3)."""
+        a, b = a.reshape(-1, 3), b.reshape(-1, 3)
+        d = b - a
+        s = a.shape[0]
+        dd = np.einsum("sx,sx->s", d, d)
+        coeffs = np.zeros((2 * s, 5))
+        coeffs[:s, :3] = -2.0 * a
+        coeffs[:s, 3] = 1.0
+        coeffs[:s, 4] = np.einsum("sx,sx->s", a, a)
+        coeffs[s:, :3] = d
+        coeffs[s:, 4] = -np.einsum("sx,sx->s", a, d)
+        ok = dd > _FLOOR
+        inv = np.where(ok, 1.0 / np.where(ok, dd, 1.0), 0.0)
+        return cls(coeffs, dd[:, None], inv[:, None])
+
+    def sq_distances(self, X: np.ndarray) -> np.ndarray:
+        """Squared distances (S, N) [m^2] to the points with features X (5, N)."""
+        s = self.dd.shape[0]
+        Y = self.coeffs @ X
+        pp, pad = Y[:s], Y[s:]
+        t = np.minimum(np.maximum(pad * self.inv_dd, 0.0), 1.0)
+        sq = pp - t * (2.0 * pad - t * self.dd)
+        return np.maximum(sq, 0.0, out=sq)
+
+
+def point_capsule_distance(points, a, b, radius) -> np.ndarray:
+    """Signed distances (N, S) [m] from points (N, 3) to capsules a, b (S, 3), radius (S,)."""
+    X = point_features(np.ascontiguousarray(points.T))
+    return (np.sqrt(Segments.of(a, b).sq_distances(X)) - radius[:, None]).T
+
+
+def in_box(points_t: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """(N,) bool: finite points (3, N) inside the box [lo, hi] (3,) each."""
+    x, y, z = points_t
+    return (x >= lo[0]) & (x <= hi[0]) & (y >= lo[1]) & (y <= hi[1]) & (z >= lo[2]) & (z <= hi[2])
+
+
+def bounding_box(a: np.ndarray, b: np.ndarray, margin: float) -> tuple[np.ndarray, np.ndarray]:
+    """Axis-aligned box (lo, hi) (3,) containing every point within `margin` of the segments."""
+    ends = np.concatenate([a.reshape(-1, 3), b.reshape(-1, 3)])
+    return ends.min(axis=0) - margin, ends.max(axis=0) + margin

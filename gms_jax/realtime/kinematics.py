@@ -1,0 +1,179 @@
+"""Forward kinematics, TCP Jacobians and IK of the dual arm in numpy (the real-time path).
+
+The same chain as `gms_jax.robot.kinematics` (frame = parent * offset, then the hinge turns the
+frame about its anchor by q - q_ref), rewritten for latency: both arms are one (2, ...) batch,
+and each joint is one 4 x 4 product. Frame i is kept at its hinge anchor, turned so that the
+hinge axis is its z axis ("joint frame" S_i = T_i Tr(anchor_i) U_i, with U_i e_z = axis_i):
+
+    S_i = S_{i-1} C_i Rz(q_i - q_ref_i),   C_i = U_{i-1}^T Tr(-anchor_{i-1}) B_i Tr(anchor_i) U_i,
+
+so a joint's world axis is column 2 of S_i, its anchor S_i's origin, Rz needs only a sine and a
+cosine, and everything fixed to frame i (capsules, the TCP) is stored in joint-frame
+coordinates. Frame 0 is link0 and frame 8 the hand (no joint: U = I, no anchor).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+N_ARM = 7
+N_FRAMES = 9
+HAND = 8
+
+
+def _homogeneous(rot: np.ndarray, pos: np.ndarray) -> np.ndarray:
+    T = np.zeros((*rot.shape[:-2], 4, 4))
+    T[..., :3, :3] = rot
+    T[..., :3, 3] = pos
+    T[..., 3, 3] = 1.0
+    return T
+
+
+def _translation(p: np.ndarray) -> np.ndarray:
+    return _homogeneous(np.broadcast_to(np.eye(3), (*p.shape[:-1], 3, 3)), p)
+
+
+def _z_to(axis: np.ndarray) -> np.ndarray:
+    """Rotations (..., 3, 3) whose z column is the unit `axis` (..., 3)."""
+    z = axis / np.linalg.norm(axis, axis=-1, keepdims=True)
+    helper = np.where(np.abs(z[..., :1]) < 0.9, [1.0, 0.0, 0.0], [0.0, 1.0, 0.0])
+    x = np.cross(helper, z)
+    x /= np.linalg.norm(x, axis=-1, keepdims=True)
+    return np.stack([x, np.cross(z, x), z], axis=-1)
+
+
+@dataclass(frozen=True)
+class ArmChain:
+    """Precomputed chain of both arms (leading axis 2 = left, right), from a bundle's robot.
+
+    Attributes:
+        base: (2, 4, 4) world <- link0 (= S_0).
+        links: (2, 8, 4, 4) C_1..C_7 and C_8 = U_7^T Tr(-anchor_7) B_hand.
+        q_ref: (2, 7) joint angle of zero rotation [rad].
+        frame_in_joint: (2, 9, 4, 4) joint frame i <- frame i, U_i^T Tr(-anchor_i) (identity
+            for link0 and the hand): frame i's pose is S_i @ frame_in_joint[i].
+        tcp: (2, 4, 4) hand <- TCP.
+        q_min, q_max: (14,) joint limits [rad].
+    """
+
+    base: np.ndarray
+    links: np.ndarray
+    q_ref: np.ndarray
+    frame_in_joint: np.ndarray
+    tcp: np.ndarray
+    q_min: np.ndarray
+    q_max: np.ndarray
+
+    @classmethod
+    def from_arrays(cls, r: dict[str, np.ndarray]) -> ArmChain:
+        """From the robot arrays of a bundle (names as `gms_jax.robot.ArmModel`, leading 2)."""
+        anchor = r["joint_anchor"]  # (2, 7, 3)
+        body = _homogeneous(r["body_rot"], r["body_pos"])  # (2, 8, 4, 4)
+        zeros = np.zeros((2, 1, 3))
+        eye = np.broadcast_to(np.eye(3), (2, 1, 3, 3))
+        U = _homogeneous(np.concatenate([eye, _z_to(r["joint_axis"]), eye], 1), np.zeros((2, 9, 3)))
+        Ut = U.transpose(0, 1, 3, 2)
+        A = _translation(np.concatenate([zeros, anchor, zeros], 1))  # (2, 9, 4, 4)
+        A_inv = _translation(-np.concatenate([zeros, anchor, zeros], 1))
+        links = Ut[:, :-1] @ A_inv[:, :-1] @ body @ A[:, 1:] @ U[:, 1:]
+        return cls(
+            base=_homogeneous(r["base_rot"], r["base_pos"]), links=links, q_ref=r["q_ref"],
+            frame_in_joint=Ut @ A_inv, tcp=_homogeneous(r["tcp_rot"], r["tcp_pos"]),
+            q_min=r["q_min"].reshape(-1), q_max=r["q_max"].reshape(-1),
+        )  # fmt: skip
+
+    def frames(self, q: np.ndarray) -> np.ndarray:
+        """Joint frames S (2, 9, 4, 4) world <- joint frame i at q (14,) [rad]."""
+        theta = q.reshape(2, N_ARM) - self.q_ref
+        c, s = np.cos(theta)[..., None], np.sin(theta)[..., None]
+        C = self.links[:, :N_ARM]
+        step = C.copy()  # C_i Rz: only columns 0 and 1 change
+        step[..., 0] = C[..., 0] * c + C[..., 1] * s
+        step[..., 1] = C[..., 1] * c - C[..., 0] * s
+        S = np.empty((2, N_FRAMES, 4, 4))
+        S[:, 0] = self.base
+        for i in range(N_ARM):
+            np.matmul(S[:, i], step[:, i], out=S[:, i + 1])
+        np.matmul(S[:, N_ARM], self.links[:, N_ARM], out=S[:, HAND])
+        return S
+
+    def tcp_pose(self, S: np.ndarray) -> np.ndarray:
+        """(2, 4, 4) world <- TCP."""
+        return S[:, HAND] @ self.tcp
+
+    def tcp_jacobian(self, S: np.ndarray, tcp: np.ndarray) -> np.ndarray:
+        """Geometric TCP Jacobians (2, 6, 7): rows [linear; angular], as `arm_jacobian`."""
+        axes = S[:, 1 : N_ARM + 1, :3, 2]  # (2, 7, 3)
+        r = tcp[:, None, :3, 3] - S[:, 1 : N_ARM + 1, :3, 3]
+        jac = np.empty((2, 6, N_ARM))
+        ax, ay, az = axes[..., 0], axes[..., 1], axes[..., 2]
+        rx, ry, rz = r[..., 0], r[..., 1], r[..., 2]
+        jac[:, 0] = ay * rz - az * ry
+        jac[:, 1] = az * rx - ax * rz
+        jac[:, 2] = ax * ry - ay * rx
+        jac[:, 3:] = axes.transpose(0, 2, 1)
+        return jac
+
+    def vicinity_segments(self, S: np.ndarray, tcp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Segments between adjacent joint centres (base, 7 anchors, TCP): a, b (2, 8, 3)."""
+        centres = np.concatenate([S[:, : N_ARM + 1, :3, 3], tcp[:, None, :3, 3]], 1)
+        return centres[:, :-1], centres[:, 1:]
+
+
+def rotation_error(r_target: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """Axis-angle vectors (2, 3) of r_target r^T, per arm (as `robot.spatial.rotation_error`)."""
+    e = r_target @ r.transpose(0, 2, 1)
+    vee = 0.5 * (e[:, _VEE_A, _VEE_B] - e[:, _VEE_B, _VEE_A])
+    s = np.sqrt(np.einsum("ax,ax->a", vee, vee))
+    c = np.minimum(np.maximum(0.5 * (np.einsum("aii->a", e) - 1.0), -1.0), 1.0)
+    angle = np.arctan2(s, c)
+    small = s > 1e-9
+    out = vee * np.where(small, angle / np.where(small, s, 1.0), 1.0)[:, None]
+    if (c < 0).any():  # past pi/2: the axis from the symmetric part
+        for a in np.flatnonzero(c < 0):
+            outer = 0.5 * (e[a] + e[a].T) - c[a] * np.eye(3)
+            i = int(np.argmax(np.diag(outer)))
+            col = outer[:, i] / np.sqrt(max(outer[i, i] * (1.0 - c[a]), np.finfo(float).tiny))
+            out[a] = angle[a] * (-col if col @ vee[a] < 0 else col)
+    return out
+
+
+_VEE_A, _VEE_B = np.array([2, 0, 1]), np.array([1, 2, 0])  # vee(E - E^T) / 2 index pairs
+
+
+def damped_pinv_apply(jac: np.ndarray, damping: float, v: np.ndarray) -> np.ndarray:
+    """J^T (J J^T + damping^2 I)^-1 v for stacked (2, 6, 7) J and (2, 6) v -> (2, 7)."""
+    gram = jac @ jac.transpose(0, 2, 1)
+    gram += damping**2 * _EYE6
+    return (np.linalg.solve(gram, v[..., None]).transpose(0, 2, 1) @ jac)[:, 0]
+
+
+_EYE6 = np.eye(6)
+
+
+def pose_error(chain: ArmChain, S, target_pos, target_rot):
+    """TCP pose, Jacobian and the error [p* - p; rot error] (2, 6) at anchor frames S."""
+    tcp = chain.tcp_pose(S)
+    jac = chain.tcp_jacobian(S, tcp)
+    err = np.empty((2, 6))
+    err[:, :3] = target_pos - tcp[:, :3, 3]
+    err[:, 3:] = rotation_error(target_rot, tcp[:, :3, :3])
+    return tcp, jac, err
+
+
+def ik_dls(chain: ArmChain, q_init, target_pos, target_rot, *, iters, damping, step_clip,
+           rot_weight) -> np.ndarray:  # fmt: skip
+    """Damped-least-squares IK of both TCPs, as `gms_jax.robot.ik.ik_dls`; returns q (14,)."""
+    lo, hi = chain.q_min, chain.q_max
+    q = np.minimum(np.maximum(q_init, lo), hi)
+    w = np.array([1.0, 1.0, 1.0, rot_weight, rot_weight, rot_weight])
+    wj = w[:, None]
+    tiny = np.finfo(float).tiny
+    for _ in range(iters):
+        _, jac, err = pose_error(chain, chain.frames(q), target_pos, target_rot)
+        dq = damped_pinv_apply(wj * jac, damping, w * err)
+        dq *= np.minimum(1.0, step_clip / np.maximum(np.abs(dq).max(-1, keepdims=True), tiny))
+        q = np.minimum(np.maximum(q + dq.reshape(-1), lo), hi)
+    return q

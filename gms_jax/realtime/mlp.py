@@ -1,0 +1,164 @@
+"""The distance networks in numpy: forward over many points, backward to the joints.
+
+Same function as `gms_jax.distance.nets.DistanceMLP`: joint features x = 2 (q - lo) / (hi - lo)
+- 1 (and, with `sincos`, [x, sin q, cos q]), for the env network concatenated with a point in
+the arm's base frame, then Dense layers with the activation and a linear output layer.
+
+The first layer of the env network is split into its joint rows and its point rows: the joint
+part (features @ W_q + b) is one vector per arm and step, the point part one (P, 3) x (3, H)
+product, so a step costs what P points through the hidden layers cost. `grad_q` backpropagates
+chosen outputs at chosen points to the joint angles (the QP's row gradients).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+from dataclasses import dataclass
+
+import numpy as np
+
+_SQRT_2_OVER_PI = np.sqrt(2.0 / np.pi)
+
+
+def _sigmoid(x):
+    return 0.5 * (1.0 + np.tanh(0.5 * x))
+
+
+def _act(name: str, x: np.ndarray) -> np.ndarray:
+    """Activation (flax.linen's definitions)."""
+    if name == "silu":
+        return x * _sigmoid(x)
+    if name == "relu":
+        return np.maximum(x, 0.0)
+    if name == "leaky_relu":
+        return np.where(x >= 0, x, 0.01 * x)
+    if name == "tanh":
+        return np.tanh(x)
+    if name == "softplus":
+        return np.logaddexp(x, 0.0)
+    if name == "gelu":  # the tanh approximation (flax's default)
+        return 0.5 * x * (1.0 + np.tanh(_SQRT_2_OVER_PI * (x + 0.044715 * x**3)))
+    raise ValueError(f"unknown activation {name!r}")
+
+
+def _act_grad(name: str, x: np.ndarray) -> np.ndarray:
+    """Derivative of `_act` at x."""
+    if name == "silu":
+        s = _sigmoid(x)
+        return s * (1.0 + x * (1.0 - s))
+    if name == "relu":
+        return (x > 0).astype(x.dtype)
+    if name == "leaky_relu":
+        return np.where(x >= 0, 1.0, 0.01)
+    if name == "tanh":
+        t = np.tanh(x)
+        return 1.0 - t * t
+    if name == "softplus":
+        return _sigmoid(x)
+    if name == "gelu":
+        t = np.tanh(_SQRT_2_OVER_PI * (x + 0.044715 * x**3))
+        du = _SQRT_2_OVER_PI * (1.0 + 3 * 0.044715 * x * x)
+        return 0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * du
+    raise ValueError(f"unknown activation {name!r}")
+
+
+@dataclass(frozen=True, eq=False)
+class NumpyMLP:
+    """A distance network from its bundle entry.
+
+    Attributes:
+        kind: `env` or `self`.
+        features: `raw` or `sincos`.
+        activation: activation name.
+        q_lo, q_hi: (n,) joint normalisation bounds [rad].
+        kernels, biases: per Dense layer, (in, out) and (out,).
+    """
+
+    kind: str
+    features: str
+    activation: str
+    q_lo: np.ndarray
+    q_hi: np.ndarray
+    kernels: tuple[np.ndarray, ...]
+    biases: tuple[np.ndarray, ...]
+
+    @property
+    def n_joints(self) -> int:
+        return self.q_lo.shape[0]
+
+    @property
+    def n_features(self) -> int:
+        return self.n_joints * (3 if self.features == "sincos" else 1)
+
+    def _features(self, q: np.ndarray) -> np.ndarray:
+        """(B, n) joints -> (B, n_features)."""
+        x = 2.0 * (q - self.q_lo) / (self.q_hi - self.q_lo) - 1.0
+        if self.features == "sincos":
+            return np.concatenate([x, np.sin(q), np.cos(q)], axis=-1)
+        return x
+
+    def _feature_grad(self, q: np.ndarray, g: np.ndarray) -> np.ndarray:
+        """Chain rule through the features: g (k, n_features) at q (k, n) -> (k, n)."""
+        n = self.n_joints
+        out = g[:, :n] * (2.0 / (self.q_hi - self.q_lo))
+        if self.features == "sincos":
+            out += g[:, n : 2 * n] * np.cos(q) - g[:, 2 * n :] * np.sin(q)
+        return out
+
+    def astype(self, dtype) -> NumpyMLP:
+        """The same network computing in `dtype` (float32 halves the cost of a step; the
+        weights are trained in float32)."""
+        cast = lambda xs: tuple(np.asarray(x, dtype) for x in xs)  # noqa: E731
+        return dataclasses.replace(self, kernels=cast(self.kernels), biases=cast(self.biases))
+
+    @functools.cached_property
+    def _backward_kernels(self) -> tuple[np.ndarray, ...]:
+        """Transposed kernels, contiguous (the first one cut to the joint-feature rows)."""
+        ks = [self.kernels[0][: self.n_features], *self.kernels[1:]]
+        return tuple(np.ascontiguousarray(k.T) for k in ks)
+
+    @property
+    def dtype(self):
+        return self.kernels[0].dtype
+
+    def forward(self, q: np.ndarray, points: np.ndarray | None = None, owner=None):
+        """Outputs and the cache for `grad_q`.
+
+        Args:
+            q: (B, n_joints) joint angles [rad] (B = 2 arms for env, 1 for self).
+            points: env only, (P, 3) in the base frame of arm owner[j] [m].
+            owner: env only, (P,) int index into q of each point.
+
+        Returns:
+            (P, 9) for env or (B, 1) for self, and the cache (pre-activations).
+        """
+        f = self._features(q).astype(self.dtype)
+        w0, b0 = self.kernels[0], self.biases[0]
+        nf = self.n_features
+        pre = f @ w0[:nf] + b0
+        if points is not None:
+            pre = pre[owner] + points.astype(self.dtype) @ w0[nf:]
+        pres = [pre]
+        h = _act(self.activation, pre)
+        for w, b in zip(self.kernels[1:-1], self.biases[1:-1], strict=True):
+            pre = h @ w + b
+            pres.append(pre)
+            h = _act(self.activation, pre)
+        q_rows = q if points is None else q[owner]
+        return h @ self.kernels[-1] + self.biases[-1], (q_rows, pres)
+
+    def grad_q(self, cache, rows: np.ndarray, outputs: np.ndarray) -> np.ndarray:
+        """d output[rows[j], outputs[j]] / dq (of the row's own joints) for each j: (k, n)."""
+        q_rows, pres = cache
+        back = self._backward_kernels
+        g = back[-1][outputs]  # (k, H)
+        for i in range(len(pres) - 1, -1, -1):
+            g = g * _act_grad(self.activation, pres[i][rows])
+            g = g @ back[i]
+        return self._feature_grad(q_rows[rows], g.astype(np.float64))
+
+    def value_and_grad(self, q: np.ndarray) -> tuple[float, np.ndarray]:
+        """Output 0 and its gradient (n_joints,) at q (n_joints,), for the self network."""
+        out, cache = self.forward(q[None])
+        return float(out[0, 0]), self.grad_q(cache, np.array([0]), np.array([0]))[0]

@@ -1,0 +1,275 @@
+"""Export bundle and the numpy real-time controller: round trip, tampering, holds, parity."""
+
+import json
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from gms_jax import constants as C
+from gms_jax.control import Controller as JaxController
+from gms_jax.control import Observation, QPParams
+from gms_jax.distance import LearnedDistance, NetConfig, make_net, save_checkpoint
+from gms_jax.export import ExportConfig, export_bundle
+from gms_jax.perception.cloud import remove_robot_points, vicinity_mask
+from gms_jax.realtime import (
+    DEADLINE_MISSED,
+    INVALID_INPUT,
+    STALE_INPUT,
+    BundleError,
+    Controller,
+    read_bundle,
+)
+from gms_jax.realtime.mlp import NumpyMLP
+from gms_jax.robot import geometry_hash, tcp_pose
+from gms_jax.robot.ik import ik_dls
+
+N_POINTS = 128
+
+
+def _checkpoint(path, robot, kind, hidden, activation, seed):
+    cfg = NetConfig(kind=kind, hidden=hidden, activation=activation)
+    lo, hi = np.asarray(robot.q_min), np.asarray(robot.q_max)
+    net = make_net(cfg, lo[:7] if kind == "env" else lo, hi[:7] if kind == "env" else hi)
+    q = jnp.zeros(cfg.n_joints, jnp.float32)
+    params = net.init(
+        jax.random.PRNGKey(seed), q, jnp.zeros(3, jnp.float32) if kind == "env" else None
+    )
+    save_checkpoint(path, net, params, geometry_hash=geometry_hash(robot))
+    return path
+
+
+@pytest.fixture(scope="session")
+def checkpoints(tmp_path_factory, robot):
+    root = tmp_path_factory.mktemp("ckpt")
+    env = _checkpoint(root / "env", robot, "env", (32, 32), "silu", 1)
+    self_ = _checkpoint(root / "self", robot, "self", (32, 32), "silu", 2)
+    return env, self_
+
+
+@pytest.fixture(scope="session")
+def bundle(tmp_path_factory, robot, checkpoints):
+    out = tmp_path_factory.mktemp("bundle") / "b"
+    export_bundle(out, *checkpoints, QPParams.create(), ExportConfig())
+    return out
+
+
+def test_bundle_round_trip(bundle, checkpoints, robot):
+    b = read_bundle(bundle)
+    m = b.manifest
+    assert m["schema"] == "gms_jax.bundle/1" and m["controller"]["env_rows"] == 3
+    assert m["qp_params"]["lambda_env"] == pytest.approx(0.1)
+    assert m["robot"]["geometry_hash"] == geometry_hash(robot)
+    from safetensors.numpy import load_file
+
+    stored = load_file(str(checkpoints[0] / "params.safetensors"))
+    np.testing.assert_array_equal(b.env_net.kernels[1], stored["params/Dense_1/kernel"])
+    for kind in ("env", "self"):
+        assert m["networks"][kind]["onnx_max_abs_diff_vs_flax"] < 1e-5
+    rt = Controller.from_bundle(bundle)
+    np.testing.assert_allclose(rt.chain.q_min, np.asarray(robot.q_min))
+
+
+def test_onnx_matches_flax(bundle, checkpoints):
+    import onnxruntime as ort
+
+    from gms_jax.distance import load_checkpoint
+
+    rng = np.random.default_rng(3)
+    for kind, ckpt in zip(("env", "self"), checkpoints, strict=True):
+        c = load_checkpoint(ckpt)
+        sess = ort.InferenceSession(
+            str(bundle / f"{kind}.onnx"), providers=["CPUExecutionProvider"]
+        )
+        q = rng.uniform(-2, 2, (64, c.cfg.n_joints)).astype(np.float32)
+        feeds = {"q": q}
+        p = None
+        if kind == "env":
+            p = rng.uniform(-1, 1, (64, 3)).astype(np.float32)
+            feeds["point"] = p
+        got = sess.run(["d"], feeds)[0]
+        want = np.asarray(
+            c.net.apply(c.params, jnp.asarray(q), None if p is None else jnp.asarray(p))
+        )
+        assert np.max(np.abs(got - want)) < 1e-5
+
+
+@pytest.mark.parametrize("activation", ["silu", "gelu", "leaky_relu", "tanh", "softplus"])
+def test_numpy_mlp_matches_flax(robot, activation):
+    cfg = NetConfig(kind="env", hidden=(16, 16), activation=activation)
+    lo, hi = np.asarray(robot.q_min)[:7], np.asarray(robot.q_max)[:7]
+    net = make_net(cfg, lo, hi)
+    params = net.init(jax.random.PRNGKey(0), jnp.zeros(7), jnp.zeros(3))
+    layers = params["params"]
+    n = len(layers)
+    mlp = NumpyMLP(
+        "env",
+        "sincos",
+        activation,
+        lo,
+        hi,
+        tuple(np.asarray(layers[f"Dense_{i}"]["kernel"], np.float64) for i in range(n)),
+        tuple(np.asarray(layers[f"Dense_{i}"]["bias"], np.float64) for i in range(n)),
+    )
+    rng = np.random.default_rng(1)
+    q = rng.uniform(lo, hi, (2, 7))
+    pts = rng.uniform(-0.8, 0.8, (10, 3))
+    owner = np.array([0] * 5 + [1] * 5)
+    out, cache = mlp.forward(q, pts, owner)
+    want = jax.vmap(lambda qq, p: net.apply(params, qq, p))(jnp.asarray(q[owner]), jnp.asarray(pts))
+    np.testing.assert_allclose(out, np.asarray(want), atol=1e-12)
+    rows, outs = np.array([0, 3, 7]), np.array([2, 8, 5])
+    g = mlp.grad_q(cache, rows, outs)
+    for j, (r, o) in enumerate(zip(rows, outs, strict=True)):
+
+        def link(qq, r=r, o=o):
+            return net.apply(params, qq, jnp.asarray(pts[r]))[o]
+
+        g_want = jax.grad(link)(jnp.asarray(q[owner[r]]))
+        np.testing.assert_allclose(g[j], np.asarray(g_want), atol=1e-10)
+
+
+def _tampered(bundle, tmp_path, edit):
+    dst = tmp_path / "t"
+    shutil.copytree(bundle, dst)
+    edit(dst)
+    return dst
+
+
+def test_tampered_bundles_are_refused(bundle, tmp_path):
+    def flip_weights(d):
+        raw = bytearray((d / "env.safetensors").read_bytes())
+        raw[-1] ^= 1
+        (d / "env.safetensors").write_bytes(bytes(raw))
+
+    def edit_manifest(d):
+        m = json.loads((d / "manifest.json").read_text())
+        m["qp_params"]["lambda_env"] = 0.01
+        (d / "manifest.json").write_text(json.dumps(m))
+
+    def rehash_edit(d):  # an edit whose content digest is recomputed still fails the geometry
+        from gms_jax.realtime.bundle import manifest_digest
+
+        m = json.loads((d / "manifest.json").read_text())
+        m["robot"]["arrays"]["capsule_radius"][0][0] += 0.01
+        m["content_sha256"] = manifest_digest(m)
+        (d / "manifest.json").write_text(json.dumps(m))
+
+    cases = [
+        (flip_weights, "env.safetensors: SHA-256"),
+        (edit_manifest, "edited after export"),
+        (rehash_edit, "geometry_hash does not match"),
+        (lambda d: (d / "self.onnx").unlink(), "self.onnx is missing"),
+        (lambda d: (d / "manifest.json").write_text("{"), "not valid JSON"),
+        (lambda d: (d / "manifest.json").unlink(), "no manifest.json"),
+    ]
+    for i, (edit, message) in enumerate(cases):
+        path = _tampered(bundle, tmp_path / str(i), edit)
+        with pytest.raises(BundleError, match=message):
+            Controller.from_bundle(path)
+
+
+_TCP = {}
+
+
+def _state(robot, rng):
+    """A random state near home: q, TCP targets near the TCPs, a cloud around the hands."""
+    if "f" not in _TCP:
+        _TCP["f"] = jax.jit(lambda q: tcp_pose(robot, q))
+    q = np.clip(C.Q_HOME + rng.normal(0, 0.3, 14), np.asarray(robot.q_min), np.asarray(robot.q_max))
+    tp, tr = _TCP["f"](jnp.asarray(q + rng.normal(0, 0.1, 14)))
+    tcp, _ = _TCP["f"](jnp.asarray(q))
+    pts = np.asarray(tcp).mean(0) + rng.normal(0, 0.25, (N_POINTS, 3))
+    return q, np.asarray(tp), np.asarray(tr), pts
+
+
+def test_invalid_input_gives_hold(bundle, robot):
+    rt = Controller.from_bundle(bundle, max_age_s=0.1)
+    q, tp, tr, pts = _state(robot, np.random.default_rng(0))
+    bad_q = q.copy()
+    bad_q[3] = np.nan
+    cases = [
+        ((bad_q, pts, (tp, tr)), {}, INVALID_INPUT),
+        ((q[:7], pts, (tp, tr)), {}, INVALID_INPUT),
+        ((q, pts[:, :2], (tp, tr)), {}, INVALID_INPUT),
+        ((q, pts, (tp * np.nan, tr)), {}, INVALID_INPUT),
+        ((q, pts, np.zeros((2, 3))), {}, INVALID_INPUT),
+        ((q, "not points", (tp, tr)), {}, INVALID_INPUT),
+        ((q, pts, (tp, tr)), {"stamp": time.monotonic() - 1.0}, STALE_INPUT),
+    ]
+    for args, kw, status in cases:
+        dq, info = rt.step(*args, **kw)
+        assert info.status == status and info.hold and info.message, info
+        np.testing.assert_array_equal(dq, 0.0)
+    tight = Controller.from_bundle(bundle, deadline_s=1e-9)
+    dq, info = tight.step(q, pts, (tp, tr))
+    assert info.status == DEADLINE_MISSED and not dq.any()
+    # NaN points are dropped, not a hold; the step still solves.
+    pts_nan = pts.copy()
+    pts_nan[::7] = np.nan
+    dq, info = rt.step(q, pts_nan, (tp, tr))
+    assert not info.hold and np.all(np.isfinite(dq))
+
+
+def test_parity_with_the_jax_controller(bundle, checkpoints, robot):
+    """1,000 random states: the numpy step's dq equals the JAX controller's (float64) to 1e-5
+    rad with the bundle's float32 networks, and to 1e-8 rad with float64 network arithmetic."""
+    model = LearnedDistance.from_checkpoints(robot, *checkpoints)
+    ctrl = JaxController(robot=robot, distance=model, barrier="log", env_rows=3, self_rows=1)
+    params = QPParams.create()
+
+    def jstep(q, pts, tp, tr):
+        mask = remove_robot_points(
+            robot, q, pts, vicinity_mask(robot, q, pts, jnp.ones(N_POINTS, bool))
+        )
+        q_de = ik_dls(robot, q, tp, tr, iters=5).q
+        obs = Observation(q=q, q_de=q_de, target_pos=tp, target_rot=tr, points=pts, mask=mask)
+        dq, (_, info) = ctrl.step(params, ctrl.init(), obs)
+        return dq, info.status
+
+    rng = np.random.default_rng(7)
+    states = [np.stack(x) for x in zip(*(_state(robot, rng) for _ in range(1000)), strict=True)]
+    q, tp, tr, pts = states
+    dq_jax, status_jax = (np.asarray(x) for x in jax.jit(jax.vmap(jstep))(q, pts, tp, tr))
+    rt32 = Controller.from_bundle(bundle)
+    rt64 = Controller.from_bundle(bundle, net_dtype="float64")
+    err32, err64, agree = [], [], []
+    for i, (q, tp, tr, pts) in enumerate(zip(*states, strict=True)):
+        rt32.reset()
+        dq, info = rt32.step(q, pts, (tp, tr))
+        err32.append(np.abs(dq_jax[i] - dq).max())
+        agree.append(info.status == status_jax[i])
+        if i < 100:
+            rt64.reset()
+            err64.append(np.abs(dq_jax[i] - rt64.step(q, pts, (tp, tr))[0]).max())
+    assert max(err32) <= 1e-5 and max(err64) <= 1e-8, (max(err32), max(err64))
+    assert np.mean(agree) >= 0.99, np.mean(agree)
+
+
+def test_realtime_imports_no_jax(bundle, robot):
+    q, tp, tr, pts = _state(robot, np.random.default_rng(1))
+    np.savez(bundle.parent / "state.npz", q=q, tp=tp, tr=tr, pts=pts)
+    code = f"""
+import sys, numpy as np
+from gms_jax.realtime import Controller
+s = np.load({str(bundle.parent / "state.npz")!r})
+rt = Controller.from_bundle({str(bundle)!r})
+dq, info = rt.step(s['q'], s['pts'], (s['tp'], s['tr']))
+assert not info.hold, info
+bad = [m for m in sys.modules if m.split('.')[0] in ('jax', 'jaxlib', 'flax', 'optax')]
+assert not bad, bad
+print('ok')
+"""
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        cwd=Path(__file__).resolve().parent.parent,
+    )
+    assert out.returncode == 0 and "ok" in out.stdout, out.stderr
