@@ -97,7 +97,7 @@ def main():
     parser.add_argument("--bundle", type=Path, default=Path("outputs/bundle"))
     parser.add_argument("--points", type=int, nargs="+", default=[500, 2000, 10000])
     parser.add_argument("--states", type=int, default=240, help="replayed steps per N")
-    parser.add_argument("--candidates", type=int, default=4)
+    parser.add_argument("--candidates", type=int, default=16)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=Path("results/bench_realtime.json"))
     args = parser.parse_args()

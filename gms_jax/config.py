@@ -184,7 +184,7 @@ class ExportStageConfig:
     duration_s: float = 6.0
     fast_rate_hz: float = 1000.0
     fast_duration_s: float = 1.0
-    candidates: int = 4
+    candidates: int = 16
 
     def __post_init__(self):
         if min(self.duration_s, self.fast_rate_hz, self.fast_duration_s) <= 0:
