@@ -1,7 +1,7 @@
 # Export trained weights and QP parameters to a bundle for the real-time controller:
-#   python experiments/export.py env_checkpoint=D1 self_checkpoint=D2 [params=best_params.json]
-env_checkpoint: ???      # a distance checkpoint directory (net=env)
-self_checkpoint: ???     # a distance checkpoint directory (net=self)
+#   python experiments/export.py checkpoint_env=D1 checkpoint_self=D2 [params=best_params.json]
+checkpoint_env: ???      # a distance checkpoint directory (net=env)
+checkpoint_self: ???     # a distance checkpoint directory (net=self)
 params: null             # a QPParams file (a sweep's best_params.json); null: the paper's setting
 out: outputs/bundle      # the bundle directory (overwritten file by file, manifest last)
 export:                  # the controller the bundle describes (gms_jax.export.ExportConfig)

@@ -1,7 +1,7 @@
 """Exports two distance checkpoints and a QPParams file to a real-time bundle.
 
-    python experiments/export.py env_checkpoint=outputs/distance/env/<run> \
-        self_checkpoint=outputs/distance/self/<run> [params=<sweep>/best_params.json] [out=DIR]
+    python experiments/export.py checkpoint_env=outputs/distance/env/<run> \
+        checkpoint_self=outputs/distance/self/<run> [params=<sweep>/best_params.json] [out=DIR]
 
 Writes the bundle (manifest.json, env/self .safetensors and .onnx) to `out`, checks that it
 loads in the numpy controller, and prints one JSON line (files, ONNX-vs-Flax error).
@@ -21,10 +21,10 @@ from gms_jax.realtime import Controller
 def main(cfg) -> None:
     params = load_params(Path(cfg.params) if cfg.params else None)
     export_cfg = ExportConfig(**OmegaConf.to_container(cfg.export))
-    source = {"env_checkpoint": str(cfg.env_checkpoint),
-              "self_checkpoint": str(cfg.self_checkpoint), "params": cfg.params}  # fmt: skip
-    manifest = export_bundle(Path(cfg.out), Path(cfg.env_checkpoint),
-                             Path(cfg.self_checkpoint), params, export_cfg, source)  # fmt: skip
+    source = {"checkpoint_env": str(cfg.checkpoint_env),
+              "checkpoint_self": str(cfg.checkpoint_self), "params": cfg.params}  # fmt: skip
+    manifest = export_bundle(Path(cfg.out), Path(cfg.checkpoint_env),
+                             Path(cfg.checkpoint_self), params, export_cfg, source)  # fmt: skip
     Controller.from_bundle(manifest.parent)  # the bundle validates and loads without JAX
     m = json.loads(manifest.read_text())
     parity = {k: v["onnx_max_abs_diff_vs_flax"] for k, v in m["networks"].items()}
