@@ -18,6 +18,7 @@ export:                  # the controller the bundle describes (gms_jax.export.E
   ik_rot_weight: 1.0
   r_cap: 0.25
   robot_margin: 0.01
+  candidates: 16         # env network on the 16 points nearest each link (null: every point)
 
 hydra:
   run:

@@ -74,6 +74,7 @@ def test_bundle_round_trip(bundle, checkpoints, robot):
         assert m["networks"][kind]["onnx_max_abs_diff_vs_flax"] < 1e-5
     rt = Controller.from_bundle(bundle)
     np.testing.assert_allclose(rt.chain.q_min, np.asarray(robot.q_min))
+    assert rt.candidates == m["controller"]["candidates"] == 16
 
 
 def test_onnx_matches_flax(bundle, checkpoints):
@@ -237,8 +238,8 @@ def test_parity_with_the_jax_controller(bundle, checkpoints, robot):
     states = [np.stack(x) for x in zip(*(_state(robot, rng) for _ in range(1000)), strict=True)]
     q, tp, tr, pts = states
     dq_jax, status_jax = (np.asarray(x) for x in jax.jit(jax.vmap(jstep))(q, pts, tp, tr))
-    rt32 = Controller.from_bundle(bundle)
-    rt64 = Controller.from_bundle(bundle, net_dtype="float64")
+    rt32 = Controller.from_bundle(bundle, candidates=None)
+    rt64 = Controller.from_bundle(bundle, candidates=None, net_dtype="float64")
     err32, err64, agree = [], [], []
     for i, (q, tp, tr, pts) in enumerate(zip(*states, strict=True)):
         rt32.reset()

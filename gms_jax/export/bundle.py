@@ -57,6 +57,8 @@ class ExportConfig:
         control_period_s: the period the per-step QP bounds are written for [s].
         ik_iters, ik_damping, ik_step_clip, ik_rot_weight: `robot.ik.ik_dls` settings.
         r_cap: vicinity radius [m]; robot_margin: robot-point removal margin [m].
+        candidates: points per link the real-time controller runs the env network on (picked
+            by exact capsule distance); None: every filtered point (the JAX semantics).
     """
 
     method: str = "log_barrier_qp"
@@ -72,6 +74,7 @@ class ExportConfig:
     ik_rot_weight: float = 1.0
     r_cap: float = C.R_CAP
     robot_margin: float = 0.01
+    candidates: int | None = 16
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -80,6 +83,8 @@ class ExportConfig:
             raise ValueError("export.barrier must be paper|log and export.mode linearized|sqp")
         if not 1 <= self.env_rows <= C.N_FRAMES:
             raise ValueError(f"export.env_rows must be in [1, {C.N_FRAMES}], got {self.env_rows}")
+        if self.candidates is not None and self.candidates < 1:
+            raise ValueError(f"export.candidates must be None or >= 1, got {self.candidates}")
         if self.control_period_s <= 0 or self.r_cap <= 0 or self.robot_margin < 0:
             raise ValueError("export: control_period_s and r_cap must be > 0, robot_margin >= 0")
 
@@ -91,6 +96,7 @@ class ExportConfig:
             "ik": {"iters": self.ik_iters, "damping": self.ik_damping,
                    "step_clip": self.ik_step_clip, "rot_weight": self.ik_rot_weight},
             "perception": {"r_cap": self.r_cap, "robot_margin": self.robot_margin},
+            "candidates": self.candidates,
         }  # fmt: skip
 
 

@@ -11,10 +11,11 @@ whole pipeline of `gms_jax.sim.rollout`'s control step for one robot:
     gradients from the networks (numpy forward and backward);
  5. the QP of paper Eq. 4-5 solved by the dual Newton method of `gms_jax.control.solver`.
 
-The same numbers as the JAX controller (`gms_jax.control.Controller` with a
-`LearnedDistance`) to ~1e-9 rad in float64 (tests/test_realtime.py), except with
-`candidates=c`: the env network then runs only on the c points nearest each link by the exact
-capsule distance, instead of every point in the vicinity (bench_realtime.py measures both).
+With `candidates=None` these are the JAX controller's numbers (`gms_jax.control.Controller`
+with a `LearnedDistance`) to ~1e-9 rad in float64 (tests/test_realtime.py). With
+`candidates=c` (the bundle's default, 16) the env network runs only on the c points nearest each
+link by the exact capsule distance, instead of every point in the vicinity (bench_realtime.py
+measures both).
 
 `step` never raises: invalid input (NaN, wrong shape), stale input, a missed deadline or an
 internal error return the hold command dq = 0 with a status (`STATUS_NAMES`).
@@ -123,7 +124,8 @@ class Controller:
         bundle: a validated `Bundle` (see `from_bundle`).
         candidates: None runs the env network on every filtered point (exactly the JAX
             controller); an int c runs it on the c points nearest each link (exact capsule
-            distance), at most 9 c points per arm.
+            distance), at most 9 c points per arm; `bundle` (default) takes the bundle's
+            `controller.candidates`.
         deadline_s: a step slower than this returns the hold command (default: the bundle's
             control period).
         max_age_s: an observation older than this (by its `stamp`) is stale.
@@ -135,7 +137,7 @@ class Controller:
             `_slsqp`), the baseline of bench_realtime.py (imports scipy).
     """
 
-    def __init__(self, bundle: Bundle, *, candidates: int | None = None,
+    def __init__(self, bundle: Bundle, *, candidates: int | str | None = "bundle",
                  deadline_s: float | None = None, max_age_s: float | None = None,
                  params: dict | None = None, net_dtype: str = "float32",
                  qp_solver: str = "dual_newton", slsqp_maxiter: int = 2):  # fmt: skip
@@ -160,7 +162,9 @@ class Controller:
         self.p = bundle.qp_params | {
             k: np.asarray(v, np.float64) for k, v in (params or {}).items()
         }
-        if candidates is not None and candidates < 1:
+        if candidates == "bundle":
+            candidates = c.get("candidates")
+        if candidates is not None and (not isinstance(candidates, int) or candidates < 1):
             raise ValueError(f"candidates must be None or >= 1, got {candidates}")
         self.candidates = candidates
         if qp_solver not in ("dual_newton", "slsqp"):
