@@ -211,6 +211,16 @@ def test_invalid_input_gives_hold(bundle, robot):
     tight = Controller.from_bundle(bundle, deadline_s=1e-9)
     dq, info = tight.step(q, pts, (tp, tr))
     assert info.status == DEADLINE_MISSED and not dq.any()
+    # Targets as a list of two 4 x 4 poses equal the (pos, rot) tuple.
+    poses = [
+        np.block([[r, p[:, None]], [np.zeros((1, 3)), np.ones((1, 1))]])
+        for p, r in zip(tp, tr, strict=True)
+    ]
+    rt.reset()
+    dq_a, _ = rt.step(q, pts, poses)
+    rt.reset()
+    dq_b, _ = rt.step(q, pts, (tp, tr))
+    np.testing.assert_array_equal(dq_a, dq_b)
     # NaN points are dropped, not a hold; the step still solves.
     pts_nan = pts.copy()
     pts_nan[::7] = np.nan

@@ -101,8 +101,9 @@ def _array(x, name: str) -> np.ndarray:
 
 
 def _targets(targets) -> tuple[np.ndarray, np.ndarray]:
-    """(2, 4, 4) TCP poses or a (pos (2, 3), rot (2, 3, 3)) pair -> pos, rot (finite)."""
-    if isinstance(targets, tuple | list) and len(targets) == 2:
+    """(2, 4, 4) TCP poses (any array-like) or a tuple (pos (2, 3), rot (2, 3, 3)) -> pos, rot
+    (finite)."""
+    if isinstance(targets, tuple) and len(targets) == 2:
         pos, rot = _array(targets[0], "targets"), _array(targets[1], "targets")
     else:
         T = _array(targets, "targets")
@@ -211,7 +212,8 @@ class Controller:
             q: (14,) measured joints [rad].
             points: (N, 3) camera points, world frame [m] (N may be 0; non-finite rows are
                 dropped).
-            targets: (2, 4, 4) TCP target poses world <- TCP, or (pos (2, 3), rot (2, 3, 3)).
+            targets: (2, 4, 4) TCP target poses world <- TCP (an array or a list of two
+                4 x 4 poses), or a tuple (pos (2, 3), rot (2, 3, 3)).
             stamp: `time.monotonic()` when the observation was taken (staleness check).
         """
         t0 = time.perf_counter()
