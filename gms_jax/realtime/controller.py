@@ -131,8 +131,10 @@ class Controller:
             control period).
         max_age_s: an observation older than this (by its `stamp`) is stale.
         params: override QP parameters (name -> value), e.g. for another control rate.
-        net_dtype: `float32` (default; the weights' own precision, twice as fast) or
-            `float64` for the networks' arithmetic; the rest is float64.
+        net_dtype: `float64` (default: the JAX controller's numbers to ~1e-9 rad) or
+            `float32` (the weights' own precision, ~2x faster networks; near a discontinuity,
+            e.g. two links tied for the nearest row, it can take the other branch) for the
+            networks' arithmetic; the rest is float64.
         qp_solver: `dual_newton` (the JAX code's solver) or `slsqp`: SciPy SLSQP from dq = 0
             with `slsqp_maxiter` iterations (the paper: 2) on the nonlinear barrier rows (see
             `_slsqp`), the baseline of bench_realtime.py (imports scipy).
@@ -140,7 +142,7 @@ class Controller:
 
     def __init__(self, bundle: Bundle, *, candidates: int | str | None = "bundle",
                  deadline_s: float | None = None, max_age_s: float | None = None,
-                 params: dict | None = None, net_dtype: str = "float32",
+                 params: dict | None = None, net_dtype: str = "float64",
                  qp_solver: str = "dual_newton", slsqp_maxiter: int = 2):  # fmt: skip
         c = bundle.controller
         self.bundle = bundle
