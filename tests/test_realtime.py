@@ -230,8 +230,9 @@ def test_invalid_input_gives_hold(bundle, robot):
 
 def test_parity_with_the_jax_controller(bundle, checkpoints, robot):
     """1,000 random states: the numpy step's dq equals the JAX controller's (float64) to 1e-6
-    rad (the issue asks 1e-5; the median state agrees to ~1e-16); with float32 network arithmetic to 1e-5 rad in >= 99 % of them (a state near a
-    discontinuity, e.g. two links tied for a row, may take the other branch)."""
+    rad (the issue asks 1e-5; the median state agrees to ~1e-16); with float32 network
+    arithmetic to 1e-5 rad in >= 99 % of them (a state near a discontinuity, e.g. two links
+    tied for a row, may take the other branch)."""
     model = LearnedDistance.from_checkpoints(robot, *checkpoints)
     ctrl = JaxController(robot=robot, distance=model, barrier="log", env_rows=3, self_rows=1)
     params = QPParams.create()
