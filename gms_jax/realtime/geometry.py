@@ -66,12 +66,6 @@ class Segments:
         return np.maximum(sq, 0.0, out=sq)
 
 
-def point_capsule_distance(points, a, b, radius) -> np.ndarray:
-    """Signed distances (N, S) [m] from points (N, 3) to capsules a, b (S, 3), radius (S,)."""
-    X = point_features(np.ascontiguousarray(points.T))
-    return (np.sqrt(Segments.of(a, b).sq_distances(X)) - radius[:, None]).T
-
-
 def in_box(points_t: np.ndarray, lo: np.ndarray, hi: np.ndarray) -> np.ndarray:
     """(N,) bool: finite points (3, N) inside the box [lo, hi] (3,) each."""
     x, y, z = points_t
