@@ -1,10 +1,13 @@
 """Table I: the paper's QP and its baselines on the `paper` scenario and N randomised ones.
 
     python experiments/compare.py                              # CPU default (small N)
-    python experiments/compare.py n_random=1000 sim.mode=physics   # on a GPU
+    python experiments/compare.py n_random=1000 rerun=false    # on a GPU
+    python experiments/compare.py ... hydra.run.dir=outputs/compare/<run>   # resume a run
 
 Writes `table.md`, `table.csv`, `summary.json`, the distance and trajectory figures and one
-rerun recording per method (when rerun-sdk is installed) to the hydra run directory.
+rerun recording per method (when rerun-sdk is installed) to the hydra run directory. Each
+method's results are saved under `methods/` when it finishes, so a run stopped by a time limit
+resumes where it stopped when started again with the same configuration and directory.
 """
 
 import json

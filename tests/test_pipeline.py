@@ -1,9 +1,11 @@
 """The main job end to end at a tiny size, and config validation."""
 
+import dataclasses
 import json
 
 import pytest
 
+import gms_jax.sim.compare as compare
 from gms_jax.config import (
     CompareConfig,
     DistanceStageConfig,
@@ -18,7 +20,7 @@ from gms_jax.config import (
 from gms_jax.pipeline import run_pipeline
 
 
-def test_pipeline_runs_end_to_end(tmp_path):
+def test_pipeline_runs_end_to_end(tmp_path, monkeypatch):
     cfg = PipelineConfig(
         geometry=GeometryStageConfig(n_random=8, n_points=16, sphere_points=8),
         filter=FilterStageConfig(
@@ -63,6 +65,20 @@ def test_pipeline_runs_end_to_end(tmp_path):
     assert (tmp_path / "export" / "bundle" / "env.onnx").is_file()
     loop = summary["stages"]["Export + real-time loop"]["metrics"]["loop_40hz"]
     assert loop["steps"] == 40 and loop["deadline_misses"] == 0
+
+    # Table I resumes: a rerun into the same directory loads every finished method ...
+    saved = (tmp_path / "compare" / "summary.json").read_text()
+
+    def no_recompute(*args, **kwargs):
+        raise AssertionError("a finished method was computed again")
+
+    monkeypatch.setattr(compare, "evaluate", no_recompute)
+    compare.run_compare(cfg.compare, tmp_path / "compare")
+    assert (tmp_path / "compare" / "summary.json").read_text() == saved
+    # ... and refuses the results of another configuration.
+    with pytest.raises(ValueError, match=r"another comparison .*n_random"):
+        other = dataclasses.replace(cfg.compare, n_random=2)
+        compare.run_compare(other, tmp_path / "compare")
 
 
 def test_config_validation_names_the_field():

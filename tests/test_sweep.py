@@ -129,6 +129,15 @@ def test_bad_specs_give_clear_errors():
     assert v.shape == (8,) and v.min() >= 0.01 and v.max() <= 0.2
     g = SweepSpec(axes=[{"name": "alpha", "low": 1, "high": 100, "num": 3, "log": True}])
     np.testing.assert_allclose(g.parameter_sets()["alpha"], [1, 10, 100])
+    pts = SweepSpec(axes=[{"name": "alpha", "values": [5, 2]}, {"name": "beta", "values": [1, 3]}],
+                    design="points")  # fmt: skip
+    assert {k: v.tolist() for k, v in pts.parameter_sets().items()} == {
+        "alpha": [5.0, 2.0], "beta": [1.0, 3.0]}  # fmt: skip
+    with pytest.raises(ValueError, match="one length"):
+        SweepSpec(axes=[{"name": "alpha", "values": [5, 2]}, {"name": "beta", "values": [1]}],
+                  design="points")  # fmt: skip
+    with pytest.raises(ValueError, match="one length"):
+        SweepSpec(axes=[{"name": "alpha", "low": 1, "high": 2}], design="points")
 
 
 @pytest.mark.slow  # the gradient through a whole rollout compiles for ~3 min on 2 cores

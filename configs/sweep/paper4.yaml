@@ -1,11 +1,12 @@
 # The paper's four parameters on a grid (625 sets) x 16 paper-scenario seeds: 10,000 rollouts.
-# GPU-sized:  python experiments/sweep.py sweep=paper4
+# Every axis holds the paper's value (lambda = mu = 0.1, alpha = 5, beta = 1), so its setting is
+# one of the swept sets. GPU-sized:  python experiments/sweep.py sweep=paper4
 design: grid
 axes:
-  - {name: lambda_env, low: 0.03, high: 0.15, num: 5}
-  - {name: mu_self, low: 0.03, high: 0.15, num: 5}
-  - {name: alpha, low: 0.5, high: 20.0, num: 5, log: true}
-  - {name: beta, low: 0.1, high: 10.0, num: 5, log: true}
+  - {name: lambda_env, values: [0.03, 0.05, 0.075, 0.1, 0.15]}
+  - {name: mu_self, values: [0.03, 0.05, 0.075, 0.1, 0.15]}
+  - {name: alpha, values: [0.5, 1.5, 5.0, 10.0, 20.0]}
+  - {name: beta, values: [0.1, 0.3, 1.0, 3.0, 10.0]}
 scenario: paper
 seeds: 16
 noise_std: 0.002       # cloud noise [m]: the seeds of the paper scenario differ in perception

@@ -1,5 +1,6 @@
 """Table I (paper, Table I; FACTS 7): every method on the `paper` scenario and on N randomised
-scenarios, from the same run, with 95 % intervals; figures and rerun recordings.
+scenarios, from the same run, with 95 % intervals; figures and rerun recordings. Each method's
+results are kept under `methods/` as it finishes; a rerun into the same directory resumes.
 
 "Forced contact" (randomised scenarios): a scenario whose TCP targets alone put a hand into an
 obstacle (a target within the obstacle radius + FORCED_MARGIN of its centre at some time) or the
@@ -11,8 +12,12 @@ collision-free in every other rollout, and the table reports the two groups sepa
 from __future__ import annotations
 
 import csv
+import dataclasses
+import hashlib
+import io
 import json
 import logging
+import re
 import time
 from pathlib import Path
 
@@ -23,6 +28,7 @@ import numpy as np
 from gms_jax.config import CompareConfig
 from gms_jax.control import Controller, QPParams
 from gms_jax.geometry import ExactCapsuleDistance
+from gms_jax.provenance import atomic_write_bytes, atomic_write_text
 from gms_jax.sim.evaluate import (
     evaluate,
     mean_ci,
@@ -108,6 +114,73 @@ def _row(name, m, forced=None):
     }
 
 
+def _paper_row(method: str, m, wall: dict) -> dict:
+    return {
+        "method": method,
+        "collision_free": bool(m["collision_free"]),
+        **{k: float(m[k]) for k in ("min_d_env", "min_d_self", "mean_pos_error", "max_accel",
+                                    "under_lambda_s", "under_mu_s")},
+        "step_p50_us": wall["p50_us"],
+        "step_p99_us": wall["p99_us"],
+    }  # fmt: skip
+
+
+def _record(path: Path, robot, rec, paper, method: str, cfg: CompareConfig) -> None:
+    try:
+        from gms_jax.viz.recording import record_rollout
+    except ImportError:
+        return  # rerun-sdk absent (GPU image): figures and tables still written
+    record_rollout(path, robot, rec, np.asarray(paper.obstacle_radius), method, cfg.control_dt)
+
+
+class _MethodCache:
+    """Each finished method's results under `root` (one .npz each, written atomically), so a
+    rerun into the same directory (e.g. after a time limit) skips the methods already done.
+    A directory holding another configuration's results is refused (only `methods` and
+    `rerun` may differ)."""
+
+    def __init__(self, root: Path, cfg: CompareConfig):
+        self.root = root
+        conf = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("methods", "rerun")}
+        digest = hashlib.sha256(json.dumps(conf, sort_keys=True, default=str).encode()).hexdigest()
+        root.mkdir(parents=True, exist_ok=True)
+        stamp = root / "config.json"
+        if stamp.exists():
+            old = json.loads(stamp.read_text())
+            if old["digest"] != digest:
+                changed = sorted(k for k in conf if old["config"].get(k) != conf[k])
+                raise ValueError(f"{root} holds results of another comparison (differs in "
+                                 f"{changed}); use another output directory")  # fmt: skip
+        else:
+            atomic_write_text(stamp, json.dumps({"digest": digest, "config": conf}, indent=2,
+                                                default=str))  # fmt: skip
+
+    def _path(self, method: str) -> Path:
+        return self.root / (re.sub(r"[^A-Za-z0-9_.-]", "_", method) + ".npz")
+
+    def load(self, method: str) -> dict | None:
+        path = self._path(method)
+        if not path.exists():
+            return None
+        with np.load(path) as z:
+            return {"paper": json.loads(str(z["paper"])), "d_env": z["d_env"],
+                    "d_self": z["d_self"], "tcp": z["tcp"],
+                    "random": {k[len("random/"):]: z[k] for k in z.files
+                               if k.startswith("random/")}}  # fmt: skip
+
+    def save(self, method: str, res: dict) -> None:
+        buf = io.BytesIO()
+        np.savez(
+            buf,
+            paper=json.dumps(res["paper"]),
+            d_env=res["d_env"],
+            d_self=res["d_self"],
+            tcp=res["tcp"],
+            **{f"random/{k}": v for k, v in res["random"].items()},
+        )
+        atomic_write_bytes(self._path(method), buf.getvalue())
+
+
 def _fmt(ci, digits=3, pct=False):
     if pct:
         return f"{100 * ci[0]:.1f} % [{100 * ci[1]:.1f}, {100 * ci[2]:.1f}]"
@@ -134,50 +207,35 @@ def run_compare(cfg: CompareConfig, out_dir: Path) -> dict:
     paper_rows, random_rows, random_free_rows, traces, tcps = [], [], [], {}, {}
     recordings = []
     entries = controllers(cfg, robot, models)
+    cache = _MethodCache(out_dir / "methods", cfg)
     for i, (method, ctrl) in enumerate(entries.items(), 1):
-        t0 = time.perf_counter()
-        rec, m = trace(scene, ctrl, params, paper, jax.random.PRNGKey(cfg.seed), n_steps, rcfg)
-        wall = step_wall_time_us(ctrl, params, rec)
-        paper_rows.append(
-            {
-                "method": method,
-                "collision_free": bool(m["collision_free"]),
-                "min_d_env": float(m["min_d_env"]),
-                "min_d_self": float(m["min_d_self"]),
-                "mean_pos_error": float(m["mean_pos_error"]),
-                "max_accel": float(m["max_accel"]),
-                "under_lambda_s": float(m["under_lambda_s"]),
-                "under_mu_s": float(m["under_mu_s"]),
-                "step_p50_us": wall["p50_us"],
-                "step_p99_us": wall["p99_us"],
-            }
-        )
-        traces[method] = {"d_env": rec.d_env, "d_self": rec.d_self}
-        tcps[method] = rec.tcp
-        if cfg.rerun:
-            try:
-                from gms_jax.viz.recording import record_rollout
-
-                recordings.append(
-                    str(
-                        record_rollout(
-                            out_dir / f"paper_{method}.rrd",
-                            robot,
-                            rec,
-                            np.asarray(paper.obstacle_radius),
-                            method,
-                            cfg.control_dt,
-                        )
-                    )
-                )
-            except ImportError:
-                pass  # rerun-sdk absent (GPU image): figures and tables still written
-        t1 = time.perf_counter()
-        mr = evaluate(scene, ctrl, params, randomized, keys, n_steps, rcfg)
-        log.info("[%d/%d] %s: paper scenario %.0f s, %d randomised rollouts %.0f s", i,
-                 len(entries), method, t1 - t0, cfg.n_random, time.perf_counter() - t1)  # fmt: skip
-        random_rows.append(_row(method, mr))
-        random_free_rows.append(_row(method, mr, forced))
+        res = cache.load(method)
+        if res is None:
+            t0 = time.perf_counter()
+            rec, m = trace(scene, ctrl, params, paper, jax.random.PRNGKey(cfg.seed), n_steps,
+                           rcfg)  # fmt: skip
+            wall = step_wall_time_us(ctrl, params, rec)
+            if cfg.rerun:
+                _record(out_dir / f"paper_{method}.rrd", robot, rec, paper, method, cfg)
+            t1 = time.perf_counter()
+            mr = evaluate(scene, ctrl, params, randomized, keys, n_steps, rcfg)
+            log.info("[%d/%d] %s: paper scenario %.0f s, %d randomised rollouts %.0f s", i,
+                     len(entries), method, t1 - t0, cfg.n_random,
+                     time.perf_counter() - t1)  # fmt: skip
+            res = {"paper": _paper_row(method, m, wall), "d_env": np.asarray(rec.d_env),
+                   "d_self": np.asarray(rec.d_self), "tcp": np.asarray(rec.tcp),
+                   "random": {k: np.asarray(v) for k, v in mr.items()}}  # fmt: skip
+            cache.save(method, res)
+        else:
+            log.info("[%d/%d] %s: loaded from %s", i, len(entries), method, cache.root)
+        rrd = out_dir / f"paper_{method}.rrd"
+        if rrd.exists():
+            recordings.append(str(rrd))
+        paper_rows.append(res["paper"])
+        traces[method] = {"d_env": res["d_env"], "d_self": res["d_self"]}
+        tcps[method] = res["tcp"]
+        random_rows.append(_row(method, res["random"]))
+        random_free_rows.append(_row(method, res["random"], forced))
 
     figures = [
         distance_figure(

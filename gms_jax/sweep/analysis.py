@@ -7,7 +7,9 @@ Objectives (per parameter set, from aggregate.csv; all minimised):
 The Pareto front is the non-dominated set over all five. `best` minimises
   mean_pos_error + accel_weight x max_accel + under_weight x (under_lambda_s + under_mu_s)
 among the sets that were collision-free in every rollout (all sets if none was); it is then
-rerun on `held_out` fresh seeds, and its 95 % intervals there are reported.
+rerun on `held_out` fresh seeds, beside the paper's setting (lambda = mu = 0.1, alpha = 5,
+beta = 1, or the swept set nearest to it) on the same seeds, and their 95 % intervals there are
+reported.
 """
 
 from __future__ import annotations
@@ -63,9 +65,9 @@ def _figures(out_dir: Path, a, axes: list[str], front: np.ndarray, best: int):
     sc = ax.scatter(a["mean_pos_error"], margin, c=a["max_accel"], s=14, cmap="viridis")
     ax.scatter(a["mean_pos_error"][front], margin[front], facecolors="none", edgecolors="r",
                s=40, label="Pareto front")  # fmt: skip
-    paper = _nearest(a, axes, PAPER_SETTING)
+    paper, exact = _nearest(a, axes, PAPER_SETTING)
     if paper is not None:
-        label = "nearest to the paper's setting (lambda = mu = 0.1, alpha 5, beta 1)"
+        label = f"{_paper_label(exact)} (lambda = mu = 0.1, alpha 5, beta 1)"
         ax.scatter(a["mean_pos_error"][paper], margin[paper], marker="*", s=250, c="orange",
                    edgecolors="k", label=label)  # fmt: skip
     ax.scatter(a["mean_pos_error"][best], margin[best], marker="D", s=80, c="red",
@@ -104,13 +106,19 @@ def _figures(out_dir: Path, a, axes: list[str], front: np.ndarray, best: int):
     return figs
 
 
-def _nearest(a, axes, setting) -> int | None:
-    """The set closest (relative distance over the swept axes of `setting`) to it, or None."""
+def _nearest(a, axes, setting) -> tuple[int | None, bool]:
+    """(the set closest to `setting` in relative distance over the swept axes it names, whether
+    it equals it on those axes); (None, False) if the sweep varies none of them."""
     keys = [k for k in axes if k in setting]
     if not keys:
-        return None
+        return None, False
     d = sum(np.abs(np.log(a[k]) - np.log(setting[k])) for k in keys)
-    return int(np.argmin(d))
+    i = int(np.argmin(d))
+    return i, bool(d[i] < 1e-9)
+
+
+def _paper_label(exact: bool) -> str:
+    return "the paper's setting" if exact else "nearest to the paper's setting"
 
 
 def analyze(out_dir: Path, held_out: int = 16, accel_weight: float = 0.01,
@@ -130,9 +138,11 @@ def analyze(out_dir: Path, held_out: int = 16, accel_weight: float = 0.01,
     pool = np.flatnonzero(safe) if safe.any() else np.arange(s.size)
     best = int(pool[np.argmin(s[pool])])
     best_values = {k: float(a[k][best]) for k in axes}
-    # Re-evaluate the best set on held-out seeds (never used by the sweep).
-    one = [Axis(name=k, values=(v,)) for k, v in best_values.items()]
-    spec = SweepSpec(**{**spec_d, "axes": one, "seeds": held_out,
+    paper, exact = _nearest(a, axes, PAPER_SETTING)
+    # Re-evaluate the best set, and the paper's beside it, on held-out seeds (never swept).
+    picks = [best] if paper is None or paper == best else [best, paper]
+    sets = [Axis(name=k, values=tuple(float(a[k][i]) for i in picks)) for k in axes]
+    spec = SweepSpec(**{**spec_d, "axes": sets, "design": "points", "seeds": held_out,
                         "seed0": spec_d["seed0"] + 1_000_000, "chunk_size": None})  # fmt: skip
     held = run_sweep(spec, out_dir / "held_out", progress=progress)
     h = load_aggregate(Path(held["aggregate"]))
@@ -142,7 +152,6 @@ def analyze(out_dir: Path, held_out: int = 16, accel_weight: float = 0.01,
         {f.name: np.asarray(getattr(params, f.name)).tolist() for f in dataclasses.fields(params)},
         indent=2))  # fmt: skip
     figs = _figures(out_dir, a, axes, front, best)
-    paper = _nearest(a, axes, PAPER_SETTING)
     lines = [
         "# Sweep report", "",
         f"- sets: {manifest['n_sets']} x seeds {manifest['seeds']} = {manifest['n_rollouts']} "
@@ -172,7 +181,9 @@ def analyze(out_dir: Path, held_out: int = 16, accel_weight: float = 0.01,
     lines.append(row("best (sweep seeds)", a, best))
     lines.append(row(f"best ({held_out} held-out seeds, 95 % CI)", h, 0, ci=True))
     if paper is not None:
-        lines.append(row("nearest to the paper's setting", a, paper))
+        lines.append(row(f"{_paper_label(exact)} (sweep seeds)", a, paper))
+        lines.append(row(f"{_paper_label(exact)} ({held_out} held-out seeds, 95 % CI)", h,
+                         picks.index(paper), ci=True))  # fmt: skip
     lines += ["", f"Best set written to `{best_file.name}` (a `QPParams`: "
               "`QPParams.create(**json.load(open(path)))`).", ""]  # fmt: skip
     lines += [f"![{p.stem}]({p.name})" for p in figs]

@@ -5,6 +5,8 @@ per-joint fields such as q_diag take one value for all joints), a design and the
 seeds. Designs:
 - `grid`: the Cartesian product of every axis' values (`values`, or `num` points from `low`
   to `high`, log-spaced with `log: true`);
+- `points`: explicit parameter sets, the i-th value of every axis together (all axes give
+  `values` of one length), e.g. a few hand-picked settings or a best set beside a reference;
 - `random`, `sobol`, `lhs`: `n_samples` points in the box [low, high] (log-uniform with
   `log: true`), uniform random, scrambled Sobol or Latin hypercube (scipy.stats.qmc), seeded.
 Everything is validated before anything compiles: unknown fields, empty axes, non-positive
@@ -22,7 +24,7 @@ import numpy as np
 
 from gms_jax.control import METHODS, QPParams
 
-DESIGNS = ("grid", "random", "sobol", "lhs")
+DESIGNS = ("grid", "points", "random", "sobol", "lhs")
 SCENARIOS = ("paper", "randomized")
 _FIELDS = {f.name for f in dataclasses.fields(QPParams)}
 
@@ -127,7 +129,12 @@ class SweepSpec:
         object.__setattr__(self, "axes", axes)
         if self.design not in DESIGNS:
             raise ValueError(f"sweep.design must be one of {DESIGNS}, got {self.design!r}")
-        if self.design != "grid" and self.n_samples < 1:
+        if self.design == "points":
+            lengths = {a.name: None if a.values is None else len(a.values) for a in axes}
+            if None in lengths.values() or len(set(lengths.values())) != 1:
+                raise ValueError("sweep.axes: design 'points' needs `values` of one length on "
+                                 f"every axis, got {lengths}")  # fmt: skip
+        elif self.design != "grid" and self.n_samples < 1:
             raise ValueError(f"sweep.n_samples must be >= 1 for design {self.design!r}")
         if self.scenario not in SCENARIOS:
             raise ValueError(f"sweep.scenario must be one of {SCENARIOS}, got {self.scenario!r}")
@@ -150,6 +157,8 @@ class SweepSpec:
         if self.design == "grid":
             mesh = np.meshgrid(*[a.grid() for a in self.axes], indexing="ij")
             sets = {a.name: m.ravel() for a, m in zip(self.axes, mesh, strict=True)}
+        elif self.design == "points":
+            sets = {a.name: np.asarray(a.values) for a in self.axes}
         else:
             u = unit_samples(self.design, self.n_samples, len(self.axes), self.design_seed)
             sets = {a.name: a.scale(u[:, i]) for i, a in enumerate(self.axes)}
