@@ -75,7 +75,7 @@ def _figures(out_dir: Path, a, axes: list[str], front: np.ndarray, best: int):
     fig.colorbar(sc, label="max TCP acceleration [m/s^2]")
     ax.set(xlabel="mean position error [m]", ylabel="minimum distance (env, self) [m]",
            title="safety margin vs tracking")  # fmt: skip
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, loc="lower right")
     fig.tight_layout()
     figs.append(out_dir / "pareto.png")
     fig.savefig(figs[-1], dpi=110)
