@@ -4,6 +4,7 @@ import csv
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -13,6 +14,7 @@ from gms_jax.sim.metrics import summary
 from gms_jax.sim.rollout import RolloutConfig, rollout
 from gms_jax.sim.scenario import paper_scenario
 from gms_jax.sweep import SweepSpec, plan, run_sweep
+from gms_jax.sweep.run import parse_shard
 
 SPEC = {
     "axes": [
@@ -80,6 +82,35 @@ def test_interrupted_sweep_resumes_with_exactly_the_same_rows(spec, full, tmp_pa
     assert _rows(out / "results.csv") == _rows(full / "results.csv")
     with pytest.raises(ValueError, match="another sweep"):
         run_sweep(SweepSpec(**{**SPEC, "seeds": 3}), out, progress=False)
+
+
+def test_shards_together_give_exactly_the_rows_of_one_run(spec, full, tmp_path):
+    out = tmp_path / "sharded"
+    a = run_sweep(spec, out, progress=False, shard=(1, 2))  # chunk 1 of 0, 1, 2
+    assert not a["complete"] and a["computed"] == 1
+    b = run_sweep(spec, out, progress=False, shard=(0, 2))  # chunks 0 and 2: now complete
+    assert b["complete"] and b["computed"] == 2
+    assert _rows(out / "results.csv") == _rows(full / "results.csv")
+    with pytest.raises(ValueError, match="i/n"):
+        parse_shard("2")
+    with pytest.raises(ValueError, match="0 <= i < n"):
+        parse_shard("2/2")
+
+
+@pytest.mark.slow  # two submitit jobs each compile the rollout (~2 min on 2 cores)
+def test_submitit_local_launcher_runs_the_shards(spec, full, tmp_path):
+    pytest.importorskip("hydra_plugins.hydra_submitit_launcher")
+    out = tmp_path / "submitit"
+    axes = "[{name:lambda_env,values:[0.05,0.12]},{name:alpha,values:[1.0,5.0]}]"
+    overrides = [f"sweep.axes={axes}", "sweep.seeds=2", "sweep.duration_s=1.0",
+                 "sweep.points_per_obstacle=8", "sweep.ik_iters=2", "sweep.chunk_size=3",
+                 "sweep.scenario=randomized", "sweep.noise_std=0.0"]  # fmt: skip
+    cmd = [sys.executable, "experiments/sweep.py", "-m", "hydra/launcher=submitit_local",
+           f"hydra.sweep.dir={tmp_path / 'multirun'}", f"out={out}", "progress=false",
+           "analyze=false", "shard=0/2,1/2", *overrides]  # fmt: skip
+    env = {**os.environ, "JAX_PLATFORMS": "cpu", "JAX_ENABLE_X64": "1"}  # x64 as conftest
+    subprocess.run(cmd, check=True, timeout=1200, cwd=Path(__file__).parents[1], env=env)
+    assert _rows(out / "results.csv") == _rows(full / "results.csv")
 
 
 def test_two_fake_devices_give_the_same_rows(full, tmp_path):

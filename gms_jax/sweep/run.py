@@ -9,6 +9,11 @@ dropped). Every finished chunk is written atomically as `chunks/chunk_NNNNN.csv`
 same sweep (same spec digest) skips the chunks on disk, so an interrupted sweep resumes with no
 rollout lost or counted twice. When all chunks are there, `results.csv` (one row per rollout)
 and `aggregate.csv` (one row per parameter set, means with 95 % intervals) are written.
+
+Shards: `run_sweep(..., shard=(i, n))` computes only the chunks c with c % n == i, so n
+processes (e.g. Slurm jobs through hydra's submitit launcher) share one sweep directory; the
+first to start writes the manifest (created exclusively: the others adopt its chunk size), and
+whichever finds every chunk on disk assembles the tables.
 """
 
 from __future__ import annotations
@@ -17,6 +22,7 @@ import csv
 import dataclasses
 import io
 import json
+import os
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -172,14 +178,50 @@ def _read_csv(path: Path) -> tuple[list[str], list[list[str]]]:
     return rows[0], rows[1:]
 
 
+def parse_shard(text: str | None) -> tuple[int, int] | None:
+    """'i/n' (0 <= i < n) -> (i, n); None -> None."""
+    if text is None:
+        return None
+    try:
+        i, n = (int(x) for x in str(text).split("/"))
+    except ValueError:
+        raise ValueError(f"shard must look like 'i/n' (e.g. 0/4), got {text!r}") from None
+    if not 0 <= i < n:
+        raise ValueError(f"shard {text!r}: need 0 <= i < n")
+    return i, n
+
+
+def _read_manifest(mpath: Path, digest: str) -> dict:
+    manifest = json.loads(mpath.read_text())
+    if manifest["digest"] != digest:
+        raise ValueError(f"{mpath.parent} holds another sweep (spec digest "
+                         f"{manifest['digest'][:12]}... != {digest[:12]}...)")  # fmt: skip
+    return manifest
+
+
+def _create_manifest(mpath: Path, manifest: dict, digest: str) -> dict:
+    """Writes the manifest unless another process (a shard) did first; returns the one on disk."""
+    tmp = mpath.with_name(f".{mpath.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(manifest, indent=2, default=str))
+    try:
+        os.link(tmp, mpath)  # atomic, and fails if the manifest exists
+    except FileExistsError:
+        return _read_manifest(mpath, digest)
+    finally:
+        tmp.unlink()
+    return manifest
+
+
 def run_sweep(spec: SweepSpec, out_dir: Path, progress: bool = True,
-              max_chunks: int | None = None, devices: int | None = None) -> dict:  # fmt: skip
+              max_chunks: int | None = None, devices: int | None = None,
+              shard: tuple[int, int] | None = None) -> dict:  # fmt: skip
     """Runs (or resumes) a sweep into out_dir (module docstring).
 
     Args:
         max_chunks: stop after computing this many new chunks (an "interruption", for tests and
             time-boxed jobs); the sweep resumes on the next call.
         devices: use the first `devices` local devices (default: all).
+        shard: (i, n): compute only the chunks c with c % n == i (module docstring).
     Returns:
         {"complete": bool, "computed": new chunks, "skipped": chunks found on disk, ...}.
     """
@@ -190,10 +232,7 @@ def run_sweep(spec: SweepSpec, out_dir: Path, progress: bool = True,
     digest = spec.digest()
     mpath = out_dir / MANIFEST
     if mpath.exists():
-        manifest = json.loads(mpath.read_text())
-        if manifest["digest"] != digest:
-            raise ValueError(f"{out_dir} holds another sweep (spec digest "
-                             f"{manifest['digest'][:12]}... != {digest[:12]}...)")  # fmt: skip
+        manifest = _read_manifest(mpath, digest)
         chunk = int(manifest["chunk_size"])
         runner = make_runner(p)
     else:
@@ -208,17 +247,21 @@ def run_sweep(spec: SweepSpec, out_dir: Path, progress: bool = True,
             "chunk_size": chunk, "n_chunks": -(-p.n_rollouts // chunk), "devices": n_dev,
             "memory": mem, "device": jax.devices()[0].device_kind,
         }  # fmt: skip
-        atomic_write_text(mpath, json.dumps(manifest, indent=2, default=str))
+        manifest = _create_manifest(mpath, manifest, digest)
+        chunk = int(manifest["chunk_size"])
     n_chunks = -(-p.n_rollouts // chunk)
     names = list(p.sets)
     header = ["rollout", "set", "seed", *names, *METRICS]
-    todo = [c for c in range(n_chunks) if not (out_dir / "chunks" / f"chunk_{c:05d}.csv").exists()]
-    skipped = n_chunks - len(todo)
+    mine = [c for c in range(n_chunks) if shard is None or c % shard[1] == shard[0]]
+    todo = [c for c in mine if not (out_dir / "chunks" / f"chunk_{c:05d}.csv").exists()]
+    skipped = len(mine) - len(todo)
     bar = None
     if progress:
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=p.n_rollouts, initial=skipped * chunk, unit="rollout", desc="sweep")
+        total = p.n_rollouts if shard is None else len(mine) * chunk
+        desc = "sweep" if shard is None else f"sweep shard {shard[0]}/{shard[1]}"
+        bar = tqdm(total=total, initial=skipped * chunk, unit="rollout", desc=desc)
     computed, t0 = 0, time.perf_counter()
     for c in todo:
         if max_chunks is not None and computed >= max_chunks:
