@@ -1,11 +1,13 @@
 # @package _global_
 # Full models (4 x 256) on one GPU. Each run is time-boxed: after 200 timed steps its length is
 # fixed to what fits time_budget_s (compile included), and the cosine schedule ends there.
+# 520 s each: one network alone on the card, within the 10-minute goal and one device call (env alone for 466 s
+# reached 4.3 mm, results/train_distance_gpu.json).
 net:
   hidden: [256, 256, 256, 256]
 train:
   env: {steps: 1000000, batch: 64, lr: 1.0e-3, warmup: 500, eval_every: 2000,
-        checkpoint_every: 10000, val_size: 64, time_budget_s: 360}
+        checkpoint_every: 10000, val_size: 64, time_budget_s: 520}
   self: {steps: 1000000, batch: 8192, lr: 1.0e-3, warmup: 500, eval_every: 2000,
-         checkpoint_every: 10000, val_size: 20000, time_budget_s: 270}
+         checkpoint_every: 10000, val_size: 20000, time_budget_s: 520}
 eval_size: {env: 256, self: 100000}
