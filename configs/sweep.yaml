@@ -4,7 +4,7 @@
 #   python experiments/sweep.py -m sweep.method=log_barrier_qp,cbf_qp sweep.mode=kinematic,physics
 # On a Slurm cluster (hydra-submitit-launcher), n jobs share one sweep directory:
 #   python experiments/sweep.py -m sweep=paper4 out=<dir> shard=0/4,1/4,2/4,3/4 \
-#     hydra/launcher=submitit_slurm hydra.launcher.partition=<p> hydra.launcher.gpus_per_node=1
+#     hydra/launcher=slurm_gpu hydra.launcher.partition=<p>   (configs/hydra/launcher/)
 defaults:
   - sweep: cpu
   - _self_

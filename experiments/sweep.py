@@ -5,7 +5,7 @@
     python experiments/sweep.py sweep=paper4             # 625 sets x 16 seeds on a GPU
     python experiments/sweep.py sweep=paper4 out=outputs/sweep/<run>   # resume a sweep
     python experiments/sweep.py -m sweep=paper4 out=/shared/paper4 shard=0/4,1/4,2/4,3/4 \
-        hydra/launcher=submitit_slurm hydra.launcher.partition=<p> hydra.launcher.gpus_per_node=1
+        hydra/launcher=slurm_gpu hydra.launcher.partition=<p>
                                        # 4 Slurm jobs share one sweep (submitit_local: here)
 
 Writes manifest.json, chunks/, results.csv and aggregate.csv; then the analysis

@@ -113,6 +113,19 @@ def test_submitit_local_launcher_runs_the_shards(spec, full, tmp_path):
     assert _rows(out / "results.csv") == _rows(full / "results.csv")
 
 
+def test_the_slurm_launcher_config_composes():
+    pytest.importorskip("hydra_plugins.hydra_submitit_launcher")
+    from hydra import compose, initialize_config_dir
+
+    configs = Path(__file__).parents[1] / "configs"
+    with initialize_config_dir(config_dir=str(configs), version_base="1.3"):
+        cfg = compose("sweep", ["hydra/launcher=slurm_gpu", "shard=1/4", "out=/tmp/shared"],
+                      return_hydra_config=True)  # fmt: skip
+    launcher = cfg.hydra.launcher
+    assert launcher._target_.endswith("SlurmLauncher") and launcher.gpus_per_node == 1
+    assert parse_shard(cfg.shard) == (1, 4)
+
+
 def test_two_fake_devices_give_the_same_rows(full, tmp_path):
     code = (
         "import json, sys, jax; jax.config.update('jax_enable_x64', True); "  # as conftest
