@@ -7,7 +7,9 @@ net:
   hidden: [256, 256, 256, 256]
 train:
   env: {steps: 1000000, batch: 64, lr: 1.0e-3, warmup: 500, eval_every: 2000,
-        checkpoint_every: 10000, val_size: 64, time_budget_s: 520}
+        checkpoint_every: 10000, val_size: 64, time_budget_s: 520,
+        grad_weight: 0.0}
   self: {steps: 1000000, batch: 8192, lr: 1.0e-3, warmup: 500, eval_every: 2000,
-         checkpoint_every: 10000, val_size: 20000, time_budget_s: 520}
+         checkpoint_every: 10000, val_size: 20000, time_budget_s: 520,
+         grad_weight: 0.0}
 eval_size: {env: 256, self: 100000}
