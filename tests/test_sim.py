@@ -89,3 +89,38 @@ def test_bad_sim_config_names_the_field():
         SimConfig(tracking="ideal")
     with pytest.raises(ValueError, match="points_per_obstacle"):
         RolloutConfig(points_per_obstacle=0)
+
+
+def test_first_contact_names_the_part_that_touched(robot, random_q):
+    from gms_jax.robot import capsules_world
+    from gms_jax.sim.metrics import (
+        SELF_CONTACT,
+        contact_name,
+        exact_distances,
+        init_metrics,
+        summary,
+        update_metrics,
+    )
+
+    q = jnp.asarray(random_q[0])
+    caps = capsules_world(robot, q)
+    frames = robot.arms.capsule_frame
+    # A sphere centred on the right arm's 4th capsule (link 3): that link is in contact.
+    centre = 0.5 * (caps.a[1, 3] + caps.b[1, 3])
+    centres = jnp.stack([centre, jnp.full(3, 50.0), jnp.full(3, 50.0), jnp.full(3, 50.0)])
+    radii, valid = jnp.full(4, 0.02), jnp.asarray([True, False, False, False])
+    d_env, _, part = exact_distances(caps, frames, centres, radii, valid)
+    assert d_env[1] < 0 and int(part) == 10 + int(np.asarray(frames)[3])
+    assert contact_name(int(part)) == "right link 3"
+    # No valid sphere: the nearest part is arm against arm.
+    _, _, part = exact_distances(caps, frames, centres, radii, jnp.zeros(4, bool))
+    assert int(part) == SELF_CONTACT and contact_name(SELF_CONTACT) == "arm-arm"
+    # The first collision's part is kept; later ones do not overwrite it.
+    kw = dict(dt=0.025, lam=0.1, mu=0.1, pos_error=0.0, accel=0.0, accel_valid=False, status=0,
+              iterations=1, q=q)  # fmt: skip
+    m = init_metrics(jnp.float64)
+    m = update_metrics(m, t=0.0, d_env=jnp.ones(2), d_self=1.0, part=5, **kw)
+    m = update_metrics(m, t=0.025, d_env=jnp.asarray([-0.01, 1.0]), d_self=1.0, part=2, **kw)
+    m = update_metrics(m, t=0.05, d_env=jnp.ones(2), d_self=-0.01, part=SELF_CONTACT, **kw)
+    out = summary(m)
+    assert int(out["first_contact"]) == 2 and contact_name(-1) == "none"

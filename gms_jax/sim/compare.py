@@ -38,6 +38,7 @@ from gms_jax.sim.evaluate import (
     target_tracks,
     trace,
 )
+from gms_jax.sim.metrics import contact_name
 from gms_jax.sim.rollout import RolloutConfig
 from gms_jax.sim.scenario import obstacles_at, paper_scenario, randomized_scenario, targets_at
 from gms_jax.sim.scene import make_scene
@@ -181,6 +182,19 @@ class _MethodCache:
         atomic_write_bytes(self._path(method), buf.getvalue())
 
 
+def _contacts(m, keep) -> str:
+    """'left link 2 x1, arm-arm x3' over the colliding rollouts (of `keep`, if given)."""
+    if "first_contact" not in m:
+        return "(not recorded)"
+    sel = ~m["diverged"] & ~m["collision_free"].astype(bool)
+    if keep is not None:
+        sel &= keep
+    codes, counts = np.unique(m["first_contact"][sel], return_counts=True)
+    order = np.argsort(-counts, kind="stable")
+    parts = [f"{contact_name(codes[i])} x{counts[i]}" for i in order]
+    return ", ".join(parts) if parts else "none"
+
+
 def _fmt(ci, digits=3, pct=False):
     if pct:
         return f"{100 * ci[0]:.1f} % [{100 * ci[1]:.1f}, {100 * ci[2]:.1f}]"
@@ -205,7 +219,7 @@ def run_compare(cfg: CompareConfig, out_dir: Path) -> dict:
     forced = forced_contact(randomized, jnp.asarray(times, robot.dtype))
 
     paper_rows, random_rows, random_free_rows, traces, tcps = [], [], [], {}, {}
-    recordings = []
+    recordings, randoms = [], {}
     entries = controllers(cfg, robot, models)
     cache = _MethodCache(out_dir / "methods", cfg)
     for i, (method, ctrl) in enumerate(entries.items(), 1):
@@ -234,6 +248,7 @@ def run_compare(cfg: CompareConfig, out_dir: Path) -> dict:
         paper_rows.append(res["paper"])
         traces[method] = {"d_env": res["d_env"], "d_self": res["d_self"]}
         tcps[method] = res["tcp"]
+        randoms[method] = res["random"]
         random_rows.append(_row(method, res["random"]))
         random_free_rows.append(_row(method, res["random"], forced))
 
@@ -300,6 +315,16 @@ def run_compare(cfg: CompareConfig, out_dir: Path) -> dict:
                 f"{_fmt(r['mean_pos_error'])} | {_fmt(r['max_accel'], 2)} | {r['min_d_env']:.4f} | "
                 f"{r['min_d_self']:.4f} | {r['diverged']} |"
             )
+    lines += [
+        "",
+        "## What touched first in the collisions of randomised rollouts (exact geometry)",
+        "",
+        "| method | without forced contact | all |",
+        "|---|---|---|",
+    ]
+    for method in entries:
+        m = randoms[method]
+        lines.append(f"| {method} | {_contacts(m, ~forced)} | {_contacts(m, None)} |")
     lines += [
         "",
         f"Forced contact: a target within obstacle radius + {FORCED_MARGIN} m of an obstacle, "

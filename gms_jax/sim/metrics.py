@@ -5,7 +5,8 @@ FCL, never from the controller's perceived cloud):
 - min_d_env: minimum over time, arms and obstacles of the signed capsule-sphere distance [m].
 - min_d_self: minimum over time of the signed arm-arm capsule distance [m].
 - collision_steps: control steps with min(d_env, d_self) < 0; first_collision_s: time of the
-  first one (+inf if none).
+  first one (+inf if none); first_contact: what touched first (`contact_name`: 10 * arm + link
+  for an arm's link and an obstacle, SELF_CONTACT for arm against arm, -1 if none).
 - under_lambda_s / under_mu_s: time with d_env < lambda / d_self < mu [s].
 - mean_pos_error: mean over control steps of the sum over both arms of |p_tcp - p_target| [m]
   (the paper's "position error").
@@ -47,6 +48,7 @@ class RolloutMetrics:
     max_iterations: jax.Array
     diverged: jax.Array
     steps: jax.Array
+    first_contact: jax.Array
 
     @property
     def mean_pos_error(self) -> jax.Array:
@@ -65,37 +67,76 @@ def init_metrics(dtype) -> RolloutMetrics:
         under_lambda_s=zero, under_mu_s=zero, sum_pos_error=zero, max_accel=zero,
         status_counts=jnp.zeros(4, jnp.int32), sum_iterations=jnp.int32(0),
         max_iterations=jnp.int32(0), diverged=jnp.bool_(False), steps=jnp.int32(0),
+        first_contact=jnp.int32(-1),
     )  # fmt: skip
+
+
+SELF_CONTACT = 20
+ARM_NAMES = ("left", "right")
+
+
+def contact_name(code: int) -> str:
+    """'left link 2', 'right hand', 'arm-arm' or 'none' for a `first_contact` code."""
+    code = int(code)
+    if code < 0:
+        return "none"
+    if code == SELF_CONTACT:
+        return "arm-arm"
+    arm, link = divmod(code, 10)
+    return f"{ARM_NAMES[arm]} {'hand' if link == 8 else f'link {link}'}"
+
+
+def _env_capsule_distances(caps: Capsules, centres, radii, valid) -> jax.Array:
+    """(2, K) signed distance [m] from each capsule to the nearest valid sphere (+inf: none)."""
+    per_sphere = jax.vmap(sphere_capsule_distance, in_axes=(0, 0, None, None, None))
+    per_caps = jax.vmap(per_sphere, in_axes=(None, None, 0, 0, 0))
+    per_arm = jax.vmap(per_caps, in_axes=(None, None, 0, 0, 0))
+    d = per_arm(centres, radii, caps.a, caps.b, caps.radius)  # (2, K, S)
+    return jnp.where(valid[None, None], d, jnp.inf).min(axis=2)
+
+
+def _self_capsule_distances(caps: Capsules) -> jax.Array:
+    """(K, K) signed distances [m] between left capsule i and right capsule j."""
+    row = jax.vmap(capsule_capsule_distance, in_axes=(None, None, None, 0, 0, 0))
+    return jax.vmap(row, in_axes=(0, 0, 0, None, None, None))(
+        caps.a[0], caps.b[0], caps.radius[0], caps.a[1], caps.b[1], caps.radius[1]
+    )
 
 
 def true_env_distance(caps: Capsules, centres, radii, valid) -> jax.Array:
     """(2,) per-arm minimum signed distance [m] from capsules (2, K) to spheres (S,); +inf if
     no sphere is valid."""
-    per_sphere = jax.vmap(sphere_capsule_distance, in_axes=(0, 0, None, None, None))
-    per_caps = jax.vmap(per_sphere, in_axes=(None, None, 0, 0, 0))
-    per_arm = jax.vmap(per_caps, in_axes=(None, None, 0, 0, 0))
-    d = per_arm(centres, radii, caps.a, caps.b, caps.radius)  # (2, K, S)
-    return jnp.where(valid[None, None], d, jnp.inf).min(axis=(1, 2))
+    return _env_capsule_distances(caps, centres, radii, valid).min(axis=1)
 
 
 def true_self_distance(caps: Capsules) -> jax.Array:
     """() minimum signed distance [m] between the two arms' capsules."""
-    row = jax.vmap(capsule_capsule_distance, in_axes=(None, None, None, 0, 0, 0))
-    d = jax.vmap(row, in_axes=(0, 0, 0, None, None, None))(
-        caps.a[0], caps.b[0], caps.radius[0], caps.a[1], caps.b[1], caps.radius[1]
-    )
-    return d.min()
+    return _self_capsule_distances(caps).min()
+
+
+def exact_distances(caps: Capsules, capsule_frame, centres, radii, valid):
+    """(d_env (2,), d_self (), nearest part): the two metrics' distances and the
+    `first_contact` code of the part nearer to contact (module docstring)."""
+    env = _env_capsule_distances(caps, centres, radii, valid)  # (2, K)
+    d_env, d_self = env.min(axis=1), _self_capsule_distances(caps).min()
+    flat = jnp.argmin(env.reshape(-1))
+    arm, cap = flat // env.shape[1], flat % env.shape[1]
+    link = jnp.asarray(capsule_frame, jnp.int32)[cap]
+    part = jnp.where(d_self < jnp.min(d_env), SELF_CONTACT, 10 * arm + link)
+    return d_env, d_self, part.astype(jnp.int32)
 
 
 def update_metrics(
     m: RolloutMetrics, *, t, dt, d_env, d_self, lam, mu, pos_error, accel, accel_valid,
-    status, iterations, q,
+    status, iterations, q, part=-1,
 ) -> RolloutMetrics:  # fmt: skip
-    """Folds one control step into the accumulators."""
+    """Folds one control step into the accumulators (`part`: `exact_distances`' code)."""
     d_min = jnp.minimum(jnp.min(d_env), d_self)
     hit = d_min < 0
+    first = hit & ~jnp.isfinite(m.first_collision_s)
     return dataclasses.replace(
         m,
+        first_contact=jnp.where(first, jnp.int32(part), m.first_contact),
         min_d_env=jnp.minimum(m.min_d_env, jnp.min(d_env)),
         min_d_self=jnp.minimum(m.min_d_self, d_self),
         collision_steps=m.collision_steps + hit.astype(jnp.int32),
@@ -122,6 +163,7 @@ def summary(m: RolloutMetrics) -> dict[str, jax.Array]:
         "collision_free": m.collision_steps == 0,
         "collision_steps": m.collision_steps,
         "first_collision_s": m.first_collision_s,
+        "first_contact": m.first_contact,
         "under_lambda_s": m.under_lambda_s,
         "under_mu_s": m.under_mu_s,
         "mean_pos_error": m.mean_pos_error,
@@ -153,9 +195,10 @@ def trajectory_metrics(robot, q, targets, centres, radii, valid, dt, lam, mu, st
         m, prev, prev2 = c
         caps = capsules_world(robot, q[k])
         accel = jnp.max(jnp.linalg.norm(tcp[k] - 2 * prev + prev2, axis=-1)) / dt**2
+        d_env, d_self, part = exact_distances(caps, robot.arms.capsule_frame, centres[k], radii,
+                                              valid)  # fmt: skip
         m = update_metrics(
-            m, t=k * dt, dt=dt, d_env=true_env_distance(caps, centres[k], radii, valid),
-            d_self=true_self_distance(caps), lam=lam, mu=mu,
+            m, t=k * dt, dt=dt, d_env=d_env, d_self=d_self, lam=lam, mu=mu, part=part,
             pos_error=jnp.sum(jnp.linalg.norm(tcp[k] - targets[k], axis=-1)), accel=accel,
             accel_valid=k >= 2, status=jnp.minimum(status[k], 3), iterations=iterations[k],
             q=q[k],

@@ -24,9 +24,8 @@ from gms_jax.perception import observe
 from gms_jax.robot import capsules_world, ik_dls, tcp_pose
 from gms_jax.sim.metrics import (
     RolloutMetrics,
+    exact_distances,
     init_metrics,
-    true_env_distance,
-    true_self_distance,
     update_metrics,
 )
 from gms_jax.sim.scenario import Scenario, obstacles_at, targets_at
@@ -180,15 +179,15 @@ def make_step(
             data, q_next = None, q_cmd
         # Exact metrics at the state the controller acted on (q_k, t_k).
         caps = capsules_world(robot, c.q)
-        d_env = true_env_distance(caps, centres, radii, valid)
-        d_self = true_self_distance(caps)
+        d_env, d_self, part = exact_distances(caps, robot.arms.capsule_frame, centres, radii,
+                                              valid)  # fmt: skip
         tcp, _ = tcp_pose(robot, c.q)
         accel = jnp.max(jnp.linalg.norm(tcp - 2 * c.tcp_prev + c.tcp_prev2, axis=-1)) / dt**2
         metrics = update_metrics(
             c.metrics, t=t, dt=dt, d_env=d_env, d_self=d_self, lam=params.lambda_env,
             mu=params.mu_self, pos_error=jnp.sum(jnp.linalg.norm(tcp - target_pos, axis=-1)),
             accel=accel, accel_valid=k >= 2, status=info.status, iterations=info.iterations,
-            q=q_next,
+            q=q_next, part=part,
         )  # fmt: skip
         record = None
         if cfg.record:
