@@ -57,7 +57,8 @@ def main():
     else:
         learned = random_networks(robot)
     models = {"learned": learned, "exact": ExactCapsuleDistance(robot)}
-    out = {**info, "dtype": "float32", "networks": learned.env_net.cfg.to_dict(), "env": [],
+    out = {**info, "dtype": "float32", "networks": {"env": learned.env_net.cfg.to_dict(),
+                                                 "self": learned.self_net.cfg.to_dict()}, "env": [],
            "self": []}  # fmt: skip
     key = jax.random.PRNGKey(1)
     for b, n in SIZES[section]["env"]:

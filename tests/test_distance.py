@@ -23,6 +23,7 @@ from gms_jax.distance import (
     train,
 )
 from gms_jax.distance.data import local_arm
+from gms_jax.geometry.oracle import self_distance_matrix
 from gms_jax.robot import geometry_hash
 
 SMALL = (32, 32)
@@ -109,6 +110,10 @@ def test_data_is_deterministic_and_labels_are_exact(robot32, tmp_path):
     s1 = self_batch(jax.random.PRNGKey(1), robot32, 256)
     s2 = self_batch(jax.random.PRNGKey(1), robot32, 256)
     np.testing.assert_array_equal(np.asarray(s1.q), np.asarray(s2.q))
+    # Pair labels (for pair heads): every capsule pair's exact distance; d is their minimum.
+    want = np.asarray(jax.vmap(lambda q: self_distance_matrix(robot32, q))(s1.q[:8]))
+    np.testing.assert_allclose(np.asarray(s1.pairs[:8]), want.reshape(8, -1), atol=1e-7)
+    np.testing.assert_array_equal(np.asarray(s1.d), np.asarray(s1.pairs).min(-1))
     a, h1 = held_out_set("self", robot32, 7, 128, tmp_path)
     b, h2 = held_out_set("self", robot32, 7, 128, tmp_path)  # reloaded from the cache
     assert h1 == h2 and len(list(tmp_path.glob("self_7_128_*.npz"))) == 1
@@ -123,7 +128,8 @@ def test_learned_model_gradients_match_finite_differences(robot):
     """float64 networks (random weights, smooth activation): autodiff rows == central FD."""
     arm = robot.arms
     env_net = make_net(NetConfig(kind="env", hidden=(32, 32)), arm.q_min[0], arm.q_max[0])
-    self_net = make_net(NetConfig(kind="self", hidden=(32, 32)), robot.q_min, robot.q_max)
+    self_net = make_net(NetConfig(kind="self", hidden=(32, 32), pair_heads=True), robot.q_min,
+                        robot.q_max)  # fmt: skip
     key = jax.random.PRNGKey(0)
     q0 = jnp.zeros(7)
     model = LearnedDistance(
@@ -188,6 +194,8 @@ def test_bad_configs_name_the_field():
         NetConfig(activation="swish2")
     with pytest.raises(ValueError, match=r"net\.hidden"):
         NetConfig(hidden=())
+    with pytest.raises(ValueError, match=r"net\.pair_heads"):
+        NetConfig(kind="env", pair_heads=True)
     with pytest.raises(ValueError, match=r"train\.steps"):
         TrainConfig(steps=0)
     with pytest.raises(ValueError, match=r"train\.lr"):

@@ -136,6 +136,32 @@ def test_numpy_mlp_matches_flax(robot, activation):
         np.testing.assert_allclose(g[j], np.asarray(g_want), atol=1e-10)
 
 
+def test_numpy_pair_head_self_net_matches_flax(robot):
+    """A pair-head self network: the NumPy d_self is the Flax outputs' minimum, with its
+    gradient."""
+    from gms_jax.distance.nets import min_distance
+
+    cfg = NetConfig(kind="self", hidden=(16, 16), pair_heads=True)
+    lo, hi = np.asarray(robot.q_min), np.asarray(robot.q_max)
+    net = make_net(cfg, lo, hi)
+    params = net.init(jax.random.PRNGKey(3), jnp.zeros(14))
+    layers = params["params"]
+    n = len(layers)
+    mlp = NumpyMLP(
+        "self", "sincos", "silu", lo, hi,
+        tuple(np.asarray(layers[f"Dense_{i}"]["kernel"], np.float64) for i in range(n)),
+        tuple(np.asarray(layers[f"Dense_{i}"]["bias"], np.float64) for i in range(n)),
+    )  # fmt: skip
+    q = np.random.default_rng(4).uniform(lo, hi)
+    d, g = mlp.value_and_grad(q)
+    d_want, g_want = jax.value_and_grad(lambda x: min_distance(net.apply(params, x)))(
+        jnp.asarray(q)
+    )
+    assert net.apply(params, jnp.asarray(q)).shape == (C.N_CAPSULES**2,)
+    np.testing.assert_allclose(d, float(d_want), atol=1e-12)
+    np.testing.assert_allclose(g, np.asarray(g_want), atol=1e-10)
+
+
 def _tampered(bundle, tmp_path, edit):
     dst = tmp_path / "t"
     shutil.copytree(bundle, dst)

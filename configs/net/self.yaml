@@ -3,3 +3,4 @@ kind: self
 hidden: [256, 256, 256, 256]
 activation: silu
 features: sincos
+pair_heads: true               # true: one output per capsule pair (12 x 12), d_self their minimum

@@ -104,7 +104,7 @@ def save_checkpoint(
             "rule": "x = 2 (q - q_lo) / (q_hi - q_lo) - 1; sincos adds sin q, cos q",
         },
         "joint_order": joint_order(net.cfg.kind),
-        "outputs": list(C.LINK_BODIES) if net.cfg.kind == "env" else ["d_self"],
+        "outputs": output_names(net.cfg),
         "units": UNITS,
         "geometry_hash": geometry_hash,
         "git_revision": git_revision(),
@@ -216,6 +216,15 @@ def load_opt_state(path: Path, template):
             )
         restored.append(jnp.asarray(arr, np.asarray(leaf).dtype))
     return jax.tree.unflatten(treedef, restored)
+
+
+def output_names(cfg: NetConfig) -> list[str]:
+    """The meaning of each network output, in order (the distance is their minimum)."""
+    if cfg.kind == "env":
+        return list(C.LINK_BODIES)
+    if cfg.pair_heads:
+        return [f"d({a}, {b})" for a in C.CAPSULES for b in C.CAPSULES]
+    return ["d_self"]
 
 
 def _init_template(net: DistanceMLP):

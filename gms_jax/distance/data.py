@@ -12,6 +12,7 @@ all in the arm's base frame, each labelled with its exact distance to every link
 d_self: candidate configurations of both arms uniform over the widened ranges, then
 importance-resampled without replacement (Gumbel top-k) with weight exp(-max(d, 0) / scale)
 so that near-contact distances are well represented; the histogram is in the training report.
+Each sample carries the minimum and all 12 x 12 capsule-pair distances (for pair heads).
 
 Held-out test sets are drawn once from a seed (`held_out_set`) and stored as `.npz` with the
 SHA-256 of their arrays; a stored set is reloaded only if its hash and shapes still match.
@@ -86,10 +87,12 @@ class EnvBatch:
 
 @struct.dataclass
 class SelfBatch:
-    """q (B, 14) [rad]; d (B,) minimum arm-arm distance [m]."""
+    """q (B, 14) [rad]; d (B,) minimum arm-arm distance [m]; pairs (B, 144) the distance
+    of every (left capsule, right capsule) pair, row-major [m]."""
 
     q: jax.Array
     d: jax.Array
+    pairs: jax.Array
 
 
 def local_arm(robot: DualArm) -> ArmModel:
@@ -173,12 +176,13 @@ def self_batch(
     lo, hi = widened_limits(robot.q_min, robot.q_max, s.widen)
     pool = n * s.oversample
     q = lo + jax.random.uniform(kq, (pool, C.N_JOINTS), lo.dtype) * (hi - lo)
-    d = jax.vmap(lambda qi: self_distance(robot, qi))(q)
+    pairs = jax.vmap(lambda qi: self_distance_matrix(robot, qi).reshape(-1))(q)
+    d = pairs.min(axis=-1)
     if s.oversample == 1:
-        return SelfBatch(q=q, d=d)
+        return SelfBatch(q=q, d=d, pairs=pairs)
     log_w = -jnp.maximum(d, 0.0) / s.scale
     _, idx = jax.lax.top_k(log_w + jax.random.gumbel(kg, (pool,), d.dtype), n)
-    return SelfBatch(q=q[idx], d=d[idx])
+    return SelfBatch(q=q[idx], d=d[idx], pairs=pairs[idx])
 
 
 # ---- held-out test sets -------------------------------------------------------------------

@@ -15,13 +15,14 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
+from typing import cast
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
 from gms_jax.distance.data import link_labels, local_arm, self_distance
-from gms_jax.distance.nets import DistanceMLP
+from gms_jax.distance.nets import DistanceMLP, min_distance
 from gms_jax.provenance import atomic_write_text
 from gms_jax.robot.model import DualArm
 
@@ -97,13 +98,17 @@ def evaluate_self(
 ) -> tuple[dict, dict]:  # fmt: skip
     """Metrics (module docstring) of a self network, and (true, pred) for figures."""
     q, true = test["q"], test["d"]
-    pred = np.asarray(jax.jit(net.apply)(params, q))[:, 0]
+
+    def d_self(p, x) -> jax.Array:
+        return min_distance(cast(jax.Array, net.apply(p, x)))
+
+    pred = np.asarray(jax.jit(d_self)(params, q))
     out = _summary(pred, true, lam, band)
     flat = np.flatnonzero(true < band)
     pick = np.random.default_rng(0).choice(flat, size=min(max_grad_samples, flat.size),
                                            replace=False)  # fmt: skip
     qs = jnp.asarray(q[pick]).astype(robot.dtype)
-    g_net = jax.vmap(jax.grad(lambda x: net.apply(params, x)[0]))(qs)
+    g_net = jax.vmap(jax.grad(lambda x: d_self(params, x)))(qs)
     g_true = jax.vmap(jax.grad(lambda x: self_distance(robot, x)))(qs)
     out["grad_cosine_band"] = _cosine(np.asarray(g_net), np.asarray(g_true))
     out["grad_samples"] = int(pick.size)

@@ -20,7 +20,7 @@ from flax import struct
 
 from gms_jax import constants as C
 from gms_jax.distance.checkpoint import Checkpoint, load_checkpoint
-from gms_jax.distance.nets import DistanceMLP
+from gms_jax.distance.nets import DistanceMLP, min_distance
 from gms_jax.geometry.oracle import check_cloud
 from gms_jax.robot import geometry_hash
 from gms_jax.robot.kinematics import check_q
@@ -105,4 +105,5 @@ class LearnedDistance:
 
     def d_self(self, q):
         q = check_q(q).astype(self.robot.dtype)
-        return jax.value_and_grad(lambda x: self.self_net.apply(self.self_params, x)[0])(q)
+        net, params = self.self_net, self.self_params
+        return jax.value_and_grad(lambda x: min_distance(net.apply(params, x)))(q)

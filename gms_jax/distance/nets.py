@@ -5,7 +5,10 @@ distance per link (FACTS 8: per-link outputs, as Koptev et al., give better grad
 minimum); the arm-to-point distance is their minimum. Both FR3 arms are the same robot in their
 own base frames, so one network serves both (the base transforms live in the `DualArm`).
 `SelfDistanceNet`: the 14 joint angles -> the minimum arm-arm distance, specific to the robot's
-base transform (its geometry hash is in every checkpoint manifest).
+base transform (its geometry hash is in every checkpoint manifest). With `pair_heads`, one
+output per (left capsule, right capsule) pair (12 x 12, row-major) whose minimum is d_self: the
+per-pair analogue of the per-link env outputs, each a smoother function of fewer joints than
+the minimum. Consumers take the minimum over the outputs (`min_distance`) for either head.
 
 Joint inputs are normalised by the limits to [-1, 1] (x = 2 (q - lo) / (hi - lo) - 1) and, with
 `features="sincos"`, expanded to [x, sin q, cos q] (FACTS 8). Points enter in metres.
@@ -44,12 +47,14 @@ class NetConfig:
         activation: one of ACTIVATIONS. `silu` by default: smooth, so the gradient the QP uses
             is continuous (ReLU networks have piecewise-constant input gradients).
         features: `raw` (normalised joints) or `sincos` ([x, sin q, cos q], FACTS 8).
+        pair_heads: `self` only: one output per capsule pair instead of the minimum alone.
     """
 
     kind: str = "env"
     hidden: Sequence[int] = field(default_factory=lambda: (256, 256, 256, 256))
     activation: str = "silu"
     features: str = "sincos"
+    pair_heads: bool = False
 
     def __post_init__(self):
         if self.kind not in KINDS:
@@ -64,6 +69,8 @@ class NetConfig:
         if not hidden or min(hidden) < 1:
             raise ValueError(f"net.hidden must be a non-empty list of widths >= 1, got {hidden}")
         object.__setattr__(self, "hidden", hidden)
+        if self.pair_heads and self.kind != "self":
+            raise ValueError("net.pair_heads is for the self network (env has per-link outputs)")
 
     @property
     def n_joints(self) -> int:
@@ -71,10 +78,18 @@ class NetConfig:
 
     @property
     def n_outputs(self) -> int:
-        return C.N_FRAMES if self.kind == "env" else 1
+        if self.kind == "env":
+            return C.N_FRAMES
+        return C.N_CAPSULES**2 if self.pair_heads else 1
 
     def to_dict(self) -> dict:
         return {**asdict(self), "hidden": list(self.hidden)}
+
+
+def min_distance(outputs: jax.Array) -> jax.Array:
+    """(..., n_outputs) network outputs -> (...) the distance they stand for (their minimum:
+    env over links, self over capsule pairs or the single output)."""
+    return outputs.min(axis=-1)
 
 
 def joint_features(q: jax.Array, q_lo: jax.Array, q_hi: jax.Array, features: str) -> jax.Array:

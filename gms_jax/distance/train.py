@@ -1,6 +1,7 @@
 """Training of the distance networks (optax), data generated inside the jitted step.
 
-Loss: L1 on every output (env: each link's distance; self: the minimum), weighted by
+Loss: L1 on every output (env: each link's distance; self: the minimum, or with pair heads
+each capsule pair's distance plus the L1 of their minimum), weighted by
 1 + band_weight below `band` (the region the QP acts in); optionally + grad_weight x the L1
 error of the directional derivative along a random joint direction v (one JVP of the network
 and one of the exact geometry per sample: gradient matching at the cost of a forward pass).
@@ -24,7 +25,7 @@ import optax
 
 from gms_jax.distance import data as D
 from gms_jax.distance.checkpoint import load_checkpoint, load_opt_state, save_checkpoint
-from gms_jax.distance.nets import NetConfig, make_net
+from gms_jax.distance.nets import NetConfig, make_net, min_distance
 from gms_jax.robot import geometry_hash
 from gms_jax.robot.model import DualArm
 
@@ -120,10 +121,15 @@ def make_loss(net, kind: str, robot: DualArm, cfg: TrainConfig):
         if kind == "env":
             pred = net.apply(params, batch.q[:, None, :], batch.points)  # (B, P, 9)
             label = batch.labels
+        elif net.cfg.pair_heads:
+            pred, label = net.apply(params, batch.q), batch.pairs  # (B, 144)
         else:
             pred, label = net.apply(params, batch.q)[:, 0], batch.d
         w = _weights(label, cfg)
         value = jnp.mean(w * jnp.abs(pred - label))
+        if kind == "self" and net.cfg.pair_heads:
+            d_min = min_distance(pred)
+            value = value + jnp.mean(_weights(batch.d, cfg) * jnp.abs(d_min - batch.d))
         if cfg.grad_weight > 0:
             v = jax.random.normal(key, batch.q.shape, batch.q.dtype)
             v = v / jnp.linalg.norm(v, axis=-1, keepdims=True)
@@ -133,8 +139,10 @@ def make_loss(net, kind: str, robot: DualArm, cfg: TrainConfig):
                 dn = jax.jvp(f_net, (batch.q,), (v,))[1]
                 dt = jax.jvp(lambda q: f_true(q, batch.points), (batch.q,), (v,))[1]
             else:
-                dn = jax.jvp(lambda q: net.apply(params, q)[:, 0], (batch.q,), (v,))[1]
+                f_net = lambda q: min_distance(net.apply(params, q))  # noqa: E731
+                dn = jax.jvp(f_net, (batch.q,), (v,))[1]
                 dt = jax.jvp(jax.vmap(lambda q: D.self_distance(robot, q)), (batch.q,), (v,))[1]
+                w = _weights(batch.d, cfg)
             value = value + cfg.grad_weight * jnp.mean(w * jnp.abs(dn - jax.lax.stop_gradient(dt)))
         return value
 
@@ -147,7 +155,7 @@ def _validation_fn(net, kind: str, cfg: TrainConfig):
             pred = net.apply(params, val["q"][:, None, :], val["points"]).min(-1)
             true = val["labels"].min(-1)
         else:
-            pred, true = net.apply(params, val["q"])[:, 0], val["d"]
+            pred, true = min_distance(net.apply(params, val["q"])), val["d"]
         err = jnp.abs(pred - true)
         band = true < cfg.band
         return {

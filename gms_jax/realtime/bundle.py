@@ -123,7 +123,8 @@ def _network(path: Path, manifest: dict, kind: str) -> NumpyMLP:
     if q_lo.shape != (n_q,) or q_hi.shape != (n_q,) or not np.all(q_hi > q_lo):
         _fail(path, f"{kind} network: bad normalisation bounds")
     n_in = n_q * (3 if norm["features"] == "sincos" else 1) + (3 if kind == "env" else 0)
-    widths = [n_in, *arch["hidden"], C.N_FRAMES if kind == "env" else 1]
+    n_out = C.N_FRAMES if kind == "env" else C.N_CAPSULES**2 if arch.get("pair_heads") else 1
+    widths = [n_in, *arch["hidden"], n_out]
     kernels: list[np.ndarray] = []
     biases: list[np.ndarray] = []
     for i, (w_in, w_out) in enumerate(itertools.pairwise(widths)):

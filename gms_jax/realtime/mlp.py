@@ -131,7 +131,7 @@ class NumpyMLP:
             owner: env only, (P,) int index into q of each point.
 
         Returns:
-            (P, 9) for env or (B, 1) for self, and the cache (pre-activations).
+            (P, 9) for env or (B, 1 or 144) for self, and the cache (pre-activations).
         """
         f = self._features(q).astype(self.dtype)
         w0, b0 = self.kernels[0], self.biases[0]
@@ -159,6 +159,8 @@ class NumpyMLP:
         return self._feature_grad(q_rows[rows], g.astype(np.float64))
 
     def value_and_grad(self, q: np.ndarray) -> tuple[float, np.ndarray]:
-        """Output 0 and its gradient (n_joints,) at q (n_joints,), for the self network."""
+        """The smallest output (d_self: the single output, or the nearest capsule pair of a
+        pair-head network) and its gradient (n_joints,) at q (n_joints,)."""
         out, cache = self.forward(q[None])
-        return float(out[0, 0]), self.grad_q(cache, np.array([0]), np.array([0]))[0]
+        j = int(np.argmin(out[0]))
+        return float(out[0, j]), self.grad_q(cache, np.array([0]), np.array([j]))[0]
