@@ -22,6 +22,7 @@ distance: exact          # exact | learned | both (learned needs the two checkpo
 env_checkpoint: null     # e.g. outputs/distance/env/<run>
 self_checkpoint: null    # e.g. outputs/distance/self/<run>
 rerun: true
+randomized: {}            # randomized_scenario options: +randomized.obstacles=targets, +randomized.orbit_speed_range=[0.3,1.0]
 
 hydra:
   run:

@@ -216,6 +216,8 @@ class CompareConfig:
             `@learned`, side by side with the exact ones).
         env_checkpoint, self_checkpoint: checkpoint directories of the learned networks.
         rerun: write one .rrd per method of the `paper` rollout (needs rerun-sdk).
+        randomized: keyword overrides of `gms_jax.sim.randomized_scenario` for the randomised
+            scenarios, e.g. {obstacles: targets} or {orbit_speed_range: [0.3, 1.0]}.
     """
 
     methods: list[str] = field(
@@ -244,9 +246,11 @@ class CompareConfig:
     env_checkpoint: str | None = None
     self_checkpoint: str | None = None
     rerun: bool = True
+    randomized: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self):
         from gms_jax.control import BARRIERS, METHODS
+        from gms_jax.sim.scenario import RANDOMIZED_OPTIONS
 
         unknown = [m for m in self.methods if m not in METHODS]
         if unknown or not self.methods:
@@ -266,7 +270,16 @@ class CompareConfig:
                 f"compare.distance={self.distance} needs compare.env_checkpoint and "
                 "compare.self_checkpoint (directories written by experiments/train_distance.py)"
             )
+        unknown = sorted(set(self.randomized) - set(RANDOMIZED_OPTIONS))
+        if unknown:
+            raise ValueError(f"compare.randomized: unknown option(s) {unknown}; options are "
+                             f"{sorted(RANDOMIZED_OPTIONS)}")  # fmt: skip
         self.sim_config()
+
+    def randomized_kwargs(self) -> dict[str, Any]:
+        """`randomized` as keyword arguments (lists become the (min, max) tuples)."""
+        return {k: tuple(v) if isinstance(v, list | tuple) else v
+                for k, v in dict(self.randomized).items()}  # fmt: skip
 
     def sim_config(self):
         """The `SimConfig` of this comparison (validated)."""

@@ -177,10 +177,31 @@ def test_randomized_ranges_hold(robot, randomized, at_times):
     rot, trans = np.asarray(b.ellipse_frame[..., :3, :3]), np.asarray(b.ellipse_frame[..., :3, 3])
     local = np.einsum("kaji,ktaj->ktai", rot, np.asarray(pos) - trans[:, None])
     assert _within(np.linalg.norm(local[..., :2], axis=-1), rng["reach_range"], tol=1e-9)
-    # Tool pointing down in the base frame; orbits centred near an ellipse centre.
+    # Tool pointing down in the base frame.
     np.testing.assert_allclose(
         b.target_rot[..., :, 2], np.broadcast_to([0, 0, -1.0], (N_KEYS, 2, 3))
     )
+    # obstacles="bodies": the spheres keep clear of the targets, the fixed parts and (at t = 0)
+    # the arms; a slot falls back to its clearest candidate only rarely.
+    centres = jax.vmap(lambda s: jax.vmap(lambda tt: sim.obstacles_at(s, tt)[0])(t))(b)
+    gap_t = np.linalg.norm(np.asarray(centres)[:, :, :, None] - np.asarray(pos)[:, :, None],
+                           axis=-1).min((1, 3)) - np.asarray(b.obstacle_radius)  # fmt: skip
+    start = jax.vmap(lambda s: sim.obstacles_at(s, 0.0)[0])(b)
+    gap_0 = jax.vmap(
+        lambda s, c: jax.vmap(lambda ci, ri: G.env_labels(robot, s.q0, ci[None]).min() - ri)(
+            c, s.obstacle_radius
+        )
+    )(b, start)
+    clear = (gap_t >= 0.06 - 1e-4) & (np.asarray(gap_0) >= 0.1 - 1e-4)
+    assert clear[valid].mean() > 0.95, clear[valid].mean()  # measured 0.97 (627 obstacles)
+    assert np.all(np.asarray(gap_0)[valid] > 0.03)  # none starts at the arm (measured >= 0.05)
+
+
+def test_randomized_targets_mode_orbits_the_ellipse_centres(robot):
+    draw = jax.jit(jax.vmap(lambda k: sim.randomized_scenario(k, robot, obstacles="targets")))
+    b = draw(jax.random.split(jax.random.key(1), 32))
+    valid = np.asarray(b.obstacle_valid)
+    rot, trans = np.asarray(b.ellipse_frame[..., :3, :3]), np.asarray(b.ellipse_frame[..., :3, 3])
     centre_world = np.einsum("kaij,kaj->kai", rot, b.ellipse_centre) + trans
     gap = np.linalg.norm(np.asarray(b.obstacle_centre)[:, :, None] - centre_world[:, None], axis=-1)
     assert np.all(gap.min(-1)[valid] <= math.sqrt(3) * 0.1 + 1e-12)
@@ -208,6 +229,8 @@ def test_randomized_obstacle_count_range(robot):
             "n_obstacles_range",
         ),
         (lambda r: sim.randomized_scenario(jax.random.key(0), r, speed=(0, 1)), "unknown"),
+        (lambda r: sim.randomized_scenario(jax.random.key(0), r, obstacles="walls"), "obstacles"),
+        (lambda r: sim.randomized_scenario(jax.random.key(0), r, base_clearance=-1), "clearance"),
         (
             lambda r: (
                 sim.paper_scenario(r)

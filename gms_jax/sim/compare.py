@@ -213,7 +213,11 @@ def run_compare(cfg: CompareConfig, out_dir: Path) -> dict:
     paper = paper_scenario(robot, duration_s=cfg.duration_s)
     keys = jax.random.split(jax.random.PRNGKey(cfg.seed), cfg.n_random)
     randomized = jax.jit(
-        jax.vmap(lambda k: randomized_scenario(k, robot, duration_s=cfg.duration_s))
+        jax.vmap(
+            lambda k: randomized_scenario(
+                k, robot, duration_s=cfg.duration_s, **cfg.randomized_kwargs()
+            )
+        )
     )(keys)
     times = np.arange(n_steps) * cfg.control_dt
     forced = forced_contact(randomized, jnp.asarray(times, robot.dtype))
@@ -329,6 +333,9 @@ def run_compare(cfg: CompareConfig, out_dir: Path) -> dict:
         "",
         f"Forced contact: a target within obstacle radius + {FORCED_MARGIN} m of an obstacle, "
         f"or the two targets closer than {FORCED_MARGIN} m.",
+        "",
+        "Randomised scenarios: `gms_jax.sim.randomized_scenario` (seed "
+        f"{cfg.seed}) with {cfg.randomized_kwargs() or 'its defaults'}.",
         "",
     ]
     lines += [f"![{p.stem}]({p.name})" for p in figures]

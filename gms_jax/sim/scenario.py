@@ -28,8 +28,12 @@ import numpy as np
 from flax import struct
 
 from gms_jax import constants as C
+from gms_jax.geometry.primitives import sphere_capsule_distance
+from gms_jax.robot.kinematics import capsules_world
 
 MAX_OBSTACLES = 4
+FIXED_CAPSULES = (0, 1)  # link 0 and link 1 (`constants.CAPSULES`): no joint moves them
+FIXED_BALL = 2  # link 2's capsule is centred on the shoulder, on joint 1's axis
 # Padding slots sit far below the table with radius 0, so a consumer that forgets the mask
 # still sees no contact.
 PAD_CENTRE = (0.0, 0.0, -10.0)
@@ -286,14 +290,23 @@ RANDOM_RANGES = {
     "semi_axis_y_range": ((0.05, 0.2), 0.0),  # ellipse semi-axis b along base y [m]
     "speed_range": ((0.2, 0.6), 0.0),  # |ellipse angular speed| [rad/s], sign random
     "yaw_range": ((-0.5, 0.5), -np.inf),  # TCP turn about the vertical [rad]
-    "orbit_jitter": ((-0.1, 0.1), -np.inf),  # orbit centre offset from an ellipse centre [m]
-    "orbit_radius_range": ((0.05, 0.25), 0.0),  # orbit radii [m]
-    "orbit_speed_range": ((0.3, 1.0), 0.0),  # |orbit angular speed| [rad/s], sign random
+    "orbit_jitter": ((-0.1, 0.1), -np.inf),  # orbit centre offset from its anchor [m]
+    # obstacles="bodies": the anchor lies this fraction of the way from the arm's shoulder to
+    # its ellipse centre, lifted by anchor_lift, i.e. along the upper arm, elbow and forearm.
+    "anchor_along_range": ((0.25, 1.0), 0.0),
+    "anchor_lift_range": ((0.0, 0.3), -np.inf),  # [m] above the shoulder-to-centre line
+    # Orbits as the paper's (radii 0.1 and 0.2 m at 0.6 rad/s): obstacle speeds up to its
+    # 0.12 m/s. The earlier design drew radii up to 0.25 m at up to 1 rad/s (0.25 m/s).
+    "orbit_radius_range": ((0.05, 0.2), 0.0),  # orbit radii [m]
+    "orbit_speed_range": ((0.3, 0.6), 0.0),  # |orbit angular speed| [rad/s], sign random
     "q0_jitter": ((-0.1, 0.1), -np.inf),  # start offset from Q_HOME per joint [rad]
 }
 # The paper's ellipse centres (FACTS 6), each in its arm's base frame: (0.386, -0.1) and
 # (0.506, 0.15), as azimuths [rad] about the base z axis.
 _PAPER_AZIMUTH = (math.atan2(-0.1, 0.386), math.atan2(0.15, 0.506))
+OBSTACLE_MODES = ("bodies", "targets")
+N_CANDIDATES = 16  # orbits drawn per obstacle slot (obstacles="bodies"); the first clear one wins
+_PATH_SAMPLES = 64  # points per orbit / target ellipse in the clearance check
 
 
 def _checked_ranges(overrides: dict) -> dict[str, tuple[float, float]]:
@@ -322,6 +335,10 @@ def randomized_scenario(
     *,
     n_obstacles_range: tuple[int, int] = (1, MAX_OBSTACLES),
     duration_s: float = PAPER_DURATION_S,
+    obstacles: str = "bodies",
+    target_clearance: float = 0.06,
+    base_clearance: float = 0.1,
+    start_clearance: float = 0.1,
     **ranges,
 ) -> Scenario:
     """A scenario drawn from `key` around the paper's; jit/vmap-able over keys.
@@ -332,10 +349,22 @@ def randomized_scenario(
     so that the whole ellipse lies within reach_range, at height plane_height_range; speed
     speed_range with a random sign; phase U(0, 2 pi); the TCP points down, turned about the
     vertical by yaw_range.
-    Obstacles: n ~ U{n_obstacles_range} valid slots; each orbits about one random arm's
-    ellipse centre + orbit_jitter (per axis), in a random plane with radii orbit_radius_range,
-    at orbit_speed_range with a random sign, so it crosses that arm's workspace; radius
-    radius_range. Orbits may dip below the table plane (visual only in the MJCF).
+    Obstacles: n ~ U{n_obstacles_range} valid slots; each orbits about an anchor of one random
+    arm + orbit_jitter (per axis), in a random plane with radii orbit_radius_range, at
+    orbit_speed_range with a random sign; radius radius_range. Orbits may dip below the table
+    plane (visual only in the MJCF). The anchor (`obstacles`):
+      `bodies` (default): a point anchor_along of the way from the arm's shoulder to its
+        ellipse centre, lifted by anchor_lift, so the sphere crosses the arm's upper arm, elbow
+        or forearm, as the paper's spheres do. Of N_CANDIDATES orbits drawn per slot the
+        first whose whole path keeps the sphere's surface >= target_clearance from both arms'
+        whole target ellipses and >= base_clearance from both arms' fixed parts (link 0, link 1
+        and the ball of link 2's radius about the shoulder, which no joint moves) is taken
+        and whose start keeps >= start_clearance from both arms at q0 is taken (the clearest
+        one if none is clear): the targets never force contact with it, it never reaches where
+        no joint step can move the arm away (near joint 1's axis), and the scene starts with
+        every obstacle beyond lambda.
+      `targets`: the arm's ellipse centre, so the sphere crosses the targets and tracking
+        them forces contact in most scenarios (the earlier design, kept to reproduce it).
     Start: `constants.Q_HOME` + q0_jitter per joint, clamped to the joint limits.
 
     Args:
@@ -343,6 +372,8 @@ def randomized_scenario(
         robot: `DualArm` (base frames, joint limits, dtype).
         n_obstacles_range: (min, max) number of obstacles, inclusive, within [0, 4].
         duration_s: rollout length [s] (> 0).
+        obstacles: `bodies` or `targets` (above).
+        target_clearance, base_clearance, start_clearance: `bodies` clearances [m] (>= 0).
         **ranges: overrides of `RANDOM_RANGES`, static (min, max) pairs.
     """
     n_lo, n_hi = (int(x) for x in n_obstacles_range)
@@ -351,12 +382,20 @@ def randomized_scenario(
                          f"got {n_obstacles_range}")  # fmt: skip
     if not duration_s > 0:
         raise ValueError(f"duration_s must be > 0 [s], got {duration_s}")
+    if obstacles not in OBSTACLE_MODES:
+        raise ValueError(f"obstacles must be one of {OBSTACLE_MODES}, got {obstacles!r}")
+    if not min(target_clearance, base_clearance, start_clearance) >= 0:
+        raise ValueError(
+            f"target_clearance, base_clearance and start_clearance must be >= 0 "
+            f"[m], got {target_clearance}, {base_clearance}, {start_clearance}"
+        )
     rng = _checked_ranges(ranges)
     dtype, n_obs = robot.dtype, MAX_OBSTACLES
     names = ("centre", "azimuth", "height", "yaw", "axes", "axes_y", "speed", "sign", "phase",
              "arm", "orbit_c", "plane", "orbit_r", "orbit_w", "orbit_sign", "orbit_phase",
              "radius", "n", "q0")  # fmt: skip
     k = dict(zip(names, jax.random.split(key, len(names)), strict=True))
+    k["along"], k["lift"] = jax.random.fold_in(key, 1), jax.random.fold_in(key, 2)
 
     def draw(name, shape, lo_hi):
         return jax.random.uniform(k[name], shape, dtype, *lo_hi)
@@ -378,17 +417,43 @@ def randomized_scenario(
     c, s, zero, one = jnp.cos(yaw), jnp.sin(yaw), jnp.zeros_like(yaw), jnp.ones_like(yaw)
     r_yaw = jnp.stack([jnp.stack([c, -s, zero], -1), jnp.stack([s, c, zero], -1),
                        jnp.stack([zero, zero, one], -1)], -2)  # fmt: skip
-    # Each obstacle orbits about one arm's ellipse centre (world), in a random plane.
     centre_world = jnp.einsum("aij,aj->ai", frames[:, :3, :3], centre) + frames[:, :3, 3]
-    arm = jax.random.bernoulli(k["arm"], 0.5, (n_obs,)).astype(jnp.int32)
-    orbit_centre = centre_world[arm] + draw("orbit_c", (n_obs, 3), rng["orbit_jitter"])
-    plane = jnp.linalg.qr(jax.random.normal(k["plane"], (n_obs, 3, 2), dtype))[0]
+    n_cand = N_CANDIDATES if obstacles == "bodies" else 1
+    shape = (n_cand, n_obs)
+    arm = jax.random.bernoulli(k["arm"], 0.5, shape).astype(jnp.int32)
+    if obstacles == "bodies":
+        shoulder = _shoulders(robot)
+        along = draw("along", (*shape, 1), rng["anchor_along_range"])
+        lift = draw("lift", shape, rng["anchor_lift_range"])
+        anchor = shoulder[arm] + along * (centre_world[arm] - shoulder[arm])
+        anchor = anchor.at[..., 2].add(lift)
+    else:
+        anchor = centre_world[arm]
+    orbit_centre = anchor + draw("orbit_c", (*shape, 3), rng["orbit_jitter"])
+    plane = jnp.linalg.qr(jax.random.normal(k["plane"], (*shape, 3, 2), dtype))[0]
     orbit_axes = jnp.swapaxes(plane, -1, -2) * draw(
-        "orbit_r", (n_obs, 2, 1), rng["orbit_radius_range"]
+        "orbit_r", (*shape, 2, 1), rng["orbit_radius_range"]
     )
-    valid = jnp.arange(n_obs) < jax.random.randint(k["n"], (), n_lo, n_hi + 1)
-    orbit_speed = sign("orbit_sign", (n_obs,)) * draw("orbit_w", (n_obs,), rng["orbit_speed_range"])
+    radius = draw("radius", shape, rng["radius_range"])
+    phase = draw("orbit_phase", shape, (0.0, 2 * math.pi))
     q0 = jnp.asarray(C.Q_HOME, dtype) + draw("q0", (C.N_JOINTS,), rng["q0_jitter"])
+    q0 = jnp.clip(q0, robot.q_min, robot.q_max)
+    if obstacles == "bodies":
+        ellipses = _ellipse_paths(frames, centre, semi_axes)
+        score = _clearance(robot, orbit_centre, orbit_axes, radius, ellipses, target_clearance,
+                           base_clearance)  # fmt: skip
+        start = orbit_centre + jnp.cos(phase)[..., None] * orbit_axes[..., 0, :] + jnp.sin(
+            phase)[..., None] * orbit_axes[..., 1, :]  # fmt: skip
+        score = jnp.minimum(score, _start_gap(robot, q0, start, radius) - start_clearance)
+        pick = jnp.where(jnp.any(score >= 0, 0), jnp.argmax(score >= 0, 0), jnp.argmax(score, 0))
+    else:
+        pick = jnp.zeros(n_obs, jnp.int32)
+    slot = jnp.arange(n_obs)
+    orbit_centre, orbit_axes, radius, phase = (
+        x[pick, slot] for x in (orbit_centre, orbit_axes, radius, phase)
+    )
+    valid = slot < jax.random.randint(k["n"], (), n_lo, n_hi + 1)
+    orbit_speed = sign("orbit_sign", (n_obs,)) * draw("orbit_w", (n_obs,), rng["orbit_speed_range"])
     return Scenario.create(
         dtype=dtype,
         ellipse_frame=frames,
@@ -400,12 +465,66 @@ def randomized_scenario(
         obstacle_centre=jnp.where(valid[:, None], orbit_centre, jnp.asarray(PAD_CENTRE, dtype)),
         obstacle_axes=jnp.where(valid[:, None, None], orbit_axes, 0.0),
         obstacle_speed=jnp.where(valid, orbit_speed, 0.0),
-        obstacle_phase=jnp.where(valid, draw("orbit_phase", (n_obs,), (0.0, 2 * math.pi)), 0.0),
-        obstacle_radius=jnp.where(valid, draw("radius", (n_obs,), rng["radius_range"]), 0.0),
+        obstacle_phase=jnp.where(valid, phase, 0.0),
+        obstacle_radius=jnp.where(valid, radius, 0.0),
         obstacle_valid=valid,
-        q0=jnp.clip(q0, robot.q_min, robot.q_max),
+        q0=q0,
         duration_s=duration_s,
     )
+
+
+def _start_gap(robot, q0, centres, radius) -> jax.Array:
+    """(...,) signed distance [m] from spheres (centres (..., 3), radius (...,)) to the arms
+    at the start configuration q0 (14,)."""
+    caps = capsules_world(robot, q0)
+    a, b, r = (x.reshape(-1, *x.shape[2:]) for x in (caps.a, caps.b, caps.radius))
+    per_caps = jax.vmap(sphere_capsule_distance, in_axes=(None, None, 0, 0, 0))
+    flat = jax.vmap(lambda c, rs: per_caps(c, rs, a, b, r).min())
+    return flat(centres.reshape(-1, 3), radius.reshape(-1)).reshape(radius.shape)
+
+
+def _shoulders(robot) -> jax.Array:
+    """(2, 3) world position of each arm's shoulder (joint 2's origin, on joint 1's axis)."""
+    caps = capsules_world(robot, jnp.asarray(C.Q_HOME, robot.dtype))
+    return 0.5 * (caps.a[:, FIXED_BALL] + caps.b[:, FIXED_BALL])
+
+
+def _fixed_parts(robot):
+    """Both arms' parts that no joint moves, as capsules (a, b (6, 3), r (6,)): link 0, link 1
+    (on joint 1's axis) and the ball of link 2's radius about the shoulder, which link 2's
+    capsule (centred there) contains at every joint angle."""
+    caps = capsules_world(robot, jnp.asarray(C.Q_HOME, robot.dtype))
+    mid = 0.5 * (caps.a[:, FIXED_BALL] + caps.b[:, FIXED_BALL])
+    a = jnp.concatenate([caps.a[:, list(FIXED_CAPSULES)], mid[:, None]], 1).reshape(-1, 3)
+    b = jnp.concatenate([caps.b[:, list(FIXED_CAPSULES)], mid[:, None]], 1).reshape(-1, 3)
+    r = jnp.concatenate([caps.radius[:, list(FIXED_CAPSULES)], caps.radius[:, FIXED_BALL, None]],
+                        1).reshape(-1)  # fmt: skip
+    return a, b, r
+
+
+def _ellipse_paths(frames, centre, semi_axes) -> jax.Array:
+    """(2 * _PATH_SAMPLES, 3) world points on both arms' whole target ellipses."""
+    theta = jnp.linspace(0.0, 2 * math.pi, _PATH_SAMPLES, endpoint=False, dtype=centre.dtype)
+    local = centre[:, None] + jnp.stack(
+        [semi_axes[:, None, 0] * jnp.cos(theta), semi_axes[:, None, 1] * jnp.sin(theta),
+         jnp.zeros((2, theta.size), centre.dtype)], -1)  # fmt: skip
+    world = jnp.einsum("aij,atj->ati", frames[:, :3, :3], local) + frames[:, None, :3, 3]
+    return world.reshape(-1, 3)
+
+
+def _clearance(robot, centre, axes, radius, ellipses, target_clearance, base_clearance):
+    """(...,) margin [m] by which each orbit (centre (..., 3), axes (..., 2, 3), sphere radius
+    (...,)) keeps both clearances over its whole path (>= 0: clear)."""
+    theta = jnp.linspace(0.0, 2 * math.pi, _PATH_SAMPLES, endpoint=False, dtype=centre.dtype)
+    path = (centre[..., None, :] + jnp.cos(theta)[:, None] * axes[..., None, 0, :]
+            + jnp.sin(theta)[:, None] * axes[..., None, 1, :])  # (..., S, 3)  # fmt: skip
+    gap_t = jnp.linalg.norm(path[..., :, None, :] - ellipses, axis=-1).min((-1, -2)) - radius
+    a, b, r = _fixed_parts(robot)
+    per_part = jax.vmap(sphere_capsule_distance, in_axes=(None, None, 0, 0, 0))
+    on_path = jax.vmap(per_part, in_axes=(0, None, None, None, None))
+    flat = path.reshape(-1, _PATH_SAMPLES, 3)
+    gap_b = jax.vmap(lambda p, rs: on_path(p, rs, a, b, r).min())(flat, radius.reshape(-1))
+    return jnp.minimum(gap_t - target_clearance, gap_b.reshape(radius.shape) - base_clearance)
 
 
 def self_collision_scenario(
@@ -491,6 +610,10 @@ def obstacle_scenario(
         **obstacles,
     )
 
+
+# Keyword options of `randomized_scenario` besides key, robot and duration_s.
+RANDOMIZED_OPTIONS = (*RANDOM_RANGES, "n_obstacles_range", "obstacles", "target_clearance",
+                      "base_clearance", "start_clearance")  # fmt: skip
 
 SCENARIOS: dict[str, Callable[..., Scenario]] = {
     "paper": paper_scenario,
