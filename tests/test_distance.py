@@ -150,8 +150,16 @@ def test_learned_model_gradients_match_finite_differences(robot):
     np.testing.assert_allclose(d3[:, 0], d, atol=1e-12)
     np.testing.assert_allclose(g3, _fd(lambda x: np.asarray(model.env_rows(x, points, mask, 3)[0]),
                                        q), atol=1e-6)  # fmt: skip
-    _, gs = model.d_self(q)
+    ds, gs = model.d_self(q)
     np.testing.assert_allclose(gs, _fd(lambda x: np.asarray(model.d_self(x)[0]), q), atol=1e-6)
+    # Pair heads: the k nearest pairs as rows, ascending, the first being d_self.
+    assert model.max_self_rows == C.N_CAPSULES**2
+    d4, g4 = jax.jit(lambda x: model.self_rows(x, 4))(q)
+    assert np.all(np.diff(np.asarray(d4)) >= 0) and np.isclose(d4[0], ds, atol=1e-12)
+    np.testing.assert_allclose(g4, _fd(lambda x: np.asarray(model.self_rows(x, 4)[0]), q),
+                               atol=1e-6)  # fmt: skip
+    with pytest.raises(ValueError, match="k must be"):
+        model.self_rows(q, 145)
     # An empty cloud: +inf and zero gradient, as the exact model.
     d, g = model.d_env(q, points, jnp.zeros(24, bool))
     assert np.all(np.isinf(d)) and not np.asarray(g).any()
@@ -171,7 +179,7 @@ def test_learned_model_in_the_qp_and_a_rollout(trained, robot32):
     _, m = jax.jit(lambda k: rollout(scene, ctrl, params, scn, k, 8, cfg))(jax.random.PRNGKey(0))
     assert not bool(m.diverged) and int(m.steps) == 8
     assert np.isfinite(float(m.min_d_env)) and int(m.status_counts[3]) == 0
-    with pytest.raises(ValueError, match="self_rows=1"):
+    with pytest.raises(ValueError, match="pair_heads=False"):  # one output: one row
         Controller(robot=scene.robot, distance=model, self_rows=2).step(
             params, ctrl.init(), _obs_for(scene.robot)
         )

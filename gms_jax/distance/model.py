@@ -6,8 +6,9 @@ d_env: the cloud is moved into each arm's base frame, the env network runs on ev
 arm's d_env is the smallest link minimum. Gradients w.r.t. q by autodiff at the minimising
 point (envelope theorem: the gradient of a minimum is that of its minimiser), so a row costs
 one network backward pass, not one per point. `env_rows(k)` gives the k nearest links, each
-from the network's own per-link output. d_self: the self network and its autodiff gradient
-(one row: the network predicts only the minimum).
+from the network's own per-link output. d_self: the smallest output of the self network and its
+autodiff gradient; a pair-head network (one output per capsule pair) also gives `self_rows(k)`,
+the k nearest pairs as separate rows, as the exact model does (`max_self_rows`: 144, else 1).
 """
 
 from __future__ import annotations
@@ -103,7 +104,24 @@ class LearnedDistance:
 
     # ---- self -------------------------------------------------------------------------------
 
+    @property
+    def max_self_rows(self) -> int:
+        """Arm-arm rows the self network can give: one per output."""
+        return self.self_net.cfg.n_outputs
+
     def d_self(self, q):
         q = check_q(q).astype(self.robot.dtype)
         net, params = self.self_net, self.self_params
         return jax.value_and_grad(lambda x: min_distance(net.apply(params, x)))(q)
+
+    def self_rows(self, q, k):
+        """The k smallest outputs (k,) ascending [m] and their gradients (k, 14): the k nearest
+        capsule pairs of a pair-head network."""
+        if not 1 <= k <= self.max_self_rows:
+            raise ValueError(f"k must be in [1, {self.max_self_rows}] for this self network "
+                             f"(pair_heads={self.self_net.cfg.pair_heads}), got {k}")  # fmt: skip
+        q = check_q(q).astype(self.robot.dtype)
+        net, params = self.self_net, self.self_params
+        neg, idx = jax.lax.top_k(-net.apply(params, q), k)
+        grads = jax.vmap(lambda i: jax.grad(lambda x: net.apply(params, x)[i])(q))(idx)
+        return -neg, grads

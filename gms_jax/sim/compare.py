@@ -67,11 +67,11 @@ def distance_models(cfg: CompareConfig, robot) -> dict[str, object]:
 
 def controllers(cfg: CompareConfig, robot, models: dict[str, object]) -> dict[str, Controller]:
     """The compared controllers by table name: every method with the configured rows for each
-    distance model, and (cfg.paper_form) the paper's QP in its literal form. A model with only
-    a minimum for d_self (the learned network) gets one arm-arm row."""
+    distance model, and (cfg.paper_form) the paper's QP in its literal form. A model with fewer
+    arm-arm rows (a single-output self network: one) gets as many as it has."""
     out = {}
     for suffix, model in models.items():
-        self_rows = cfg.self_rows if hasattr(model, "self_rows") else 1
+        self_rows = min(cfg.self_rows, getattr(model, "max_self_rows", cfg.self_rows))
         for m in cfg.methods:
             out[m + suffix] = Controller(robot=robot, distance=model, method=m,
                                          barrier=cfg.barrier, env_rows=cfg.env_rows,
@@ -277,7 +277,12 @@ def run_compare(cfg: CompareConfig, out_dir: Path) -> dict:
         + (f" ({cfg.tracking} tracking)" if cfg.mode == "physics" else "")
         + f", control {1 / cfg.control_dt:.0f} Hz, {n_steps} steps, barrier rows `{cfg.barrier}`"
         f" ({cfg.env_rows} per arm, {cfg.self_rows} arm-arm"
-        + ("; `@learned`: 1 arm-arm row, the network's minimum" if cfg.distance != "exact" else "")
+        + (
+            f"; `@learned`: {entries[cfg.methods[0] + '@learned'].self_rows} arm-arm row(s) from "
+            "the self network's outputs"
+            if cfg.distance != "exact"
+            else ""
+        )
         + f"), {cfg.points_per_obstacle} cloud "
         "points per obstacle"
         + (
