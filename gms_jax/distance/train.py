@@ -127,9 +127,10 @@ def make_loss(net, kind: str, robot: DualArm, cfg: TrainConfig):
             pred, label = net.apply(params, batch.q)[:, 0], batch.d
         w = _weights(label, cfg)
         value = jnp.mean(w * jnp.abs(pred - label))
-        if kind == "self" and net.cfg.pair_heads:
-            d_min = min_distance(pred)
-            value = value + jnp.mean(_weights(batch.d, cfg) * jnp.abs(d_min - batch.d))
+        if kind == "self":
+            w = _weights(batch.d, cfg)  # the minimum's weights (and the gradient term's)
+            if net.cfg.pair_heads:
+                value = value + jnp.mean(w * jnp.abs(min_distance(pred) - batch.d))
         if cfg.grad_weight > 0:
             v = jax.random.normal(key, batch.q.shape, batch.q.dtype)
             v = v / jnp.linalg.norm(v, axis=-1, keepdims=True)
@@ -142,7 +143,6 @@ def make_loss(net, kind: str, robot: DualArm, cfg: TrainConfig):
                 f_net = lambda q: min_distance(net.apply(params, q))  # noqa: E731
                 dn = jax.jvp(f_net, (batch.q,), (v,))[1]
                 dt = jax.jvp(jax.vmap(lambda q: D.self_distance(robot, q)), (batch.q,), (v,))[1]
-                w = _weights(batch.d, cfg)
             value = value + cfg.grad_weight * jnp.mean(w * jnp.abs(dn - jax.lax.stop_gradient(dt)))
         return value
 

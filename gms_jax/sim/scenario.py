@@ -160,25 +160,34 @@ def _is_rotation(r: np.ndarray) -> bool:
     return bool(ortho and np.all(np.linalg.det(r) > 0))
 
 
+def _ellipse_point(frame, centre, axes, theta) -> jax.Array:
+    """World point (..., 3) of an ellipse (frame (..., 4, 4), centre (..., 3) and semi-axes
+    (..., 2) in it) at angle theta (...,) (module docstring)."""
+    a, b = axes[..., 0], axes[..., 1]
+    offset = jnp.stack([a * jnp.cos(theta), b * jnp.sin(theta), jnp.zeros_like(theta)], -1)
+    return jnp.einsum("...ij,...j->...i", frame[..., :3, :3], centre + offset) + frame[..., :3, 3]
+
+
+def _orbit_point(centre, axes, theta) -> jax.Array:
+    """World point (..., 3) of an obstacle orbit (centre (..., 3), axes (..., 2, 3)) at theta."""
+    return (
+        centre
+        + jnp.cos(theta)[..., None] * axes[..., 0, :]
+        + jnp.sin(theta)[..., None] * axes[..., 1, :]
+    )
+
+
 def targets_at(scn: Scenario, t: jax.Array) -> tuple[jax.Array, jax.Array]:
     """TCP targets at time t [s]: positions (2, 3) world [m], rotations (2, 3, 3) world <- TCP."""
     theta = scn.ellipse_speed * t + scn.ellipse_phase
-    a, b = scn.ellipse_axes[:, 0], scn.ellipse_axes[:, 1]
-    offset = jnp.stack([a * jnp.cos(theta), b * jnp.sin(theta), jnp.zeros_like(theta)], -1)
-    p_frame = scn.ellipse_centre + offset
-    rot_frame, pos_frame = scn.ellipse_frame[:, :3, :3], scn.ellipse_frame[:, :3, 3]
-    pos = jnp.einsum("aij,aj->ai", rot_frame, p_frame) + pos_frame
-    return pos, rot_frame @ scn.target_rot
+    pos = _ellipse_point(scn.ellipse_frame, scn.ellipse_centre, scn.ellipse_axes, theta)
+    return pos, scn.ellipse_frame[:, :3, :3] @ scn.target_rot
 
 
 def obstacles_at(scn: Scenario, t: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
     """Obstacles at time t [s]: centres (4, 3) world [m], radii (4,) [m], valid (4,) bool."""
     theta = scn.obstacle_speed * t + scn.obstacle_phase
-    centres = (
-        scn.obstacle_centre
-        + jnp.cos(theta)[:, None] * scn.obstacle_axes[:, 0]
-        + jnp.sin(theta)[:, None] * scn.obstacle_axes[:, 1]
-    )
+    centres = _orbit_point(scn.obstacle_centre, scn.obstacle_axes, theta)
     return centres, scn.obstacle_radius, scn.obstacle_valid
 
 
@@ -356,10 +365,10 @@ def randomized_scenario(
       `bodies` (default): a point anchor_along of the way from the arm's shoulder to its
         ellipse centre, lifted by anchor_lift, so the sphere crosses the arm's upper arm, elbow
         or forearm, as the paper's spheres do. Of N_CANDIDATES orbits drawn per slot the
-        first whose whole path keeps the sphere's surface >= target_clearance from both arms'
-        whole target ellipses and >= base_clearance from both arms' fixed parts (link 0, link 1
-        and the ball of link 2's radius about the shoulder, which no joint moves) is taken
-        and whose start keeps >= start_clearance from both arms at q0 is taken (the clearest
+        first is taken whose whole path keeps the sphere's surface >= target_clearance from
+        both arms' whole target ellipses and >= base_clearance from both arms' fixed parts
+        (link 0, link 1 and the ball of link 2's radius about the shoulder, which no joint
+        moves), and whose start keeps >= start_clearance from both arms at q0 (the clearest
         one if none is clear): the targets never force contact with it, it never reaches where
         no joint step can move the arm away (near joint 1's axis), and the scene starts with
         every obstacle beyond lambda.
@@ -422,7 +431,8 @@ def randomized_scenario(
     shape = (n_cand, n_obs)
     arm = jax.random.bernoulli(k["arm"], 0.5, shape).astype(jnp.int32)
     if obstacles == "bodies":
-        shoulder = _shoulders(robot)
+        fixed = _fixed_parts(robot)
+        shoulder = fixed[0][:, -1]
         along = draw("along", (*shape, 1), rng["anchor_along_range"])
         lift = draw("lift", shape, rng["anchor_lift_range"])
         anchor = shoulder[arm] + along * (centre_world[arm] - shoulder[arm])
@@ -439,12 +449,21 @@ def randomized_scenario(
     q0 = jnp.asarray(C.Q_HOME, dtype) + draw("q0", (C.N_JOINTS,), rng["q0_jitter"])
     q0 = jnp.clip(q0, robot.q_min, robot.q_max)
     if obstacles == "bodies":
-        ellipses = _ellipse_paths(frames, centre, semi_axes)
-        score = _clearance(robot, orbit_centre, orbit_axes, radius, ellipses, target_clearance,
-                           base_clearance)  # fmt: skip
-        start = orbit_centre + jnp.cos(phase)[..., None] * orbit_axes[..., 0, :] + jnp.sin(
-            phase)[..., None] * orbit_axes[..., 1, :]  # fmt: skip
-        score = jnp.minimum(score, _start_gap(robot, q0, start, radius) - start_clearance)
+        theta = jnp.linspace(0.0, 2 * math.pi, _PATH_SAMPLES, endpoint=False, dtype=dtype)
+        ellipses = jax.vmap(lambda f, c, ax: _ellipse_point(f, c, ax, theta))(
+            frames, centre, semi_axes
+        ).reshape(-1, 3)  # both arms' whole target ellipses
+        path = _orbit_point(orbit_centre[..., None, :], orbit_axes[..., None, :, :], theta)
+        gap_t = jnp.linalg.norm(path[..., None, :] - ellipses, axis=-1).min((-1, -2)) - radius
+        gap_b = _sphere_gap(path, radius[..., None], *(x.reshape(-1, *x.shape[2:]) for x in fixed))
+        caps = capsules_world(robot, q0)
+        start = _orbit_point(orbit_centre, orbit_axes, phase)
+        gap_0 = _sphere_gap(start, radius, *(x.reshape(-1, *x.shape[2:]) for x in
+                                             (caps.a, caps.b, caps.radius)))  # fmt: skip
+        score = jnp.minimum(
+            jnp.minimum(gap_t - target_clearance, gap_b.min(-1) - base_clearance),
+            gap_0 - start_clearance,
+        )
         pick = jnp.where(jnp.any(score >= 0, 0), jnp.argmax(score >= 0, 0), jnp.argmax(score, 0))
     else:
         pick = jnp.zeros(n_obs, jnp.int32)
@@ -473,58 +492,28 @@ def randomized_scenario(
     )
 
 
-def _start_gap(robot, q0, centres, radius) -> jax.Array:
-    """(...,) signed distance [m] from spheres (centres (..., 3), radius (...,)) to the arms
-    at the start configuration q0 (14,)."""
-    caps = capsules_world(robot, q0)
-    a, b, r = (x.reshape(-1, *x.shape[2:]) for x in (caps.a, caps.b, caps.radius))
+def _sphere_gap(centres, radius, a, b, r) -> jax.Array:
+    """(...,) signed distance [m] from spheres (centres (..., 3), radius (...,)) to the nearest
+    of the capsules a, b (K, 3), r (K,)."""
     per_caps = jax.vmap(sphere_capsule_distance, in_axes=(None, None, 0, 0, 0))
     flat = jax.vmap(lambda c, rs: per_caps(c, rs, a, b, r).min())
-    return flat(centres.reshape(-1, 3), radius.reshape(-1)).reshape(radius.shape)
-
-
-def _shoulders(robot) -> jax.Array:
-    """(2, 3) world position of each arm's shoulder (joint 2's origin, on joint 1's axis)."""
-    caps = capsules_world(robot, jnp.asarray(C.Q_HOME, robot.dtype))
-    return 0.5 * (caps.a[:, FIXED_BALL] + caps.b[:, FIXED_BALL])
+    shape = jnp.broadcast_shapes(centres.shape[:-1], radius.shape)
+    c = jnp.broadcast_to(centres, (*shape, 3)).reshape(-1, 3)
+    return flat(c, jnp.broadcast_to(radius, shape).reshape(-1)).reshape(shape)
 
 
 def _fixed_parts(robot):
-    """Both arms' parts that no joint moves, as capsules (a, b (6, 3), r (6,)): link 0, link 1
-    (on joint 1's axis) and the ball of link 2's radius about the shoulder, which link 2's
-    capsule (centred there) contains at every joint angle."""
+    """Both arms' parts that no joint moves, as capsules a, b (2, 3, 3), r (2, 3): link 0,
+    link 1 (on joint 1's axis) and, last, the ball of link 2's radius about the shoulder (joint
+    2's origin, on joint 1's axis), which link 2's capsule (centred there) contains at every
+    joint angle."""
     caps = capsules_world(robot, jnp.asarray(C.Q_HOME, robot.dtype))
     mid = 0.5 * (caps.a[:, FIXED_BALL] + caps.b[:, FIXED_BALL])
-    a = jnp.concatenate([caps.a[:, list(FIXED_CAPSULES)], mid[:, None]], 1).reshape(-1, 3)
-    b = jnp.concatenate([caps.b[:, list(FIXED_CAPSULES)], mid[:, None]], 1).reshape(-1, 3)
-    r = jnp.concatenate([caps.radius[:, list(FIXED_CAPSULES)], caps.radius[:, FIXED_BALL, None]],
-                        1).reshape(-1)  # fmt: skip
+    fixed = list(FIXED_CAPSULES)
+    a = jnp.concatenate([caps.a[:, fixed], mid[:, None]], 1)
+    b = jnp.concatenate([caps.b[:, fixed], mid[:, None]], 1)
+    r = jnp.concatenate([caps.radius[:, fixed], caps.radius[:, FIXED_BALL, None]], 1)
     return a, b, r
-
-
-def _ellipse_paths(frames, centre, semi_axes) -> jax.Array:
-    """(2 * _PATH_SAMPLES, 3) world points on both arms' whole target ellipses."""
-    theta = jnp.linspace(0.0, 2 * math.pi, _PATH_SAMPLES, endpoint=False, dtype=centre.dtype)
-    local = centre[:, None] + jnp.stack(
-        [semi_axes[:, None, 0] * jnp.cos(theta), semi_axes[:, None, 1] * jnp.sin(theta),
-         jnp.zeros((2, theta.size), centre.dtype)], -1)  # fmt: skip
-    world = jnp.einsum("aij,atj->ati", frames[:, :3, :3], local) + frames[:, None, :3, 3]
-    return world.reshape(-1, 3)
-
-
-def _clearance(robot, centre, axes, radius, ellipses, target_clearance, base_clearance):
-    """(...,) margin [m] by which each orbit (centre (..., 3), axes (..., 2, 3), sphere radius
-    (...,)) keeps both clearances over its whole path (>= 0: clear)."""
-    theta = jnp.linspace(0.0, 2 * math.pi, _PATH_SAMPLES, endpoint=False, dtype=centre.dtype)
-    path = (centre[..., None, :] + jnp.cos(theta)[:, None] * axes[..., None, 0, :]
-            + jnp.sin(theta)[:, None] * axes[..., None, 1, :])  # (..., S, 3)  # fmt: skip
-    gap_t = jnp.linalg.norm(path[..., :, None, :] - ellipses, axis=-1).min((-1, -2)) - radius
-    a, b, r = _fixed_parts(robot)
-    per_part = jax.vmap(sphere_capsule_distance, in_axes=(None, None, 0, 0, 0))
-    on_path = jax.vmap(per_part, in_axes=(0, None, None, None, None))
-    flat = path.reshape(-1, _PATH_SAMPLES, 3)
-    gap_b = jax.vmap(lambda p, rs: on_path(p, rs, a, b, r).min())(flat, radius.reshape(-1))
-    return jnp.minimum(gap_t - target_clearance, gap_b.reshape(radius.shape) - base_clearance)
 
 
 def self_collision_scenario(
