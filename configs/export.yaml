@@ -9,6 +9,7 @@ export:                  # the controller the bundle describes (gms_jax.export.E
   barrier: log
   mode: linearized
   env_rows: 3
+  self_rows: 4           # arm-arm rows: the 4 nearest capsule pairs of a pair-head network (1 otherwise)
   sqp_iters: 3
   solver_iters: 20
   control_period_s: 0.025
@@ -18,7 +19,9 @@ export:                  # the controller the bundle describes (gms_jax.export.E
   ik_rot_weight: 1.0
   r_cap: 0.25
   robot_margin: 0.01
-  candidates: 16         # env network on the 16 points nearest each link (null: every point)
+  candidates: 8          # env network on the 8 points nearest each link (null: every point)
+  env_gate: 0.3          # and only for links within 0.3 m of the cloud (null: every link)
+  net_dtype: float32     # network arithmetic of the real-time controller (float64: JAX's numbers)
 
 hydra:
   run:

@@ -38,7 +38,7 @@ export:               # bundle of the distance networks + the sweep's best set, 
   duration_s: 6.0     # 40 Hz, C MuJoCo, wall clock
   fast_rate_hz: 1000.0
   fast_duration_s: 1.0
-  candidates: 16
+  candidates: bundle      # the bundle's env-network points per link
 compare:
   methods: [log_barrier_qp, cbf_qp, dawn_ik, collision_ik, unfiltered]
   n_random: 2

@@ -3,7 +3,7 @@
 bundle: outputs/bundle
 rates: [40, 1000]          # control rates [Hz]; the bundle's per-period bounds are rescaled
 duration_s: 18.0           # scenario time per rate [s]
-candidates: 16             # env network on the 16 points nearest each link (null: every point)
+candidates: bundle         # env network points per link: the bundle's (an int c, or null: every point)
 points_per_obstacle: 128
 seed: 0
 rerun: true                # one .rrd per rate (needs rerun-sdk)

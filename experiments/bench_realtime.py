@@ -6,13 +6,17 @@ States: the `paper` scenario as the controller drives it in C MuJoCo (40 Hz, 18 
 open loop; at each state the cameras' cloud has N points: 1/4 on the obstacles' visible
 surfaces, 1/4 on the robot's own capsules (removed by the filter), 1/2 background (floor and
 walls of the room, outside the arms' vicinity). Per N, over the replayed steps:
-- `ours`: the controller as shipped (`candidates` points per link, float32 networks);
-- `full`: the env network on every filtered point (the JAX controller's semantics);
-- `slsqp`: the same step with the QP solved by SciPy SLSQP from dq = 0, maxiter 2 (the paper);
-latency p50 / p99 / max [us], the mean time per stage, `ratio_vs_slsqp` = slsqp p50 / ours
-p50, and the effect of the candidates (largest |dq_ours - dq_full| and the share of steps where
-they differ by more than 1e-6 rad). Pinned to one core with one BLAS thread. Prints one JSON
-object and writes results/bench_realtime.json.
+- `ours`: the controller as the bundle ships it (env network only for links within `env_gate`
+  of the cloud, on the `candidates` points nearest each, float32 networks; dual Newton QP);
+- `full`: the env network on every filtered point, every link, float64 (the JAX controller);
+- `slsqp_paper`: the paper's step: the env network on every filtered point (float32, as the
+  reference's torch networks), the QP's nonlinear rows solved by SciPy SLSQP from dq = 0 with
+  maxiter 2 (the reference code), every evaluation running the networks at q + dq;
+- `slsqp_same_points`: SLSQP as above on our points (candidates, gate): the solver alone;
+latency p50 / p99 / max [us], the mean time per stage, `ratio_vs_slsqp` = slsqp_paper p50 /
+ours p50 (`ratio_vs_slsqp_same_points` beside it), and the effect of the shortcuts (largest
+|dq_ours - dq_full| and the share of steps where they differ by more than 1e-6 rad). Pinned to
+one core with one BLAS thread. Prints one JSON object and writes results/bench_realtime.json.
 """
 
 import os
@@ -97,7 +101,8 @@ def main():
     parser.add_argument("--bundle", type=Path, default=Path("outputs/bundle"))
     parser.add_argument("--points", type=int, nargs="+", default=[500, 2000, 10000])
     parser.add_argument("--states", type=int, default=240, help="replayed steps per N")
-    parser.add_argument("--candidates", type=int, default=16)
+    parser.add_argument("--candidates", type=int, default=None,
+                        help="env network points per link (default: the bundle's)")  # fmt: skip
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", type=Path, default=Path("results/bench_realtime.json"))
     args = parser.parse_args()
@@ -108,10 +113,16 @@ def main():
     from gms_jax.sim import paper_scenario
     from gms_jax.sim.realtime_loop import run_loop
 
-    ours = Controller.from_bundle(args.bundle, candidates=args.candidates, deadline_s=10.0)
-    full = Controller.from_bundle(args.bundle, candidates=None, deadline_s=10.0)
-    slsqp = Controller.from_bundle(args.bundle, candidates=args.candidates, deadline_s=10.0,
-                                   qp_solver="slsqp", slsqp_maxiter=2)  # fmt: skip
+    mine = {"deadline_s": 10.0} | ({} if args.candidates is None else
+                                   {"candidates": args.candidates})  # fmt: skip
+    every = {"candidates": None, "env_gate": None, "deadline_s": 10.0}
+    slsqp = {"qp_solver": "slsqp", "slsqp_maxiter": 2}
+    ours = Controller.from_bundle(args.bundle, **mine)
+    variants = {
+        "full": Controller.from_bundle(args.bundle, net_dtype="float64", **every),
+        "slsqp_paper": Controller.from_bundle(args.bundle, net_dtype="float32", **every, **slsqp),
+        "slsqp_same_points": Controller.from_bundle(args.bundle, **mine, **slsqp),
+    }
     run = run_loop(ours, paper_scenario(load_dual_arm()), rate_hz=40.0, duration_s=18.0,
                    realtime=False)  # fmt: skip
     pick = np.linspace(0, run.steps - 1, args.states).round().astype(int)
@@ -128,22 +139,27 @@ def main():
         "git_revision": git_revision(), "bundle": str(args.bundle),
         "env_net": manifest["networks"]["env"]["net"],
         "self_net": manifest["networks"]["self"]["net"],
-        "controller": manifest["controller"], "candidates": args.candidates,
+        "controller": manifest["controller"],
+        "ours": {"candidates": ours.candidates, "env_gate": ours.env_gate,
+                 "net_dtype": str(ours.env_net.dtype)},
         "states": len(pick), "cloud": "1/4 obstacle surfaces, 1/4 robot surface, 1/2 room",
         "points": {},
     }  # fmt: skip
     for n in args.points:
         clouds = clouds_for(ours, states, n, args.seed)
         lat, dq, stages = replay(ours, states, clouds)
-        lat_full, dq_full, _ = replay(full, states, clouds)
-        lat_slsqp, _, _ = replay(slsqp, states, clouds)
-        diff = np.abs(dq - dq_full).max(axis=1)
+        runs = {name: replay(rt, states, clouds) for name, rt in variants.items()}
+        diff = np.abs(dq - runs["full"][1]).max(axis=1)
+        p50 = {name: np.percentile(r[0], 50) for name, r in runs.items()}
         result["points"][str(n)] = {
-            "ours": stats(lat), "full": stats(lat_full), "slsqp_maxiter2": stats(lat_slsqp),
-            "ratio_vs_slsqp": float(np.percentile(lat_slsqp, 50) / np.percentile(lat, 50)),
+            "ours": stats(lat), **{name: stats(r[0]) for name, r in runs.items()},
+            "ratio_vs_slsqp": float(p50["slsqp_paper"] / np.percentile(lat, 50)),
+            "ratio_vs_slsqp_same_points": float(p50["slsqp_same_points"]
+                                                / np.percentile(lat, 50)),
             "stages_mean_us": stages,
-            "candidates_max_abs_ddq": float(diff.max()),
-            "candidates_steps_differing_1e-6": float(np.mean(diff > 1e-6)),
+            "stages_mean_us_slsqp_paper": runs["slsqp_paper"][2],
+            "shortcuts_max_abs_ddq": float(diff.max()),
+            "shortcuts_steps_differing_1e-6": float(np.mean(diff > 1e-6)),
         }  # fmt: skip
     result["goals"] = {"p99_us_at_2000": 1000.0, "ratio_vs_slsqp": 20.0}
     atomic_write_text(args.out, json.dumps(result, indent=2))

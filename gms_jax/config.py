@@ -178,19 +178,22 @@ class ExportStageConfig:
         duration_s: scenario time of the 40 Hz run [s].
         fast_rate_hz, fast_duration_s: a second, short run at this rate whose deadline misses
             are reported (the 1 kHz capability check).
-        candidates: env network candidates per link (`realtime.Controller`).
+        candidates: env network candidates per link (`realtime.Controller`); `bundle`: the
+            bundle's own setting.
     """
 
     duration_s: float = 6.0
     fast_rate_hz: float = 1000.0
     fast_duration_s: float = 1.0
-    candidates: int = 16
+    candidates: int | str = "bundle"
 
     def __post_init__(self):
         if min(self.duration_s, self.fast_rate_hz, self.fast_duration_s) <= 0:
             raise ValueError("export: duration_s, fast_rate_hz and fast_duration_s must be > 0")
-        if self.candidates < 1:
-            raise ValueError(f"export.candidates must be >= 1, got {self.candidates}")
+        if self.candidates != "bundle" and not (
+            isinstance(self.candidates, int) and self.candidates >= 1
+        ):
+            raise ValueError(f"export.candidates must be 'bundle' or >= 1, got {self.candidates!r}")
 
 
 @dataclass

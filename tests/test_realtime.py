@@ -34,13 +34,18 @@ N_POINTS = 128
 
 
 def _checkpoint(path, robot, kind, hidden, activation, seed):
-    cfg = NetConfig(kind=kind, hidden=hidden, activation=activation)
+    cfg = NetConfig(kind=kind, hidden=hidden, activation=activation, pair_heads=kind == "self")
     lo, hi = np.asarray(robot.q_min), np.asarray(robot.q_max)
     net = make_net(cfg, lo[:7] if kind == "env" else lo, hi[:7] if kind == "env" else hi)
     q = jnp.zeros(cfg.n_joints, jnp.float32)
     params = net.init(
         jax.random.PRNGKey(seed), q, jnp.zeros(3, jnp.float32) if kind == "env" else None
     )
+    # Outputs of 0.3 m +- a few cm, as a trained network's near the robot (raw, the minimum
+    # over many outputs is < 0: every row infeasible), so the parity states mix free, binding
+    # and infeasible rows.
+    last = params["params"][f"Dense_{len(hidden)}"]
+    last["kernel"], last["bias"] = 0.25 * last["kernel"], last["bias"] + 0.3
     save_checkpoint(path, net, params, geometry_hash=geometry_hash(robot))
     return path
 
@@ -64,6 +69,7 @@ def test_bundle_round_trip(bundle, checkpoints, robot):
     b = read_bundle(bundle)
     m = b.manifest
     assert m["schema"] == "gms_jax.bundle/1" and m["controller"]["env_rows"] == 3
+    assert m["controller"]["self_rows"] == 4 and m["controller"]["env_gate"] == 0.3
     assert m["qp_params"]["lambda_env"] == pytest.approx(0.1)
     assert m["robot"]["geometry_hash"] == geometry_hash(robot)
     from safetensors.numpy import load_file
@@ -74,7 +80,8 @@ def test_bundle_round_trip(bundle, checkpoints, robot):
         assert m["networks"][kind]["onnx_max_abs_diff_vs_flax"] < 1e-5
     rt = Controller.from_bundle(bundle)
     np.testing.assert_allclose(rt.chain.q_min, np.asarray(robot.q_min))
-    assert rt.candidates == m["controller"]["candidates"] == 16
+    assert rt.candidates == m["controller"]["candidates"] == 8
+    assert rt.env_net.dtype == np.float32 and m["controller"]["net_dtype"] == "float32"
 
 
 def test_onnx_matches_flax(bundle, checkpoints):
@@ -254,14 +261,43 @@ def test_invalid_input_gives_hold(bundle, robot):
     assert not info.hold and np.all(np.isfinite(dq))
 
 
+def test_env_gate_skips_far_links(bundle, robot):
+    """Links farther than env_gate from the cloud (exact distance) give no row and no network
+    run; with every link inside the gate the rows are the ungated ones."""
+    q, tp, tr, _ = _state(robot, np.random.default_rng(2))
+    assert Controller.from_bundle(bundle).env_gate == 0.3
+    full = Controller.from_bundle(bundle, env_gate=None, deadline_s=10.0)
+    tcp, _ = _TCP["f"](jnp.asarray(q))
+    u = np.random.default_rng(3).normal(size=(64, 3))
+    pts = np.asarray(tcp)[0] + 0.2 * u / np.linalg.norm(u, axis=1, keepdims=True)
+    kept, d_caps = full._filter(full.chain.frames(q), pts)
+    d_arm = d_caps[:12].min()  # the left arm's nearest capsule to the kept cloud
+    assert kept.shape[0] > 0 and 0.0 < d_arm and d_caps[12:].min() > d_arm
+    _, info_full = full.step(q, pts, (tp, tr))
+    assert np.isfinite(info_full.d[:3]).all()
+    far = Controller.from_bundle(bundle, env_gate=0.5 * d_arm, deadline_s=10.0)
+    _, info = far.step(q, pts, (tp, tr))
+    assert np.all(np.isinf(info.d[:6])), info.d
+    wide = Controller.from_bundle(bundle, env_gate=d_caps.max() + 1.0, deadline_s=10.0)
+    full.reset()
+    dq_full, info_full = full.step(q, pts, (tp, tr))
+    dq, info = wide.step(q, pts, (tp, tr))
+    np.testing.assert_array_equal(info.d, info_full.d)
+    np.testing.assert_array_equal(dq, dq_full)
+    with pytest.raises(ValueError, match="env_gate"):
+        Controller.from_bundle(bundle, env_gate=-1.0)
+    with pytest.raises(ValueError, match="self_rows"):
+        ExportConfig(self_rows=0)
+
+
 def test_parity_with_the_jax_controller(bundle, checkpoints, robot):
-    """1,000 random states: the numpy step's dq equals the JAX controller's (float64) to
-    1e-5 rad (the median state to ~1e-16; the largest differences, ~1e-7, come from QPs of these
-    random networks that stop at max-iter, where the last iterate follows the rounding); with
-    float32 network arithmetic to 1e-5 rad in >= 98 % of them (a state near a discontinuity,
-    e.g. two links tied for a row, may take the other branch)."""
+    """1,000 random states, 3 env rows per arm and 4 arm-arm rows of a pair-head self network:
+    the numpy step's dq equals the JAX controller's (float64) to 1e-5 rad (the median state to
+    ~1e-16; rows free, binding and infeasible); with float32 network arithmetic to 1e-5 rad in
+    >= 98 % of them (a state near a discontinuity, e.g. two links tied for a row, may take the
+    other branch)."""
     model = LearnedDistance.from_checkpoints(robot, *checkpoints)
-    ctrl = JaxController(robot=robot, distance=model, barrier="log", env_rows=3, self_rows=1)
+    ctrl = JaxController(robot=robot, distance=model, barrier="log", env_rows=3, self_rows=4)
     params = QPParams.create()
 
     def jstep(q, pts, tp, tr):
@@ -278,8 +314,9 @@ def test_parity_with_the_jax_controller(bundle, checkpoints, robot):
     q, tp, tr, pts = states
     dq_jax, status_jax = (np.asarray(x) for x in jax.jit(jax.vmap(jstep))(q, pts, tp, tr))
     # A generous deadline: a loaded CI machine must not turn a slow step into a hold here.
-    rt64 = Controller.from_bundle(bundle, candidates=None, deadline_s=10.0)
-    rt32 = Controller.from_bundle(bundle, candidates=None, net_dtype="float32", deadline_s=10.0)
+    exact = {"candidates": None, "env_gate": None, "deadline_s": 10.0}
+    rt64 = Controller.from_bundle(bundle, net_dtype="float64", **exact)
+    rt32 = Controller.from_bundle(bundle, net_dtype="float32", **exact)
     err64, err32, agree = [], [], []
     for i, (q, tp, tr, pts) in enumerate(zip(*states, strict=True)):
         for rt in (rt64, rt32):

@@ -52,19 +52,28 @@ class ExportConfig:
     Attributes:
         method: `log_barrier_qp` or `cbf_qp`.
         barrier: `paper` or `log` row form; mode: `linearized` or `sqp`.
-        env_rows: d_env rows per arm (the nearest links); the self network gives one row.
+        env_rows: d_env rows per arm (the nearest links).
+        self_rows: arm-arm rows: the k smallest outputs of a pair-head self network (the k
+            nearest capsule pairs, as `LearnedDistance.self_rows`), capped at the network's
+            outputs (1 for a single-output network).
         sqp_iters, solver_iters: as `Controller`.
         control_period_s: the period the per-step QP bounds are written for [s].
         ik_iters, ik_damping, ik_step_clip, ik_rot_weight: `robot.ik.ik_dls` settings.
         r_cap: vicinity radius [m]; robot_margin: robot-point removal margin [m].
         candidates: points per link the real-time controller runs the env network on (picked
             by exact capsule distance); None: every filtered point (the JAX semantics).
+        env_gate: the real-time controller runs the env network only for links whose exact
+            distance to the filtered cloud is below this [m]; farther links give no row
+            (`gms_jax.realtime.controller` shows when such a row cannot bind); None: every link.
+        net_dtype: the real-time controller's network arithmetic, `float32` (the weights' own
+            precision; ~2x faster) or `float64` (the JAX controller's numbers to ~1e-9 rad).
     """
 
     method: str = "log_barrier_qp"
     barrier: str = "log"
     mode: str = "linearized"
     env_rows: int = 3
+    self_rows: int = 4
     sqp_iters: int = 3
     solver_iters: int = 20
     control_period_s: float = 0.025
@@ -74,7 +83,9 @@ class ExportConfig:
     ik_rot_weight: float = 1.0
     r_cap: float = C.R_CAP
     robot_margin: float = 0.01
-    candidates: int | None = 16
+    candidates: int | None = 8
+    env_gate: float | None = 0.3
+    net_dtype: str = "float32"
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -83,20 +94,30 @@ class ExportConfig:
             raise ValueError("export.barrier must be paper|log and export.mode linearized|sqp")
         if not 1 <= self.env_rows <= C.N_FRAMES:
             raise ValueError(f"export.env_rows must be in [1, {C.N_FRAMES}], got {self.env_rows}")
+        if not 1 <= self.self_rows <= C.N_CAPSULES**2:
+            raise ValueError(f"export.self_rows must be in [1, {C.N_CAPSULES**2}], got "
+                             f"{self.self_rows}")  # fmt: skip
+        if self.env_gate is not None and not self.env_gate > 0:
+            raise ValueError(f"export.env_gate must be None or > 0 [m], got {self.env_gate}")
+        if self.net_dtype not in ("float32", "float64"):
+            raise ValueError(f"export.net_dtype must be float32 or float64, got {self.net_dtype!r}")
         if self.candidates is not None and self.candidates < 1:
             raise ValueError(f"export.candidates must be None or >= 1, got {self.candidates}")
         if self.control_period_s <= 0 or self.r_cap <= 0 or self.robot_margin < 0:
             raise ValueError("export: control_period_s and r_cap must be > 0, robot_margin >= 0")
 
-    def controller(self) -> dict:
+    def controller(self, self_outputs: int) -> dict:
+        """The manifest's controller section for a self network with `self_outputs`."""
         return {
             "method": self.method, "barrier": self.barrier, "mode": self.mode,
-            "env_rows": self.env_rows, "self_rows": 1, "sqp_iters": self.sqp_iters,
+            "env_rows": self.env_rows, "self_rows": min(self.self_rows, self_outputs),
+            "sqp_iters": self.sqp_iters,
             "solver_iters": self.solver_iters, "control_period_s": self.control_period_s,
             "ik": {"iters": self.ik_iters, "damping": self.ik_damping,
                    "step_clip": self.ik_step_clip, "rot_weight": self.ik_rot_weight},
             "perception": {"r_cap": self.r_cap, "robot_margin": self.robot_margin},
-            "candidates": self.candidates,
+            "candidates": self.candidates, "env_gate": self.env_gate,
+            "net_dtype": self.net_dtype,
         }  # fmt: skip
 
 
@@ -188,7 +209,7 @@ def export_bundle(out_dir: Path, env: Path | Checkpoint, self_: Path | Checkpoin
         "joint_order": joint_order(),
         "robot": robot,
         "networks": networks,
-        "controller": cfg.controller(),
+        "controller": cfg.controller(ckpts["self"].net.cfg.n_outputs),
         "qp_params": params_dict(params.validate()),
         "source": source or {},
         "files": {name: sha256_file(out_dir / name) for name in files},

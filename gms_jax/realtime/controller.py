@@ -11,11 +11,11 @@ whole pipeline of `gms_jax.sim.rollout`'s control step for one robot:
     gradients from the networks (numpy forward and backward);
  5. the QP of paper Eq. 4-5 solved by the dual Newton method of `gms_jax.control.solver`.
 
-With `candidates=None` these are the JAX controller's numbers (`gms_jax.control.Controller`
-with a `LearnedDistance`) to ~1e-9 rad in float64 (tests/test_realtime.py). With
-`candidates=c` (the bundle's default, 16) the env network runs only on the c points nearest each
-link by the exact capsule distance, instead of every point in the vicinity (bench_realtime.py
-measures both).
+With `candidates=None, env_gate=None, net_dtype="float64"` these are the JAX controller's
+numbers (`gms_jax.control.Controller` with a `LearnedDistance`) to ~1e-9 rad
+(tests/test_realtime.py). The bundle's defaults are faster: the env network runs only for links
+within `env_gate` (0.3 m) of the cloud and only on the `candidates` (8) points nearest each such
+link by the exact capsule distance, in float32 (bench_realtime.py measures the effect on dq).
 
 `step` never raises: invalid input (NaN, wrong shape), stale input, a missed deadline or an
 internal error return the hold command dq = 0 with a status (`STATUS_NAMES`).
@@ -127,34 +127,44 @@ class Controller:
             controller); an int c runs it on the c points nearest each link (exact capsule
             distance), at most 9 c points per arm; `bundle` (default) takes the bundle's
             `controller.candidates`.
+        env_gate: links farther than this from the filtered cloud (exact distance) [m] give
+            no env row and cost no network evaluation (`_link_points`); None: every link (with
+            candidates=None, exactly the JAX controller); `bundle` (default): the bundle's
+            `controller.env_gate` (None for bundles written before it).
         deadline_s: a step slower than this returns the hold command (default: the bundle's
             control period).
         max_age_s: an observation older than this (by its `stamp`) is stale.
         params: override QP parameters (name -> value), e.g. for another control rate.
-        net_dtype: `float64` (default: the JAX controller's numbers to ~1e-9 rad) or
-            `float32` (the weights' own precision, ~2x faster networks; near a discontinuity,
-            e.g. two links tied for the nearest row, it can take the other branch) for the
-            networks' arithmetic; the rest is float64.
+        net_dtype: the networks' arithmetic (the rest is float64): `float64` (the JAX
+            controller's numbers to ~1e-9 rad) or `float32` (the weights' own precision, ~2x
+            faster networks; near a discontinuity, e.g. two links tied for the nearest row, it
+            can take the other branch); `bundle` (default): the bundle's
+            `controller.net_dtype` (float64 for bundles written before it).
         qp_solver: `dual_newton` (the JAX code's solver) or `slsqp`: SciPy SLSQP from dq = 0
             with `slsqp_maxiter` iterations (the paper: 2) on the nonlinear barrier rows (see
             `_slsqp`), the baseline of bench_realtime.py (imports scipy).
     """
 
     def __init__(self, bundle: Bundle, *, candidates: int | str | None = "bundle",
+                 env_gate: float | str | None = "bundle",
                  deadline_s: float | None = None, max_age_s: float | None = None,
-                 params: dict | None = None, net_dtype: str = "float64",
+                 params: dict | None = None, net_dtype: str = "bundle",
                  qp_solver: str = "dual_newton", slsqp_maxiter: int = 2):  # fmt: skip
         c = bundle.controller
         self.bundle = bundle
         self.chain = ArmChain.from_arrays(bundle.robot)
+        if net_dtype == "bundle":
+            net_dtype = c.get("net_dtype", "float64")
         if net_dtype not in ("float32", "float64"):
             raise ValueError(f"net_dtype must be float32 or float64, got {net_dtype!r}")
         self.env_net = bundle.env_net.astype(net_dtype)
         self.self_net = bundle.self_net.astype(net_dtype)
         self.method, self.barrier, self.mode = c["method"], c["barrier"], c["mode"]
         self.env_rows, self.self_rows = int(c["env_rows"]), int(c["self_rows"])
-        if self.self_rows != 1:
-            raise ValueError("the self network predicts one arm-arm distance: self_rows must be 1")
+        n_self = self.self_net.n_outputs
+        if not 1 <= self.self_rows <= n_self:
+            raise ValueError(f"self_rows must be in [1, {n_self}] (the self network's outputs), "
+                             f"got {self.self_rows}")  # fmt: skip
         if not 1 <= self.env_rows <= 9:
             raise ValueError(f"env_rows must be in [1, 9] links, got {self.env_rows}")
         self.sqp_iters, self.solver_iters = int(c["sqp_iters"]), int(c["solver_iters"])
@@ -170,6 +180,11 @@ class Controller:
         if candidates is not None and (not isinstance(candidates, int) or candidates < 1):
             raise ValueError(f"candidates must be None or >= 1, got {candidates}")
         self.candidates = candidates
+        if env_gate == "bundle":
+            env_gate = c.get("env_gate")
+        if env_gate is not None and not (isinstance(env_gate, int | float) and env_gate > 0):
+            raise ValueError(f"env_gate must be None or > 0 [m], got {env_gate!r}")
+        self.env_gate = None if env_gate is None else float(env_gate)
         if qp_solver not in ("dual_newton", "slsqp"):
             raise ValueError(f"qp_solver must be dual_newton or slsqp, got {qp_solver!r}")
         self.qp_solver, self.slsqp_maxiter = qp_solver, int(slsqp_maxiter)
@@ -339,34 +354,48 @@ class Controller:
         off = d.min(axis=0, initial=np.inf) >= self.margin
         return P[:, off].T, d[:, off]
 
-    def _candidates(self, d_caps):
-        """Per arm, the indices of the `candidates` points nearest each link (exact)."""
+    def _link_points(self, d_caps):
+        """Per arm, the indices of the points the env network runs on, and the links (18,)
+        (left 9, right 9) that may give a row.
+
+        A link is gated out when its exact distance to the nearest kept point is at least
+        `env_gate`. Such a row could only bind if log(d / lambda) <= |grad d|_1 |dq|_inf / d,
+        and |grad d|_1 is at most the sum of the seven joints' lever arms (~7 m for the FR3):
+        with the paper's lambda = 0.1 m and 0.01 rad per step no row beyond ~0.16 m can, so the
+        default gate of 0.3 m leaves 0.14 m for the network's error (bench_realtime.py
+        measures the effect on dq). With `candidates` only the c points nearest each gated-in
+        link are kept (exact capsule distance)."""
         per_link = d_caps[self.link_first]  # (18, K): links of the left arm, then the right
         np.minimum(per_link, d_caps[self.link_second], out=per_link)
         n = per_link.shape[1]
-        if n <= self.candidates:
-            return [np.arange(n)] * 2
-        rows = np.arange(per_link.shape[0])
+        if self.env_gate is None:
+            links = np.ones(per_link.shape[0], bool)
+        else:
+            links = per_link.min(axis=1, initial=np.inf) < self.env_gate
+        if self.candidates is None or n <= self.candidates:
+            every = np.arange(n)
+            return [every if links[9 * a : 9 * a + 9].any() else every[:0] for a in (0, 1)], links
+        rows = np.flatnonzero(links)
+        per_link = per_link[rows]
         picked = []
         for _ in range(self.candidates):  # c argmin passes beat a partition for small c
             j = np.argmin(per_link, axis=1)
             picked.append(j)
-            per_link[rows, j] = np.inf
-        picked = np.stack(picked, 1)  # (18, c)
-        return [np.unique(picked[:9]), np.unique(picked[9:])]
+            per_link[np.arange(rows.size), j] = np.inf
+        picked = np.stack(picked, 1) if rows.size else np.zeros((0, 1), int)
+        left = rows < 9
+        return [np.unique(picked[left]), np.unique(picked[~left])], links
 
     def _distances(self, q, kept, d_caps):
         """Row distances (R,) and gradients (R, 14) in row order (env left, env right, self)."""
-        k = self.env_rows
-        grad = np.zeros((2 * k + 1, 14))
-        d = np.full(2 * k + 1, np.inf)
-        if self.candidates is None:
-            index = [np.arange(kept.shape[0])] * 2
-        else:
-            index = self._candidates(d_caps)
-        local = [(kept[i] - self.base_pos[arm]) @ self.base_rot[arm] for arm, i in enumerate(index)]
+        k, ks = self.env_rows, self.self_rows
+        grad = np.zeros((2 * k + ks, 14))
+        d = np.full(2 * k + ks, np.inf)
+        index, links = self._link_points(d_caps)
         owner = np.repeat([0, 1], [len(i) for i in index])
         if owner.size:
+            local = [(kept[i] - self.base_pos[arm]) @ self.base_rot[arm]
+                     for arm, i in enumerate(index)]  # fmt: skip
             out, cache = self.env_net.forward(q.reshape(2, 7), np.concatenate(local), owner)
             rows, outs, slots = [], [], []
             start = 0
@@ -375,17 +404,21 @@ class Controller:
                     continue
                 block = out[start : start + len(i)]  # (P_arm, 9)
                 idx = np.argmin(block, axis=0)
-                d_link = block[idx, np.arange(block.shape[1])]
-                links = np.argsort(d_link, kind="stable")[:k]
-                d[k * arm : k * arm + k] = d_link[links]
-                rows.append(start + idx[links])
-                outs.append(links)
-                slots.append(arm)
+                d_link = np.where(links[9 * arm : 9 * arm + 9],
+                                  block[idx, np.arange(block.shape[1])], np.inf)  # fmt: skip
+                near = np.argsort(d_link, kind="stable")[:k]
+                near = near[np.isfinite(d_link[near])]
+                d[k * arm : k * arm + near.size] = d_link[near]
+                rows.append(start + idx[near])
+                outs.append(near)
+                slots.append((arm, near.size))
                 start += len(i)
             g = self.env_net.grad_q(cache, np.concatenate(rows), np.concatenate(outs))
-            for j, arm in enumerate(slots):
-                grad[k * arm : k * arm + k, 7 * arm : 7 * arm + 7] = g[k * j : k * j + k]
-        d[2 * k], grad[2 * k] = self.self_net.value_and_grad(q)
+            j = 0
+            for arm, m in slots:
+                grad[k * arm : k * arm + m, 7 * arm : 7 * arm + 7] = g[j : j + m]
+                j += m
+        d[2 * k :], grad[2 * k :] = self.self_net.smallest(q, ks)
         return d, grad
 
     def _slsqp(self, h, g, A, b, lo, hi, on, q, kept, d_caps) -> qp.QPResult:
@@ -422,14 +455,16 @@ class Controller:
         return qp.QPResult(x, np.zeros_like(b), status, int(res.nit), np.nan, viol)
 
     def _thresholds(self) -> np.ndarray:
-        n_env = 2 * self.env_rows
-        return np.concatenate([np.full(n_env, self.p["lambda_env"]), [self.p["mu_self"]]])
+        n_env, n_self = 2 * self.env_rows, self.self_rows
+        return np.concatenate([np.full(n_env, self.p["lambda_env"]),
+                               np.full(n_self, self.p["mu_self"])])  # fmt: skip
 
     def _rows(self, d, grad):
         """Rows (A, b, on) of the method, as `control.problem.barrier_rows` / `cbf_rows`."""
         p, n_env = self.p, 2 * self.env_rows
         threshold = self._thresholds()
-        activation = np.concatenate([np.full(n_env, p["activation_env"]), [p["activation_self"]]])
+        activation = np.concatenate([np.full(n_env, p["activation_env"]),
+                                     np.full(self.self_rows, p["activation_self"])])  # fmt: skip
         finite = np.isfinite(d)
         on = finite & (d < activation)
         if self.method == "cbf_qp":

@@ -85,19 +85,23 @@ class ArmChain:
         )  # fmt: skip
 
     def frames(self, q: np.ndarray) -> np.ndarray:
-        """Joint frames S (2, 9, 4, 4) world <- joint frame i at q (14,) [rad]."""
+        """Joint frames S (2, 9, 4, 4) world <- joint frame i at q (14,) [rad].
+
+        The chain S_i = S_0 M_1 ... M_i (M_i = C_i Rz(q_i), M_8 = C_8) as a prefix product
+        in 4 batched steps (Hillis-Steele: P_i <- P_{i-d} P_i for d = 1, 2, 4, 8), not 8
+        sequential ones."""
         theta = q.reshape(2, N_ARM) - self.q_ref
         c, s = np.cos(theta)[..., None], np.sin(theta)[..., None]
-        C = self.links[:, :N_ARM]
-        step = C.copy()  # C_i Rz: only columns 0 and 1 change
-        step[..., 0] = C[..., 0] * c + C[..., 1] * s
-        step[..., 1] = C[..., 1] * c - C[..., 0] * s
-        S = np.empty((2, N_FRAMES, 4, 4))
-        S[:, 0] = self.base
-        for i in range(N_ARM):
-            np.matmul(S[:, i], step[:, i], out=S[:, i + 1])
-        np.matmul(S[:, N_ARM], self.links[:, N_ARM], out=S[:, HAND])
-        return S
+        C = self.links
+        P = np.empty((2, N_FRAMES, 4, 4))
+        P[:, 0] = self.base
+        P[:, 1:] = C
+        # C_i Rz(theta): only columns 0 and 1 change.
+        P[:, 1 : N_ARM + 1, :, 0] = C[:, :N_ARM, :, 0] * c + C[:, :N_ARM, :, 1] * s
+        P[:, 1 : N_ARM + 1, :, 1] = C[:, :N_ARM, :, 1] * c - C[:, :N_ARM, :, 0] * s
+        for d in (1, 2, 4, 8):
+            P[:, d:] = P[:, :-d] @ P[:, d:]
+        return P
 
     def tcp_pose(self, S: np.ndarray) -> np.ndarray:
         """(2, 4, 4) world <- TCP."""

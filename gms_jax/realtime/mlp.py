@@ -88,6 +88,10 @@ class NumpyMLP:
         return self.q_lo.shape[0]
 
     @property
+    def n_outputs(self) -> int:
+        return self.kernels[-1].shape[1]
+
+    @property
     def n_features(self) -> int:
         return self.n_joints * (3 if self.features == "sincos" else 1)
 
@@ -158,9 +162,16 @@ class NumpyMLP:
             g = g @ back[i]
         return self._feature_grad(q_rows[rows], g.astype(np.float64))
 
+    def smallest(self, q: np.ndarray, k: int = 1) -> tuple[np.ndarray, np.ndarray]:
+        """The k smallest outputs (k,) ascending (ties: the lower index first, as
+        `jax.lax.top_k`) and their gradients (k, n_joints) at q (n_joints,): d_self rows, the
+        k nearest capsule pairs of a pair-head network (as `LearnedDistance.self_rows`)."""
+        out, cache = self.forward(q[None])
+        j = np.argsort(out[0], kind="stable")[:k]
+        return out[0, j].astype(np.float64), self.grad_q(cache, np.zeros(j.size, int), j)
+
     def value_and_grad(self, q: np.ndarray) -> tuple[float, np.ndarray]:
         """The smallest output (d_self: the single output, or the nearest capsule pair of a
         pair-head network) and its gradient (n_joints,) at q (n_joints,)."""
-        out, cache = self.forward(q[None])
-        j = int(np.argmin(out[0]))
-        return float(out[0, j]), self.grad_q(cache, np.array([0]), np.array([j]))[0]
+        d, g = self.smallest(q, 1)
+        return float(d[0]), g[0]
