@@ -97,6 +97,23 @@ def test_shards_together_give_exactly_the_rows_of_one_run(spec, full, tmp_path):
         parse_shard("2/2")
 
 
+def test_another_sweep_of_the_same_program_reuses_the_compiled_runner(spec, full, tmp_path):
+    """Other values, seeds and design (e.g. the held-out rerun) share the executable and give
+    the same rows for the same (set, seed); a change of duration is another program."""
+    from gms_jax.sweep.run import make_runner
+
+    other = SweepSpec(**{**SPEC, "axes": [{"name": "lambda_env", "values": [0.12]},
+                                          {"name": "alpha", "values": [5.0]}]})  # fmt: skip
+    assert other.digest() != spec.digest() and other.program_digest() == spec.program_digest()
+    assert make_runner(plan(other)) is make_runner(plan(spec))
+    longer = SweepSpec(**{**SPEC, "duration_s": 2.0})
+    assert longer.program_digest() != spec.program_digest()
+    run_sweep(other, tmp_path / "other", progress=False)
+    got = {(r[3], r[4], r[2]): r[5:] for r in _rows(tmp_path / "other" / "results.csv")[1:]}
+    want = {(r[3], r[4], r[2]): r[5:] for r in _rows(full / "results.csv")[1:]}
+    assert len(got) == 2 and all(got[k] == want[k] for k in got)
+
+
 @pytest.mark.slow  # two submitit jobs each compile the rollout (~2 min on 2 cores)
 def test_submitit_local_launcher_runs_the_shards(spec, full, tmp_path):
     pytest.importorskip("hydra_plugins.hydra_submitit_launcher")

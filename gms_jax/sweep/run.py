@@ -101,14 +101,15 @@ def rollout_inputs(p: SweepPlan, rows: np.ndarray):
     return params, seeds
 
 
-_RUNNERS: dict[str, Any] = {}  # spec digest -> jitted runner (reruns in one process reuse it)
-_COMPILED: dict[tuple, Any] = {}  # (digest, chunk, devices) -> executable from sizing
+_RUNNERS: dict[str, Any] = {}  # program digest -> jitted runner (reused within a process)
+_COMPILED: dict[tuple, Any] = {}  # (program digest, chunk, devices) -> executable from sizing
 
 
 def make_runner(p: SweepPlan):
     """jit(vmap(one rollout -> metrics)) over (params, seeds); inputs sharded by the caller.
-    One per spec digest and process, so a resumed sweep does not recompile."""
-    digest = p.spec.digest()
+    One per `SweepSpec.program_digest` and process, so a resumed sweep, or another sweep of
+    the same program (e.g. the held-out rerun of `analysis.analyze`), does not recompile."""
+    digest = p.spec.program_digest()
     if digest not in _RUNNERS:
         _RUNNERS[digest] = _build_runner(p)
     return _RUNNERS[digest]
@@ -149,9 +150,11 @@ def derive_chunk_size(p: SweepPlan, runner, n_dev: int) -> tuple[int, dict]:
     limit = stats.get("bytes_limit")
     info: dict = {"device_memory_bytes": limit}
     while True:
-        args = _shard(rollout_inputs(p, np.zeros(chunk, np.int64)), n_dev)
-        compiled = runner.lower(*args).compile()
-        _COMPILED[(p.spec.digest(), chunk, n_dev)] = compiled  # reused by run_sweep
+        key = (p.spec.program_digest(), chunk, n_dev)
+        if key not in _COMPILED:  # reused by run_sweep and by later sweeps of the program
+            args = _shard(rollout_inputs(p, np.zeros(chunk, np.int64)), n_dev)
+            _COMPILED[key] = runner.lower(*args).compile()
+        compiled = _COMPILED[key]
         mem = compiled.memory_analysis()
         total = None
         if mem is not None:
@@ -269,7 +272,7 @@ def run_sweep(spec: SweepSpec, out_dir: Path, progress: bool = True,
         rows = np.arange(c * chunk, min((c + 1) * chunk, p.n_rollouts))
         padded = np.concatenate([rows, np.full(chunk - rows.size, rows[-1])])
         params, seeds = _shard(rollout_inputs(p, padded), n_dev)
-        fn = _COMPILED.get((digest, chunk, n_dev), runner)
+        fn = _COMPILED.get((spec.program_digest(), chunk, n_dev), runner)
         out = {k: np.asarray(v)[: rows.size] for k, v in fn(params, seeds).items()}
         table = []
         for i, r in enumerate(rows):

@@ -184,6 +184,19 @@ class SweepSpec:
         text = json.dumps(self.to_dict(), sort_keys=True, default=str)
         return hashlib.sha256(text.encode()).hexdigest()
 
+    def program_digest(self) -> str:
+        """SHA-256 of the fields the compiled rollout depends on (not the parameter values,
+        seeds or design, which are its inputs): specs that share it share one executable."""
+        d = self.to_dict()
+        text = json.dumps({k: d[k] for k in PROGRAM_FIELDS}, sort_keys=True, default=str)
+        return hashlib.sha256(text.encode()).hexdigest()
+
+
+PROGRAM_FIELDS = (  # the SweepSpec fields the compiled rollout depends on
+    "scenario", "method", "barrier", "env_rows", "self_rows", "mode", "control_dt", "duration_s",
+    "points_per_obstacle", "ik_iters", "noise_std", "dropout",
+)  # fmt: skip
+
 
 def unit_samples(design: str, n: int, dims: int, seed: int) -> np.ndarray:
     """(n, dims) points in [0, 1) of a sampled design."""
