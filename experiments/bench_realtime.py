@@ -25,6 +25,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ[_var] = "1"
 
 import argparse  # noqa: E402
+import gc  # noqa: E402
 import json  # noqa: E402
 import platform  # noqa: E402
 from pathlib import Path  # noqa: E402
@@ -147,6 +148,8 @@ def main():
     }  # fmt: skip
     for n in args.points:
         clouds = clouds_for(ours, states, n, args.seed)
+        gc.collect()
+        gc.freeze()  # as the real-time loop: the collector never scans JAX's objects mid-step
         lat, dq, stages = replay(ours, states, clouds)
         runs = {name: replay(rt, states, clouds) for name, rt in variants.items()}
         diff = np.abs(dq - runs["full"][1]).max(axis=1)

@@ -184,10 +184,17 @@ def trajectory_metrics(robot, q, targets, centres, radii, valid, dt, lam, mu, st
     from the real-time loop: q (T, 14) where the controller acted, targets (T, 2, 3),
     obstacles centres (T, S, 3), radii (S,), valid (S,), statuses and iterations (T,) (status
     codes beyond the solver's four count as invalid input)."""
-    from gms_jax.robot import capsules_world, tcp_pose
-
     q, targets, centres = jnp.asarray(q), jnp.asarray(targets), jnp.asarray(centres)
     status, iterations = jnp.asarray(status, jnp.int32), jnp.asarray(iterations, jnp.int32)
+    m = _trajectory_metrics(robot, q, targets, centres, jnp.asarray(radii), jnp.asarray(valid),
+                            dt, lam, mu, status, iterations)  # fmt: skip
+    return {k: np.asarray(v) for k, v in m.items()}
+
+
+@jax.jit
+def _trajectory_metrics(robot, q, targets, centres, radii, valid, dt, lam, mu, status, iterations):
+    from gms_jax.robot import capsules_world, tcp_pose
+
     dtype = q.dtype
     tcp = jax.vmap(lambda x: tcp_pose(robot, x)[0])(q)  # (T, 2, 3)
 
@@ -207,4 +214,4 @@ def trajectory_metrics(robot, q, targets, centres, radii, valid, dt, lam, mu, st
 
     init = (init_metrics(dtype), tcp[0], tcp[0])
     (m, _, _), _ = jax.lax.scan(body, init, jnp.arange(q.shape[0]))
-    return {k: np.asarray(v) for k, v in summary(m).items()}
+    return summary(m)

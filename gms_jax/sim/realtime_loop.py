@@ -13,6 +13,7 @@ on the robot would be removed by the filter; the bench measures that cost).
 
 from __future__ import annotations
 
+import gc
 import json
 import time
 from dataclasses import dataclass, field
@@ -100,12 +101,13 @@ def run_loop(controller, scenario: Scenario, *, rate_hz: float, duration_s: floa
     d = mujoco.MjData(m)
     n_steps = round(duration_s / dt)
     times = np.arange(n_steps) * dt
-    tp, tr = jax.vmap(lambda t: targets_at(scenario, t))(jnp.asarray(times))
+    tp, tr = jax.jit(jax.vmap(lambda t: targets_at(scenario, t)))(jnp.asarray(times))
     targets = np.concatenate([np.asarray(tr), np.asarray(tp)[..., None]], -1)  # (T, 2, 3, 4)
     poses = np.zeros((n_steps, 2, 4, 4))
     poses[..., :3, :] = targets
     poses[..., 3, 3] = 1.0
-    centres = np.asarray(jax.vmap(lambda t: obstacles_at(scenario, t)[0])(jnp.asarray(times)))
+    centres = jax.jit(jax.vmap(lambda t: obstacles_at(scenario, t)[0]))(jnp.asarray(times))
+    centres = np.asarray(centres)
     clouds = camera_clouds(scenario, times, n_per_obstacle, seed)
     qadr = np.asarray(scene.robot.qpos_adr)
     q0 = np.asarray(scenario.q0, np.float64)
@@ -124,6 +126,10 @@ def run_loop(controller, scenario: Scenario, *, rate_hz: float, duration_s: floa
     iterations = np.zeros(n_steps, np.int32)
     late = 0
     mujoco.mj_forward(m, d)
+    # What exists now (JAX, MuJoCo, the scenario) is never collected: the collector then
+    # scans only what the loop allocates, so a full collection cannot stall a step.
+    gc.collect()
+    gc.freeze()
     t0 = time.perf_counter()
     for k in range(n_steps):
         tick = t0 + k * dt
@@ -149,6 +155,7 @@ def run_loop(controller, scenario: Scenario, *, rate_hz: float, duration_s: floa
         if progress is not None:
             progress(k, n_steps)
     wall = time.perf_counter() - t0
+    gc.unfreeze()
     from gms_jax.realtime import DEADLINE_MISSED
 
     p = controller.p
