@@ -213,6 +213,10 @@ class CompareConfig:
             formulation; barrier=paper env_rows=1 self_rows=1 is the paper's literal one.
         paper_form: also run the paper's QP in its literal form (barrier `paper`, one row per
             constraint) as the extra method `log_barrier_qp[paper]`.
+        opposed_rows: with exact distances, every method's gms_jax rows also hold each env
+            row's capsule off its nearest cloud point on the other side
+            (`Controller.opposed_rows`); `log_barrier_qp[paper]` and the `@learned` entries
+            keep one row per capsule (link).
         points_per_obstacle, ik_iters: perception and IK budget per step.
         distance: `exact` (capsule geometry), `learned` (the networks of env_checkpoint and
             self_checkpoint) or `both` (every method with each; learned rows are suffixed
@@ -243,6 +247,7 @@ class CompareConfig:
     env_rows: int = 3
     self_rows: int = 4
     paper_form: bool = True
+    opposed_rows: bool = True
     points_per_obstacle: int = 128
     ik_iters: int = 5
     distance: str = "exact"

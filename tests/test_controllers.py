@@ -179,7 +179,8 @@ def test_each_method_steps_without_nan(robot, jitted, steps, method):
 
 def test_multi_row_controller_keeps_every_nearby_capsule_safe(robot, model):
     """env_rows / self_rows > 1: one row per nearby capsule (pair); every row holds, the first
-    rows equal the single-row controller's, and a model without per-part rows is refused."""
+    rows equal the single-row controller's, and a model without per-part rows is refused;
+    likewise with opposed_rows."""
     ctrl = Controller(robot=robot, distance=model, barrier="log", env_rows=3, self_rows=4)
     q = jnp.asarray(C.Q_HOME)
     p, _ = R.tcp_pose(robot, q)
@@ -202,6 +203,18 @@ def test_multi_row_controller_keeps_every_nearby_capsule_safe(robot, model):
 
     with pytest.raises(ValueError, match="env_rows=1"):
         Controller(robot=robot, distance=MinOnly(), env_rows=2).step(
+            QPParams.create(), ctrl.init(), obs
+        )
+    # opposed_rows: 3 more env rows per arm (each capsule's other side), after the first 3.
+    opp = Controller(robot=robot, distance=model, barrier="log", env_rows=3, self_rows=4,
+                     opposed_rows=True)  # fmt: skip
+    dq2, (state2, info2) = jax.jit(opp.step)(params, opp.init(), obs)
+    assert state2.y.shape == (16,) and info2.d.shape == (16,)
+    d, d2 = np.asarray(info.d), np.asarray(info2.d)
+    np.testing.assert_allclose(d2[[0, 1, 2, 6, 7, 8, 12, 13, 14, 15]], d, atol=1e-12)
+    assert np.all(np.asarray(info2.slack)[np.asarray(info2.active)] >= -1e-9)
+    with pytest.raises(ValueError, match="no opposed env rows"):
+        Controller(robot=robot, distance=MinOnly(), opposed_rows=True).step(
             QPParams.create(), ctrl.init(), obs
         )
 

@@ -137,6 +137,50 @@ def test_k_nearest_rows_match_brute_force_and_finite_differences(robot, random_q
     assert np.all(np.isinf(d)) and not np.asarray(g).any()
 
 
+def test_opposed_rows_see_the_far_side_of_a_squeezed_capsule(robot, random_q):
+    """opposed=True: per chosen capsule, the nearest point whose direction from the axis is
+    > 90 deg from the nearest point's (brute force), with its finite-difference gradient;
+    +inf when every point lies on the nearest point's side."""
+    from gms_jax.geometry.primitives import closest_point_on_segment
+    from gms_jax.robot import capsules_world
+
+    q = random_q[7]
+    caps = capsules_world(robot, q)
+    a, b, r = (np.asarray(x)[0, 1] for x in (caps.a, caps.b, caps.radius))  # left link1
+    mid, axis = 0.5 * (a + b), (b - a) / np.linalg.norm(b - a)
+    side = np.cross(axis, [0.0, 0.0, 1.0] if abs(axis[2]) < 0.9 else [1.0, 0.0, 0.0])
+    side /= np.linalg.norm(side)
+    squeeze = jnp.asarray([mid + (r + 0.03) * side, mid - (r + 0.05) * side])  # 3 and 5 cm
+    rows = jax.jit(lambda q, p: O.d_env_rows(robot, q, p, None, 2, opposed=True))
+    d, g = rows(q, squeeze)
+    assert d.shape == (2, 4) and g.shape == (2, 4, 14)
+    np.testing.assert_allclose(d[0, 0], 0.03, atol=1e-9)
+    np.testing.assert_allclose(d[0, 2], 0.05, atol=1e-9)  # link1's other side
+    finite = np.isfinite(np.asarray(d))  # +inf rows (no point behind) have zero gradients
+    fd = _fd(lambda x: np.asarray(rows(x, squeeze)[0]), q)
+    np.testing.assert_allclose(np.asarray(g)[finite], fd[finite], atol=ATOL_FD)
+    assert not np.asarray(g)[~finite].any()
+    one_side = jnp.asarray([mid + (r + 0.03) * side, mid + (r + 0.05) * side])
+    d1, g1 = rows(q, one_side)
+    assert np.isinf(d1[0, 2]) and not np.asarray(g1)[0, 2].any()
+    np.testing.assert_allclose(d1[:, :2], O.d_env_rows(robot, q, one_side, None, 2)[0])
+    # Brute force on a random cloud: the nearest point behind each chosen capsule's nearest.
+    points = jnp.asarray(np.random.default_rng(6).uniform(-0.5, 0.8, size=(60, 3)))
+    d, _ = rows(q, points)
+    for arm in range(2):
+        A, B = np.asarray(caps.a)[arm], np.asarray(caps.b)[arm]
+        arm_model = jax.tree.map(lambda x, arm=arm: x[arm], robot.arms)
+        dist = np.asarray(O.arm_point_distances(arm_model, q.reshape(2, -1)[arm], points)).T
+        for j, c in enumerate(np.argsort(dist.min(0), kind="stable")[:2]):
+            n = int(np.argmin(dist[:, c]))
+            axis_pts = np.stack([np.asarray(closest_point_on_segment(p, A[c], B[c])[1])
+                                 for p in points])  # fmt: skip
+            off = np.asarray(points) - axis_pts
+            behind = off @ off[n] < 0
+            want = dist[behind, c].min() if behind.any() else np.inf
+            np.testing.assert_allclose(d[arm, 2 + j], want, atol=1e-12)
+
+
 def test_closest_points_are_consistent(robot, random_q):
     points = jnp.asarray(np.random.default_rng(4).uniform(-0.5, 0.8, size=(20, 3)))
     for q in random_q[200:210]:

@@ -110,6 +110,9 @@ class Controller:
         sqp_iters: QPs solved per step in `sqp` mode (static).
         solver_iters: Newton iteration budget of each QP (static).
         penalty_iters: Gauss-Newton steps of the penalty baselines (static).
+        opposed_rows: each env row's capsule also gets a row for its nearest cloud point on
+            the other side (`geometry.d_env_rows(opposed=True)`; 2 env_rows per arm), so a
+            link between two obstacles sees both (static).
     """
 
     robot: DualArm
@@ -122,6 +125,7 @@ class Controller:
     sqp_iters: int = struct.field(pytree_node=False, default=3)
     solver_iters: int = struct.field(pytree_node=False, default=20)
     penalty_iters: int = struct.field(pytree_node=False, default=5)
+    opposed_rows: bool = struct.field(pytree_node=False, default=False)
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -135,14 +139,13 @@ class Controller:
                 raise ValueError(f"Controller.{name} must be >= 1, got {getattr(self, name)}")
 
     def init(self, dtype=None) -> ControllerState:
-        rows = n_rows(self.env_rows, self.self_rows)
+        rows = n_rows(self.env_rows, self.self_rows, self.opposed_rows)
         return ControllerState(y=jnp.zeros(rows, dtype or self.robot.dtype))
 
     def distances(self, q, points, mask):
         """The controller's rows' distances and gradients at q (`problem.Distances`)."""
-        return evaluate_distances(
-            self.distance, q, points, mask, env_rows=self.env_rows, self_rows=self.self_rows
-        )
+        return evaluate_distances(self.distance, q, points, mask, env_rows=self.env_rows,
+                                  self_rows=self.self_rows, opposed=self.opposed_rows)  # fmt: skip
 
     def step(
         self, params: QPParams, state: ControllerState, obs: Observation

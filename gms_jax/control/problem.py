@@ -24,9 +24,10 @@ from gms_jax.robot.spatial import damped_pinv, rotation_error
 N_ROWS = 3  # the paper's rows: env left, env right, self
 
 
-def n_rows(env_rows: int = 1, self_rows: int = 1) -> int:
-    """Constraint rows of a controller with env_rows per arm and self_rows arm-arm rows."""
-    return 2 * env_rows + self_rows
+def n_rows(env_rows: int = 1, self_rows: int = 1, opposed: bool = False) -> int:
+    """Constraint rows of a controller with env_rows per arm (twice that with `opposed`
+    rows) and self_rows arm-arm rows."""
+    return 2 * env_rows * (2 if opposed else 1) + self_rows
 
 
 @struct.dataclass
@@ -64,14 +65,27 @@ class Distances:
 
 
 def evaluate_distances(
-    model, q: jax.Array, points: jax.Array, mask: jax.Array, env_rows: int = 1, self_rows: int = 1
+    model,
+    q: jax.Array,
+    points: jax.Array,
+    mask: jax.Array,
+    env_rows: int = 1,
+    self_rows: int = 1,
+    opposed: bool = False,
 ) -> Distances:
     """Runs a `DistanceModel` at q: (14,) on a masked cloud (N, 3).
 
     env_rows / self_rows > 1 ask the model for its nearest parts as separate rows
     (`DistanceModel.env_rows` / `self_rows`); 1 is the paper's single minimum per constraint.
+    `opposed` adds each env row's capsule's nearest point on its other side
+    (`geometry.d_env_rows`; models whose `env_rows` take `opposed`).
     """
-    if env_rows == 1:
+    if opposed:
+        try:
+            d_env, grad_env = model.env_rows(q, points, mask, env_rows, opposed=True)
+        except (AttributeError, TypeError):
+            raise ValueError(f"{type(model).__name__} gives no opposed env rows") from None
+    elif env_rows == 1:
         d_env, grad_env = model.d_env(q, points, mask)
         d_env, grad_env = d_env[:, None], grad_env[:, None]
     elif hasattr(model, "env_rows"):

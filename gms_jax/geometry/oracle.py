@@ -180,15 +180,30 @@ def _arm_env(arm: ArmModel, q: jax.Array, points: jax.Array, valid: jax.Array, s
     )
 
 
-def _arm_env_rows(arm: ArmModel, q, points, valid, k: int):
-    """The k capsules of one arm closest to the cloud: distances (k,), gradients (k, 7)."""
+def _arm_env_rows(arm: ArmModel, q, points, valid, k: int, opposed: bool = False):
+    """The k capsules of one arm closest to the cloud: distances (k,), gradients (k, 7);
+    with `opposed`, (2k,) and (2k, 7): then for each of the k capsules its nearest point on
+    the other side (see `d_env_rows`)."""
     frames, caps, dist = _arm_cloud_distances(arm, q, points, valid)
     per_capsule = dist.min(axis=0)  # (12,)
     neg, idx = jax.lax.top_k(-per_capsule, k)
     nearest = jnp.argmin(dist[:, idx], axis=0)  # (k,) closest point of each chosen capsule
-    pair = jax.vmap(lambda c, n: _capsule_point_pair(arm, frames, caps, c, points[n])[2])
-    grad = pair(idx, nearest)
+    pair = jax.vmap(lambda c, n: _capsule_point_pair(arm, frames, caps, c, points[n]))
+    normal, _, grad = pair(idx, nearest)
     d = -neg
+    if opposed:
+
+        def other_side(c, n):
+            axis = jax.vmap(closest_point_on_segment, in_axes=(0, None, None))
+            _, c_axis = axis(points, caps.a[c], caps.b[c])
+            behind = (points - c_axis) @ n < 0  # the half-space opposite the nearest point
+            d_c = jnp.where(behind, dist[:, c], jnp.inf)
+            j = jnp.argmin(d_c)
+            return d_c[j], j
+
+        d_opp, j_opp = jax.vmap(other_side)(idx, normal)
+        _, _, g_opp = pair(idx, j_opp)
+        d, grad = jnp.concatenate([d, d_opp]), jnp.concatenate([grad, g_opp])
     return d, jnp.where(jnp.isfinite(d)[:, None], grad, 0.0)
 
 
@@ -238,7 +253,12 @@ def d_env(
 
 
 def d_env_rows(
-    robot: DualArm, q: jax.Array, points: jax.Array, mask: jax.Array | None = None, k: int = 1
+    robot: DualArm,
+    q: jax.Array,
+    points: jax.Array,
+    mask: jax.Array | None = None,
+    k: int = 1,
+    opposed: bool = False,
 ) -> tuple[jax.Array, jax.Array]:
     """The k capsules of each arm nearest the cloud, as separate constraint rows.
 
@@ -246,14 +266,21 @@ def d_env_rows(
     distances (ascending; d[:, 0] is `d_env`) and their gradients (zero on the other arm's
     joints). A QP with a row per nearby capsule does not chatter when the closest capsule
     changes from one step to the next, as a single min row does.
+
+    `opposed` adds, for each of those capsules, the distance to its nearest point on the
+    other side (d (2, 2k): the k rows above, then k more, +inf where there is none): the
+    nearest point among those whose direction from the capsule's axis is more than 90 deg
+    from the nearest point's. With one row per capsule a capsule squeezed between two
+    obstacles sees only the nearer; escaping it can drive the link into the other unseen.
     """
     if not 1 <= k <= C.N_CAPSULES:
         raise ValueError(f"k must be in [1, {C.N_CAPSULES}], got {k}")
     q = check_q(q)
     points, valid = check_cloud(points, mask)
-    d, g = jax.vmap(_arm_env_rows, in_axes=(0, 0, None, None, None))(
-        robot.arms, q.reshape(2, -1).astype(robot.dtype), points.astype(robot.dtype), valid, k
-    )
+    d, g = jax.vmap(_arm_env_rows, in_axes=(0, 0, None, None, None, None))(
+        robot.arms, q.reshape(2, -1).astype(robot.dtype), points.astype(robot.dtype), valid, k,
+        opposed,
+    )  # fmt: skip
     zero = jnp.zeros_like(g)
     grad = jnp.stack([jnp.concatenate([g[0], zero[0]], -1), jnp.concatenate([zero[1], g[1]], -1)])
     return d, grad
@@ -357,8 +384,8 @@ class ExactCapsuleDistance:
         res = d_self(self.robot, q)
         return res.d, res.grad_q
 
-    def env_rows(self, q, points, mask, k):
-        return d_env_rows(self.robot, q, points, mask, k)
+    def env_rows(self, q, points, mask, k, opposed=False):
+        return d_env_rows(self.robot, q, points, mask, k, opposed)
 
     def self_rows(self, q, k):
         return d_self_rows(self.robot, q, k)

@@ -68,14 +68,16 @@ def distance_models(cfg: CompareConfig, robot) -> dict[str, object]:
 def controllers(cfg: CompareConfig, robot, models: dict[str, object]) -> dict[str, Controller]:
     """The compared controllers by table name: every method with the configured rows for each
     distance model, and (cfg.paper_form) the paper's QP in its literal form. A model with fewer
-    arm-arm rows (a single-output self network: one) gets as many as it has."""
+    arm-arm rows (a single-output self network: one) gets as many as it has; `opposed_rows`
+    applies to the exact model (the networks give no other-side rows)."""
     out = {}
     for suffix, model in models.items():
         self_rows = min(cfg.self_rows, getattr(model, "max_self_rows", cfg.self_rows))
+        opposed = cfg.opposed_rows and isinstance(model, ExactCapsuleDistance)
         for m in cfg.methods:
             out[m + suffix] = Controller(robot=robot, distance=model, method=m,
                                          barrier=cfg.barrier, env_rows=cfg.env_rows,
-                                         self_rows=self_rows)  # fmt: skip
+                                         self_rows=self_rows, opposed_rows=opposed)  # fmt: skip
         if cfg.paper_form:
             out[PAPER_FORM + suffix] = Controller(robot=robot, distance=model, method=PAPER_METHOD)
     return out
@@ -143,6 +145,8 @@ class _MethodCache:
     def __init__(self, root: Path, cfg: CompareConfig):
         self.root = root
         conf = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("methods", "rerun")}
+        if not conf.get("opposed_rows"):
+            conf.pop("opposed_rows", None)  # off: directories written before the option resume
         digest = hashlib.sha256(json.dumps(conf, sort_keys=True, default=str).encode()).hexdigest()
         root.mkdir(parents=True, exist_ok=True)
         stamp = root / "config.json"
@@ -283,7 +287,13 @@ def run_compare(cfg: CompareConfig, out_dir: Path) -> dict:
             if cfg.distance != "exact"
             else ""
         )
-        + f"), {cfg.points_per_obstacle} cloud "
+        + ")"
+        + (
+            ", plus each exact env row's capsule's nearest point on its other side (`opposed_rows`)"
+            if cfg.opposed_rows
+            else ""
+        )
+        + f", {cfg.points_per_obstacle} cloud "
         "points per obstacle"
         + (
             f"; `{PAPER_FORM}`: the paper's rows as written, one per constraint"
