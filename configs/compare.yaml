@@ -16,7 +16,7 @@ barrier: log             # gms_jax rows; the paper's literal QP runs beside them
 env_rows: 3              # rows per arm: the 3 capsules nearest the cloud
 self_rows: 4             # arm-arm rows: the 4 closest capsule pairs
 paper_form: true         # also run log_barrier_qp[paper]: barrier paper, one row each
-opposed_rows: true       # exact rows: also each env row's capsule's nearest point on its other side
+opposed_rows: false      # exact rows: also each env row's capsule's nearest point on its other side
 points_per_obstacle: 128
 ik_iters: 5
 distance: exact          # exact | learned | both (learned needs the two checkpoints below)

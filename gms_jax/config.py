@@ -247,7 +247,7 @@ class CompareConfig:
     env_rows: int = 3
     self_rows: int = 4
     paper_form: bool = True
-    opposed_rows: bool = True
+    opposed_rows: bool = False
     points_per_obstacle: int = 128
     ik_iters: int = 5
     distance: str = "exact"

@@ -14,8 +14,18 @@ import pytest  # noqa: E402
 
 from gms_jax import robot as R  # noqa: E402
 
+# The longest files first, so that with pytest-xdist (`-n`, `--dist loadfile`) the end-to-end
+# pipeline test does not start last and run alone.
+LONGEST_FIRST = ("test_pipeline.py", "test_distance.py", "test_sweep.py", "test_sim.py",
+                 "test_controllers.py")  # fmt: skip
+
 
 def pytest_collection_modifyitems(config, items):
+    def rank(item):
+        name = item.path.name
+        return LONGEST_FIRST.index(name) if name in LONGEST_FIRST else len(LONGEST_FIRST)
+
+    items.sort(key=rank)  # stable: the order within a file is kept
     has_gpu = any(d.platform == "gpu" for d in jax.devices())
     skip_gpu = pytest.mark.skip(reason="needs a CUDA device")
     run_slow = os.environ.get("GMS_SLOW") == "1"

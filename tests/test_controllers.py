@@ -208,7 +208,7 @@ def test_multi_row_controller_keeps_every_nearby_capsule_safe(robot, model):
     # opposed_rows: 3 more env rows per arm (each capsule's other side), after the first 3.
     opp = Controller(robot=robot, distance=model, barrier="log", env_rows=3, self_rows=4,
                      opposed_rows=True)  # fmt: skip
-    dq2, (state2, info2) = jax.jit(opp.step)(params, opp.init(), obs)
+    _, (state2, info2) = jax.jit(opp.step)(params, opp.init(), obs)
     assert state2.y.shape == (16,) and info2.d.shape == (16,)
     d, d2 = np.asarray(info.d), np.asarray(info2.d)
     np.testing.assert_allclose(d2[[0, 1, 2, 6, 7, 8, 12, 13, 14, 15]], d, atol=1e-12)
