@@ -20,7 +20,8 @@ export:                  # the controller the bundle describes (gms_jax.export.E
   r_cap: 0.25
   robot_margin: 0.01
   candidates: 8          # env network on the 8 points nearest each link (null: every point)
-  env_gate: 0.3          # and only for links within 0.3 m of the cloud (null: every link)
+  env_gate: auto         # and only for links nearer the cloud than 0.2 m + the env network's held-out
+                         # max error (0.30 m for the H100 network); a number [m], or null: every link
   net_dtype: float32     # network arithmetic of the real-time controller (float64: JAX's numbers)
 
 hydra:

@@ -55,6 +55,8 @@ def checkpoints(tmp_path_factory, robot):
     root = tmp_path_factory.mktemp("ckpt")
     env = _checkpoint(root / "env", robot, "env", (32, 32), "silu", 1)
     self_ = _checkpoint(root / "self", robot, "self", (32, 32), "silu", 2)
+    # An evaluation beside the env checkpoint: the export's `auto` gate is 0.2 m + its max error.
+    (env / "eval.json").write_text(json.dumps({"metrics": {"max_abs_error": 0.1}}))
     return env, self_
 
 
@@ -288,6 +290,15 @@ def test_env_gate_skips_far_links(bundle, robot):
         Controller.from_bundle(bundle, env_gate=-1.0)
     with pytest.raises(ValueError, match="self_rows"):
         ExportConfig(self_rows=0)
+    with pytest.raises(ValueError, match="env_gate"):
+        ExportConfig(env_gate="never")
+    from gms_jax.export.bundle import resolve_env_gate
+
+    class Unevaluated:  # a checkpoint directory without eval.json: no gate
+        path = bundle.parent
+
+    assert resolve_env_gate(ExportConfig(), Unevaluated()) is None
+    assert resolve_env_gate(ExportConfig(env_gate=0.25), Unevaluated()) == 0.25
 
 
 def test_parity_with_the_jax_controller(bundle, checkpoints, robot):

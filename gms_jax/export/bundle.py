@@ -64,7 +64,11 @@ class ExportConfig:
             by exact capsule distance); None: every filtered point (the JAX semantics).
         env_gate: the real-time controller runs the env network only for links whose exact
             distance to the filtered cloud is below this [m]; farther links give no row
-            (`gms_jax.realtime.controller` shows when such a row cannot bind); None: every link.
+            (`gms_jax.realtime.controller` shows why no log-barrier row beyond ~0.16 m can bind
+            with the paper's parameters). `auto` (default): GATE_BASE (0.2 m) plus the env
+            network's largest error on its held-out set (`eval.json` beside the checkpoint),
+            so a link the network could place inside the binding range is never skipped; no
+            gate when the checkpoint has no evaluation. None: every link.
         net_dtype: the real-time controller's network arithmetic, `float32` (the weights' own
             precision; ~2x faster) or `float64` (the JAX controller's numbers to ~1e-9 rad).
     """
@@ -84,7 +88,7 @@ class ExportConfig:
     r_cap: float = C.R_CAP
     robot_margin: float = 0.01
     candidates: int | None = 8
-    env_gate: float | None = 0.3
+    env_gate: float | str | None = "auto"
     net_dtype: str = "float32"
 
     def __post_init__(self):
@@ -97,8 +101,9 @@ class ExportConfig:
         if not 1 <= self.self_rows <= C.N_CAPSULES**2:
             raise ValueError(f"export.self_rows must be in [1, {C.N_CAPSULES**2}], got "
                              f"{self.self_rows}")  # fmt: skip
-        if self.env_gate is not None and not self.env_gate > 0:
-            raise ValueError(f"export.env_gate must be None or > 0 [m], got {self.env_gate}")
+        gate = self.env_gate
+        if gate is not None and gate != "auto" and not (isinstance(gate, int | float) and gate > 0):
+            raise ValueError(f"export.env_gate must be 'auto', None or > 0 [m], got {gate!r}")
         if self.net_dtype not in ("float32", "float64"):
             raise ValueError(f"export.net_dtype must be float32 or float64, got {self.net_dtype!r}")
         if self.candidates is not None and self.candidates < 1:
@@ -106,8 +111,9 @@ class ExportConfig:
         if self.control_period_s <= 0 or self.r_cap <= 0 or self.robot_margin < 0:
             raise ValueError("export: control_period_s and r_cap must be > 0, robot_margin >= 0")
 
-    def controller(self, self_outputs: int) -> dict:
-        """The manifest's controller section for a self network with `self_outputs`."""
+    def controller(self, self_outputs: int, env_gate: float | None = None) -> dict:
+        """The manifest's controller section for a self network with `self_outputs` and the
+        resolved env gate (`resolve_env_gate`)."""
         return {
             "method": self.method, "barrier": self.barrier, "mode": self.mode,
             "env_rows": self.env_rows, "self_rows": min(self.self_rows, self_outputs),
@@ -116,9 +122,24 @@ class ExportConfig:
             "ik": {"iters": self.ik_iters, "damping": self.ik_damping,
                    "step_clip": self.ik_step_clip, "rot_weight": self.ik_rot_weight},
             "perception": {"r_cap": self.r_cap, "robot_margin": self.robot_margin},
-            "candidates": self.candidates, "env_gate": self.env_gate,
+            "candidates": self.candidates, "env_gate": env_gate,
             "net_dtype": self.net_dtype,
         }  # fmt: skip
+
+
+GATE_BASE = 0.2  # [m] above the ~0.16 m beyond which no row can bind (realtime.controller)
+
+
+def resolve_env_gate(cfg: ExportConfig, env: Checkpoint) -> float | None:
+    """The bundle's env gate [m]: cfg.env_gate, or for `auto` GATE_BASE + the env network's
+    held-out max |error| from `eval.json` beside its checkpoint (None without one)."""
+    if cfg.env_gate != "auto":
+        return None if cfg.env_gate is None else float(cfg.env_gate)
+    path = Path(env.path) / "eval.json"
+    if not path.is_file():
+        return None
+    err = json.loads(path.read_text())["metrics"]["max_abs_error"]
+    return round(GATE_BASE + float(err), 4)
 
 
 def params_dict(params: QPParams) -> dict:
@@ -209,7 +230,9 @@ def export_bundle(out_dir: Path, env: Path | Checkpoint, self_: Path | Checkpoin
         "joint_order": joint_order(),
         "robot": robot,
         "networks": networks,
-        "controller": cfg.controller(ckpts["self"].net.cfg.n_outputs),
+        "controller": cfg.controller(
+            ckpts["self"].net.cfg.n_outputs, resolve_env_gate(cfg, ckpts["env"])
+        ),
         "qp_params": params_dict(params.validate()),
         "source": source or {},
         "files": {name: sha256_file(out_dir / name) for name in files},

@@ -14,8 +14,9 @@ whole pipeline of `gms_jax.sim.rollout`'s control step for one robot:
 With `candidates=None, env_gate=None, net_dtype="float64"` these are the JAX controller's
 numbers (`gms_jax.control.Controller` with a `LearnedDistance`) to ~1e-9 rad
 (tests/test_realtime.py). The bundle's defaults are faster: the env network runs only for links
-within `env_gate` (0.3 m) of the cloud and only on the `candidates` (8) points nearest each such
-link by the exact capsule distance, in float32 (bench_realtime.py measures the effect on dq).
+within `env_gate` of the cloud (0.2 m + the network's held-out max error) and only on the
+`candidates` (8) points nearest each such link by the exact capsule distance, in float32
+(bench_realtime.py measures the effect on dq).
 
 `step` never raises: invalid input (NaN, wrong shape), stale input, a missed deadline or an
 internal error return the hold command dq = 0 with a status (`STATUS_NAMES`).
@@ -361,10 +362,11 @@ class Controller:
         A link is gated out when its exact distance to the nearest kept point is at least
         `env_gate`. Such a row could only bind if log(d / lambda) <= |grad d|_1 |dq|_inf / d,
         and |grad d|_1 is at most the sum of the seven joints' lever arms (~7 m for the FR3):
-        with the paper's lambda = 0.1 m and 0.01 rad per step no row beyond ~0.16 m can, so the
-        default gate of 0.3 m leaves 0.14 m for the network's error (bench_realtime.py
-        measures the effect on dq). With `candidates` only the c points nearest each gated-in
-        link are kept (exact capsule distance)."""
+        with the paper's lambda = 0.1 m and 0.01 rad per step no row beyond ~0.16 m can, so
+        the export's `auto` gate, 0.2 m plus the env network's largest held-out error (0.30 m
+        for the H100 network), never skips a link the network could place in that range
+        (bench_realtime.py measures the effect on dq). With `candidates` only the c points
+        nearest each gated-in link are kept (exact capsule distance)."""
         per_link = d_caps[self.link_first]  # (18, K): links of the left arm, then the right
         np.minimum(per_link, d_caps[self.link_second], out=per_link)
         n = per_link.shape[1]
