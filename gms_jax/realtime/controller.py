@@ -285,7 +285,8 @@ class Controller:
         stages["filter"] = clock() - t
 
         t = clock()
-        d, grad = self._distances(q, kept, d_caps)
+        selection = self._link_points(d_caps)  # fixed for the step: SQP / SLSQP reuse it
+        d, grad = self._distances(q, kept, selection)
         stages["distance"] = clock() - t
 
         t = clock()
@@ -300,14 +301,14 @@ class Controller:
         lo, hi = np.minimum(lo, p["dq_max"]), np.maximum(hi, p["dq_min"])
         A, b, on = self._rows(d, grad)
         if self.qp_solver == "slsqp":
-            sol = self._slsqp(h, g, A, b, lo, hi, on, q, kept, d_caps)
+            sol = self._slsqp(h, g, A, b, lo, hi, on, q, kept, selection)
         else:
             sol = qp.solve_box_qp(h, g, A, b, lo, hi, on, max_iter=self.solver_iters,
                                   y_init=self._y)  # fmt: skip
         iterations = sol.iterations
         if self.method == "log_barrier_qp" and self.mode == "sqp":
             for _ in range(self.sqp_iters - 1):
-                d_k, grad_k = self._distances(q + sol.x, kept, d_caps)
+                d_k, grad_k = self._distances(q + sol.x, kept, selection)
                 A_k, b_k, _ = self._rows(d_k, grad_k)
                 b_k = np.where(on, b_k + A_k @ sol.x, 0.0)
                 sol = qp.solve_box_qp(h, g, A_k, b_k, lo, hi, on, max_iter=self.solver_iters,
@@ -388,12 +389,13 @@ class Controller:
         left = rows < 9
         return [np.unique(picked[left]), np.unique(picked[~left])], links
 
-    def _distances(self, q, kept, d_caps):
-        """Row distances (R,) and gradients (R, 14) in row order (env left, env right, self)."""
+    def _distances(self, q, kept, selection):
+        """Row distances (R,) and gradients (R, 14) in row order (env left, env right, self)
+        at q, the env network on the `_link_points` selection."""
         k, ks = self.env_rows, self.self_rows
         grad = np.zeros((2 * k + ks, 14))
         d = np.full(2 * k + ks, np.inf)
-        index, links = self._link_points(d_caps)
+        index, links = selection
         owner = np.repeat([0, 1], [len(i) for i in index])
         if owner.size:
             local = [(kept[i] - self.base_pos[arm]) @ self.base_rot[arm]
@@ -423,7 +425,7 @@ class Controller:
         d[2 * k :], grad[2 * k :] = self.self_net.smallest(q, ks)
         return d, grad
 
-    def _slsqp(self, h, g, A, b, lo, hi, on, q, kept, d_caps) -> qp.QPResult:
+    def _slsqp(self, h, g, A, b, lo, hi, on, q, kept, selection) -> qp.QPResult:
         """The step's problem by SciPy SLSQP from dq = 0, as the paper solved it: for the
         log barrier the nonlinear rows ln(d(q + dq) / threshold) >= 0, every evaluation
         running the networks at q + dq (cbf_qp keeps its linear rows)."""
@@ -436,7 +438,7 @@ class Controller:
             def rows(x):
                 key = x.tobytes()
                 if key not in cache:
-                    d, grad = self._distances(q + x, kept, d_caps)
+                    d, grad = self._distances(q + x, kept, selection)
                     d_safe = np.maximum(np.where(np.isfinite(d), d, 1.0), self.p["d_floor"])[on]
                     cache.clear()
                     cache[key] = (np.log(d_safe / threshold), grad[on] / d_safe[:, None])
@@ -457,16 +459,17 @@ class Controller:
         return qp.QPResult(x, np.zeros_like(b), status, int(res.nit), np.nan, viol)
 
     def _thresholds(self) -> np.ndarray:
-        n_env, n_self = 2 * self.env_rows, self.self_rows
-        return np.concatenate([np.full(n_env, self.p["lambda_env"]),
-                               np.full(n_self, self.p["mu_self"])])  # fmt: skip
+        return self._per_row(self.p["lambda_env"], self.p["mu_self"])
+
+    def _per_row(self, env, self_) -> np.ndarray:
+        """(R,) row-order vector: `env` on the env rows, `self_` on the arm-arm rows."""
+        return np.concatenate([np.full(2 * self.env_rows, env), np.full(self.self_rows, self_)])
 
     def _rows(self, d, grad):
         """Rows (A, b, on) of the method, as `control.problem.barrier_rows` / `cbf_rows`."""
-        p, n_env = self.p, 2 * self.env_rows
+        p = self.p
         threshold = self._thresholds()
-        activation = np.concatenate([np.full(n_env, p["activation_env"]),
-                                     np.full(self.self_rows, p["activation_self"])])  # fmt: skip
+        activation = self._per_row(p["activation_env"], p["activation_self"])
         finite = np.isfinite(d)
         on = finite & (d < activation)
         if self.method == "cbf_qp":
