@@ -16,6 +16,7 @@ Joint inputs are normalised by the limits to [-1, 1] (x = 2 (q - lo) / (hi - lo)
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 
@@ -127,9 +128,12 @@ class DistanceMLP(nn.Module):
                 axis=-1,
             )
         act = ACTIVATIONS[self.cfg.activation]
+        # The platform's fast matmul (TF32 on a recent NVIDIA GPU), not the library-wide
+        # `highest` of gms_jax.numerics: the weights are fitted to ~mm, not to float32 bits.
+        dense = functools.partial(nn.Dense, precision=jax.lax.Precision.DEFAULT)
         for width in self.cfg.hidden:
-            x = act(nn.Dense(width)(x))
-        return nn.Dense(self.cfg.n_outputs)(x)
+            x = act(dense(width)(x))
+        return dense(self.cfg.n_outputs)(x)
 
 
 def make_net(cfg: NetConfig, q_lo, q_hi) -> DistanceMLP:

@@ -1,5 +1,9 @@
-"""The dual-FR3 robot: model from the MJCF and pure kinematics."""
+"""The dual-FR3 robot: model from the MJCF and pure kinematics.
 
+The root of every JAX layer: importing it sets the matmul precision (`gms_jax.numerics`).
+"""
+
+from gms_jax import numerics  # noqa: F401  (first: the precision of everything traced below)
 from gms_jax.robot.ik import IKResult, ik_dls
 from gms_jax.robot.kinematics import (
     Capsules,
