@@ -13,7 +13,7 @@ physics_dt: 0.005
 duration_s: 18.0
 tracking: interpolated   # physics mode: ramped reference + velocity feed-forward (FR3 interface)
 barrier: log             # gms_jax rows; the paper's literal QP runs beside them (paper_form)
-env_rows: 3              # rows per arm: the 3 capsules nearest the cloud
+env_rows: 4              # rows per arm: the 4 capsules nearest the cloud (constants.ENV_ROWS)
 self_rows: 4             # arm-arm rows: the 4 closest capsule pairs
 paper_form: true         # also run log_barrier_qp[paper]: barrier paper, one row each
 opposed_rows: false      # exact rows: also each env row's capsule's nearest point on its other side

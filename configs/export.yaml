@@ -8,7 +8,7 @@ export:                  # the controller the bundle describes (gms_jax.export.E
   method: log_barrier_qp
   barrier: log
   mode: linearized
-  env_rows: 3
+  env_rows: 4
   self_rows: 4           # arm-arm rows: the 4 nearest capsule pairs of a pair-head network (1 otherwise)
   sqp_iters: 3
   solver_iters: 20

@@ -244,8 +244,8 @@ class CompareConfig:
     duration_s: float = 18.0
     tracking: str = "interpolated"
     barrier: str = "log"
-    env_rows: int = 3
-    self_rows: int = 4
+    env_rows: int = C.ENV_ROWS
+    self_rows: int = C.SELF_ROWS
     paper_form: bool = True
     opposed_rows: bool = False
     points_per_obstacle: int = 128

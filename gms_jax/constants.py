@@ -78,3 +78,12 @@ GEOMETRY_FIELDS = ("base_pos", "base_rot", "body_pos", "body_rot", "joint_axis",
                    "tcp_pos", "capsule_a", "capsule_b", "capsule_radius")  # fmt: skip
 
 R_CAP = 0.25  # [m] vicinity capsule radius of the paper's point filter (FACTS 5c)
+
+# Constraint rows of the project's experiments (Table I, sweeps, tuning, the exported
+# controller): per arm the ENV_ROWS capsules nearest the cloud, and the SELF_ROWS nearest
+# capsule pairs. 4 env rows, not 3: with 3, two capsules tied for third swapped in and out of
+# the rows from one infeasible step to the next and the step chattered between escaping each,
+# so the arm stopped escaping (Table I scenario 758 of 1,000, 9 mm inside a sphere; 1,000 of
+# 1,000 collision-free with 4 rows; README, Table I).
+ENV_ROWS = 4
+SELF_ROWS = 4

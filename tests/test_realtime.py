@@ -70,7 +70,7 @@ def bundle(tmp_path_factory, robot, checkpoints):
 def test_bundle_round_trip(bundle, checkpoints, robot):
     b = read_bundle(bundle)
     m = b.manifest
-    assert m["schema"] == "gms_jax.bundle/1" and m["controller"]["env_rows"] == 3
+    assert m["schema"] == "gms_jax.bundle/1" and m["controller"]["env_rows"] == 4
     assert m["controller"]["self_rows"] == 4 and m["controller"]["env_gate"] == 0.3
     assert m["qp_params"]["lambda_env"] == pytest.approx(0.1)
     assert m["robot"]["geometry_hash"] == geometry_hash(robot)
@@ -302,13 +302,16 @@ def test_env_gate_skips_far_links(bundle, robot):
 
 
 def test_parity_with_the_jax_controller(bundle, checkpoints, robot):
-    """1,000 random states, 3 env rows per arm and 4 arm-arm rows of a pair-head self network:
+    """1,000 random states, 4 env rows per arm and 4 arm-arm rows of a pair-head self network:
     the numpy step's dq equals the JAX controller's (float64) to 1e-5 rad (the median state to
     ~1e-16; rows free, binding and infeasible); with float32 network arithmetic to 1e-5 rad in
     >= 98 % of them (a state near a discontinuity, e.g. two links tied for a row, may take the
     other branch)."""
     model = LearnedDistance.from_checkpoints(robot, *checkpoints)
-    ctrl = JaxController(robot=robot, distance=model, barrier="log", env_rows=3, self_rows=4)
+    c = Controller.from_bundle(bundle).bundle.controller
+    ctrl = JaxController(robot=robot, distance=model, barrier="log", env_rows=c["env_rows"],
+                         self_rows=c["self_rows"])  # fmt: skip
+    assert (c["env_rows"], c["self_rows"]) == (4, 4)
     params = QPParams.create()
 
     def jstep(q, pts, tp, tr):

@@ -12,7 +12,7 @@ points_per_obstacle: 32
 method: log_barrier_qp
 mode: kinematic
 barrier: log
-env_rows: 3
+env_rows: 4
 self_rows: 4
 control_dt: 0.025
 ik_iters: 5

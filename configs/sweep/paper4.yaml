@@ -15,7 +15,7 @@ noise_std: 0.002       # cloud noise [m]: the seeds of the paper scenario differ
 method: log_barrier_qp
 mode: kinematic
 barrier: log
-env_rows: 3
+env_rows: 3              # as results/sweep_paper4 was run (the default is now 4: constants.ENV_ROWS)
 self_rows: 4
 control_dt: 0.025
 duration_s: 18.0

@@ -76,8 +76,8 @@ class ExportConfig:
     method: str = "log_barrier_qp"
     barrier: str = "log"
     mode: str = "linearized"
-    env_rows: int = 3
-    self_rows: int = 4
+    env_rows: int = C.ENV_ROWS
+    self_rows: int = C.SELF_ROWS
     sqp_iters: int = 3
     solver_iters: int = 20
     control_period_s: float = 0.025

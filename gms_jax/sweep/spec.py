@@ -22,6 +22,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from gms_jax import constants as C
 from gms_jax.control import METHODS, QPParams
 
 DESIGNS = ("grid", "points", "random", "sobol", "lhs")
@@ -108,8 +109,8 @@ class SweepSpec:
     fixed: dict = field(default_factory=dict)
     method: str = "log_barrier_qp"
     barrier: str = "log"
-    env_rows: int = 3
-    self_rows: int = 4
+    env_rows: int = C.ENV_ROWS
+    self_rows: int = C.SELF_ROWS
     mode: str = "kinematic"
     control_dt: float = 0.025
     duration_s: float = 18.0

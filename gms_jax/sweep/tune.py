@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from gms_jax import constants as C
 from gms_jax.control import Controller, QPParams
 from gms_jax.geometry import ExactCapsuleDistance
 from gms_jax.sim.rollout import RolloutConfig, rollout
@@ -44,8 +45,8 @@ class TuneConfig:
     w_accel: float = 1e-3
     method: str = "log_barrier_qp"
     barrier: str = "log"
-    env_rows: int = 3
-    self_rows: int = 4
+    env_rows: int = C.ENV_ROWS
+    self_rows: int = C.SELF_ROWS
     points_per_obstacle: int = 32
     ik_iters: int = 3
 
