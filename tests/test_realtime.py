@@ -308,7 +308,7 @@ def test_parity_with_the_jax_controller(bundle, checkpoints, robot):
     >= 98 % of them (a state near a discontinuity, e.g. two links tied for a row, may take the
     other branch)."""
     model = LearnedDistance.from_checkpoints(robot, *checkpoints)
-    c = Controller.from_bundle(bundle).bundle.controller
+    c = read_bundle(bundle).controller
     ctrl = JaxController(robot=robot, distance=model, barrier="log", env_rows=c["env_rows"],
                          self_rows=c["self_rows"])  # fmt: skip
     assert (c["env_rows"], c["self_rows"]) == (4, 4)
