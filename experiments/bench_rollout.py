@@ -6,9 +6,10 @@
 Prints one JSON object (also merged into results/bench_rollout.json under the platform's key).
 `ctrl_steps_per_s` = batch x steps / wall time of one jitted, vmapped rollout (`paper`
 scenario, physics mode, log-barrier QP, exact distances over the perceived cloud), after
-compilation. The split times each part of one control step alone, vmapped over the same
-batch: perception (cloud sampling + filters), IK (q_de), distances (d_env + d_self with
-gradients), QP (assembly + solve), physics (the MJX substeps). `bound_ctrl_steps_per_s` is
+compilation, with Table I's constraint rows (`constants.ENV_ROWS` per arm, `SELF_ROWS`).
+The split times each part of one control step alone, vmapped over the same batch:
+perception (cloud sampling + filters), IK (q_de), distances (d_env + d_self with gradients),
+QP (assembly + solve), physics (the MJX substeps). `bound_ctrl_steps_per_s` is
 the rate that distances + physics alone allow at the split batch.
 """
 
@@ -22,6 +23,7 @@ import jax
 import jax.numpy as jnp
 
 from gms_jax.bench import merge_results, platform_info, time_fn
+from gms_jax.constants import ENV_ROWS, SELF_ROWS
 from gms_jax.control import Controller, QPParams, evaluate_distances, solve_box_qp
 from gms_jax.control.problem import assemble, barrier_rows, task_increment
 from gms_jax.geometry import ExactCapsuleDistance
@@ -39,18 +41,21 @@ def main():
     parser.add_argument("--split-batch", type=int, default=4096)
     parser.add_argument("--steps", type=int, default=100)
     parser.add_argument("--reps", type=int, default=3)
+    parser.add_argument("--env-rows", type=int, default=ENV_ROWS, help="rows per arm (Table I's)")
+    parser.add_argument("--self-rows", type=int, default=SELF_ROWS)
     args = parser.parse_args()
 
     scene = make_scene(SimConfig(mode="physics"))
     robot = scene.robot
     model = ExactCapsuleDistance(robot)
-    ctrl = Controller(robot=robot, distance=model)
+    rows = {"env_rows": args.env_rows, "self_rows": args.self_rows}
+    ctrl = Controller(robot=robot, distance=model, **rows)
     params = QPParams.create(dtype=robot.dtype)
     scn = paper_scenario(robot)
     cfg = RolloutConfig()
     out = {**platform_info(), "dtype": str(robot.dtype), "steps": args.steps,
            "n_substeps": scene.cfg.n_substeps, "control_dt": scene.cfg.control_dt,
-           "points_per_obstacle": cfg.points_per_obstacle}  # fmt: skip
+           "points_per_obstacle": cfg.points_per_obstacle, **rows}  # fmt: skip
 
     def batched_rollout(keys):
         one = lambda k: rollout(scene, ctrl, params, scn, k, args.steps, cfg)[1]  # noqa: E731
@@ -82,7 +87,7 @@ def main():
         return ik_dls(robot, q, *targets_at(scn, t), iters=cfg.ik_iters).q
 
     def dist(q, p, m):
-        return evaluate_distances(model, q, p, m)
+        return evaluate_distances(model, q, p, m, **rows)
 
     def qp(q, d, t):
         pos, rot = targets_at(scn, t)
