@@ -13,9 +13,11 @@ walls of the room, outside the arms' vicinity). Per N, over the replayed steps:
   reference's torch networks), the QP's nonlinear rows solved by SciPy SLSQP from dq = 0 with
   maxiter 2 (the reference code), every evaluation running the networks at q + dq;
 - `slsqp_same_points`: SLSQP as above on our points (candidates, gate): the solver alone;
-latency p50 / p99 / max [us], the mean time per stage, `ratio_vs_slsqp` = slsqp_paper p50 /
-ours p50 (`ratio_vs_slsqp_same_points` beside it), and the effect of the shortcuts (largest
-|dq_ours - dq_full| and the share of steps where they differ by more than 1e-6 rad). Pinned to
+latency p50 / p99 / max [us] over `--rounds` replays of each variant taken in turn (so that
+the machine's slow spells fall on all alike), the mean time per stage, `ratio_vs_slsqp` =
+slsqp_paper p50 / ours p50 (`ratio_vs_slsqp_same_points` beside it), and the effect of the
+shortcuts (largest |dq_ours - dq_full| and the share of steps where they differ by more than
+1e-6 rad). Pinned to
 one core with one BLAS thread. Prints one JSON object and writes results/bench_realtime.json.
 """
 
@@ -92,6 +94,18 @@ def replay(rt: Controller, states, clouds):
     return np.asarray(lat), np.asarray(dqs), {k: round(v, 1) for k, v in stages.items()}
 
 
+def rounds(controllers: dict[str, Controller], states, clouds, n: int):
+    """`replay` of each controller in turn, n rounds: the latencies of all rounds, dq and
+    stage means of the first."""
+    out: dict[str, tuple] = {}
+    for _ in range(n):
+        for name, rt in controllers.items():
+            lat, dq, stages = replay(rt, states, clouds)
+            out[name] = (np.concatenate([out[name][0], lat]), *out[name][1:]) if name in out \
+                else (lat, dq, stages)  # fmt: skip
+    return out
+
+
 def stats(lat: np.ndarray) -> dict:
     return {"p50_us": float(np.percentile(lat, 50)), "p99_us": float(np.percentile(lat, 99)),
             "max_us": float(lat.max())}  # fmt: skip
@@ -105,6 +119,7 @@ def main():
     parser.add_argument("--candidates", type=int, default=None,
                         help="env network points per link (default: the bundle's)")  # fmt: skip
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--rounds", type=int, default=3, help="replays of each variant, in turn")
     parser.add_argument("--out", type=Path, default=Path("results/bench_realtime.json"))
     args = parser.parse_args()
     cores = sorted(os.sched_getaffinity(0))
@@ -143,15 +158,16 @@ def main():
         "controller": manifest["controller"],
         "ours": {"candidates": ours.candidates, "env_gate": ours.env_gate,
                  "net_dtype": str(ours.env_net.dtype)},
-        "states": len(pick), "cloud": "1/4 obstacle surfaces, 1/4 robot surface, 1/2 room",
+        "states": len(pick), "rounds": args.rounds,
+        "cloud": "1/4 obstacle surfaces, 1/4 robot surface, 1/2 room",
         "points": {},
     }  # fmt: skip
     for n in args.points:
         clouds = clouds_for(ours, states, n, args.seed)
         gc.collect()
         gc.freeze()  # as the real-time loop: the collector never scans JAX's objects mid-step
-        lat, dq, stages = replay(ours, states, clouds)
-        runs = {name: replay(rt, states, clouds) for name, rt in variants.items()}
+        runs = rounds({"ours": ours, **variants}, states, clouds, args.rounds)
+        lat, dq, stages = runs.pop("ours")
         diff = np.abs(dq - runs["full"][1]).max(axis=1)
         p50 = {name: np.percentile(r[0], 50) for name, r in runs.items()}
         result["points"][str(n)] = {

@@ -118,9 +118,11 @@ class NumpyMLP:
 
     @functools.cached_property
     def _backward_kernels(self) -> tuple[np.ndarray, ...]:
-        """Transposed kernels, contiguous (the first one cut to the joint-feature rows)."""
+        """Transposed views of the kernels (the first one cut to the joint-feature rows): the
+        backward pass reads the forward pass's arrays (BLAS transposes them), so a step keeps
+        one copy of the weights in cache, not two (a transposed copy cost ~2x per step)."""
         ks = [self.kernels[0][: self.n_features], *self.kernels[1:]]
-        return tuple(np.ascontiguousarray(k.T) for k in ks)
+        return tuple(k.T for k in ks)
 
     @property
     def dtype(self):
