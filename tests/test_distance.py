@@ -208,3 +208,21 @@ def test_bad_configs_name_the_field():
         TrainConfig(steps=0)
     with pytest.raises(ValueError, match=r"train\.lr"):
         TrainConfig(lr=1e-5, lr_end=1e-3)
+
+
+def test_evaluation_metrics_on_known_numbers():
+    from gms_jax.distance.evaluate import _cosines, _summary
+
+    a = np.array([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0], [0.0, 0.0]])
+    b = np.array([[1.0, 0.0], [1.0, 0.0], [-1.0, -1.0], [1.0, 0.0]])  # cos 1, 0, -1, (none)
+    c = _cosines(a, b, np.array([-0.1, 0.05, 0.1, 0.1]))
+    assert c["grad_cosine_band"] == pytest.approx(0.0)
+    assert c["grad_cosine_band_median"] == pytest.approx(0.0)
+    assert c["grad_cosine_band_outside"] == pytest.approx(-0.5)  # samples 2 and 3 (d >= 0)
+    true = np.array([0.05, 0.08, 0.095, 0.3])
+    pred = np.array([0.12, 0.07, 0.2, 0.3])  # 0.05 called safe; 0.095 is not below 0.09
+    s = _summary(pred, true, lam=0.1, band=0.2)
+    assert (s["unsafe_samples"], s["false_safe_count"]) == (2, 1)
+    assert s["false_safe_rate"] == pytest.approx(0.5)
+    assert s["band_mae"] == pytest.approx((0.07 + 0.01 + 0.105) / 3)
+    assert s["max_abs_error"] == pytest.approx(0.105)

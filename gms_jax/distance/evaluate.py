@@ -6,6 +6,9 @@ distance, the minimum of the per-link outputs; for `self` the arm-arm minimum):
 - band_mae: over samples whose true distance is below `band` (0.2 m);
 - grad_cosine_band: mean cosine similarity between the network's gradient w.r.t. q and the
   exact gradient, over (up to `max_grad_samples`) band samples with a nonzero exact gradient;
+  beside it, on the same samples, its median (`grad_cosine_band_median`) and its mean over
+  the samples outside the robot (0 <= d < band, `grad_cosine_band_outside`: inside a capsule
+  the exact gradient turns over across the axis, and the QP never sees such points);
 - false_safe_rate: P(predicted d >= lambda | true d < lambda - 0.01 m): of the truly unsafe
   samples, the fraction the network calls safe (with `false_safe_count` and the denominator);
 - link_mae (env): the per-link outputs' MAE.
@@ -51,11 +54,21 @@ def _summary(pred, true, lam, band) -> dict:
     }
 
 
-def _cosine(a, b):
+def _cosines(a, b, true) -> dict:
+    """grad_cosine_band and its breakdown (module docstring) of gradients a, b (S, n) at
+    samples of true distance `true` (S,)."""
     num = np.sum(a * b, -1)
     den = np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1)
     ok = den > 1e-12
-    return float(np.mean(num[ok] / den[ok])) if ok.any() else float("nan")
+    cos = num[ok] / den[ok]
+    outside = true[ok] >= 0.0
+
+    def mean(x):
+        return float(np.mean(x)) if x.size else float("nan")
+
+    return {"grad_cosine_band": mean(cos),
+            "grad_cosine_band_median": float(np.median(cos)) if cos.size else float("nan"),
+            "grad_cosine_band_outside": mean(cos[outside])}  # fmt: skip
 
 
 def evaluate_env(
@@ -87,7 +100,7 @@ def evaluate_env(
         return g_net, g_true
 
     g_net, g_true = jax.jit(jax.vmap(grads))(qs.astype(arm.q_min.dtype), ps.astype(arm.q_min.dtype))
-    out["grad_cosine_band"] = _cosine(np.asarray(g_net), np.asarray(g_true))
+    out |= _cosines(np.asarray(g_net), np.asarray(g_true), true[pick])
     out["grad_samples"] = int(pick.size)
     return out, {"true": true, "pred": pred}
 
@@ -110,7 +123,7 @@ def evaluate_self(
     qs = jnp.asarray(q[pick]).astype(robot.dtype)
     g_net = jax.vmap(jax.grad(lambda x: d_self(params, x)))(qs)
     g_true = jax.vmap(jax.grad(lambda x: self_distance(robot, x)))(qs)
-    out["grad_cosine_band"] = _cosine(np.asarray(g_net), np.asarray(g_true))
+    out |= _cosines(np.asarray(g_net), np.asarray(g_true), true[pick])
     out["grad_samples"] = int(pick.size)
     return out, {"true": true, "pred": pred}
 
@@ -162,6 +175,9 @@ def write_evaluation(out_dir: Path, kind: str, metrics: dict, figure: Path | Non
         ("99th percentile |error|", f"{1e3 * metrics['p99_abs_error']:.2f} mm"),
         ("max |error|", f"{1e3 * metrics['max_abs_error']:.2f} mm"),
         ("gradient cosine in band", f"{metrics['grad_cosine_band']:.4f}"),
+        ("gradient cosine in band: median / outside the robot",
+         f"{metrics.get('grad_cosine_band_median', float('nan')):.4f} / "
+         f"{metrics.get('grad_cosine_band_outside', float('nan')):.4f}"),
         ("false-safe rate", f"{100 * metrics['false_safe_rate']:.3f} % "
          f"({metrics['false_safe_count']} of {metrics['unsafe_samples']})"),
     ]  # fmt: skip
