@@ -12,7 +12,17 @@ the QP, MJX physics and the metrics. So importing any JAX layer of gms_jax (they
 """
 
 import jax
+import jax.numpy as jnp
 
 MATMUL_PRECISION = "highest"
 
 jax.config.update("jax_default_matmul_precision", MATMUL_PRECISION)
+
+
+def tf32_round(x: jax.Array) -> jax.Array:
+    """x rounded to TF32 (float32 with a 10-bit mantissa, to nearest, ties away from zero),
+    in x's dtype: what a GPU's TF32 matmul makes of its float32 inputs, for emulating it on
+    the CPU (experiments/tf32_baselines.py)."""
+    b = jax.lax.bitcast_convert_type(jnp.asarray(x, jnp.float32), jnp.uint32)
+    b = (b + jnp.uint32(0x1000)) & jnp.uint32(0xFFFFE000)
+    return jax.lax.bitcast_convert_type(b, jnp.float32).astype(jnp.asarray(x).dtype)

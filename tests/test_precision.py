@@ -44,3 +44,17 @@ def test_geometry_dots_are_highest_and_network_dots_default():
     assert _dot_precisions(jax.make_jaxpr(lambda x: net.apply(params, x, jnp.ones(3)))(q[:7])) == {
         (D, D)
     }
+
+
+def test_tf32_round_keeps_ten_mantissa_bits():
+    import numpy as np
+
+    x = np.array([1.0, 1.0 + 2.0**-10, 1.0 + 2.0**-11, 1.0 + 2.0**-12, -3.0 - 2.0**-12, 0.0],
+                 np.float32)  # fmt: skip
+    # 1 + 2^-11 is a tie: rounded away from zero; 1 + 2^-12 rounds down.
+    want = np.array([1.0, 1.0 + 2.0**-10, 1.0 + 2.0**-10, 1.0, -3.0, 0.0], np.float32)
+    np.testing.assert_array_equal(np.asarray(numerics.tf32_round(jnp.asarray(x))), want)
+    r = np.random.default_rng(0).normal(size=1000).astype(np.float32)
+    err = np.abs(np.asarray(numerics.tf32_round(jnp.asarray(r))) - r) / np.abs(r)
+    assert err.max() <= 2.0**-11 and err.max() > 2.0**-13  # half an ulp of a 10-bit mantissa
+    assert numerics.tf32_round(jnp.ones(3, jnp.float64)).dtype == jnp.float64

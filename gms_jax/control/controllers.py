@@ -27,6 +27,7 @@ from gms_jax.control.problem import (
     objective_terms,
     task_increment,
 )
+from gms_jax.numerics import tf32_round
 from gms_jax.robot import DualArm, check_q
 
 METHODS = ("log_barrier_qp", "cbf_qp", "dawn_ik", "collision_ik", "unfiltered")
@@ -113,6 +114,9 @@ class Controller:
         opposed_rows: each env row's capsule also gets a row for its nearest cloud point on
             the other side (`geometry.d_env_rows(opposed=True)`; 2 env_rows per arm), so a
             link between two obstacles sees both (static).
+        emulate_tf32: round the inputs of the penalty baselines' Gauss-Newton products to TF32
+            (`numerics.tf32_round`), emulating a GPU's default float32 matmul on any device;
+            for precision studies only (experiments/tf32_baselines.py; static).
     """
 
     robot: DualArm
@@ -126,6 +130,7 @@ class Controller:
     solver_iters: int = struct.field(pytree_node=False, default=20)
     penalty_iters: int = struct.field(pytree_node=False, default=5)
     opposed_rows: bool = struct.field(pytree_node=False, default=False)
+    emulate_tf32: bool = struct.field(pytree_node=False, default=False)
 
     def __post_init__(self):
         if self.method not in METHODS:
@@ -246,12 +251,15 @@ class Controller:
         finite = jnp.isfinite(dist.d)
         d0 = jnp.where(finite, dist.d, 1e3)
 
+        def mm(a, b):
+            return tf32_round(a) @ tf32_round(b) if self.emulate_tf32 else a @ b
+
         def gauss_newton(dq, _):
-            d_lin = d0 + grads @ dq
+            d_lin = d0 + mm(grads, dq)
             _, dp, d2p = self._bounded_penalty(params, d_lin)
             dp, d2p = jnp.where(finite, dp, 0.0), jnp.where(finite, d2p, 0.0)
-            grad = h * dq + g + grads.T @ dp
-            hess = jnp.diag(h) + (grads.T * d2p) @ grads
+            grad = h * dq + g + mm(grads.T, dp)
+            hess = jnp.diag(h) + mm(grads.T * d2p, grads)
             step = jnp.linalg.solve(hess, grad)
             return jnp.clip(dq - params.penalty_lr * step, lo, hi), None
 

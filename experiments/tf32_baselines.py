@@ -1,0 +1,78 @@
+"""What a GPU's TF32 matmul does to the penalty baselines, emulated on any device.
+
+    python experiments/tf32_baselines.py [--n 64]        # -> results/tf32_baselines.json
+
+Table I's dawn_ik and collision_ik (exact distances, kinematic mode, Table I's rows) on the `paper`
+scenario and the first n of Table I's randomised scenarios (seed 0), once as they are and once
+with the inputs of their Gauss-Newton products rounded to TF32 (`Controller(emulate_tf32=True)`,
+`gms_jax.numerics.tf32_round`): on an NVIDIA GPU XLA's default float32 matmul rounds its inputs
+so, and Table I's earlier GPU run (results/compare_gpu_1000_bodies/, before gms_jax set full
+precision) had these baselines at 17.6 % and 79.1 % collision-free. Prints one JSON object:
+per method and variant the collision-free rate, mean position error, max accel and min d_env.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+from pathlib import Path
+
+import jax
+import numpy as np
+
+from gms_jax.bench import platform_info
+from gms_jax.config import CompareConfig
+from gms_jax.control import QPParams
+from gms_jax.provenance import atomic_write_text, git_revision
+from gms_jax.sim.compare import controllers, distance_models
+from gms_jax.sim.evaluate import evaluate
+from gms_jax.sim.rollout import RolloutConfig
+from gms_jax.sim.scenario import paper_scenario, randomized_scenario
+from gms_jax.sim.scene import make_scene
+
+METHODS = ("dawn_ik", "collision_ik")
+
+
+def main():
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--n", type=int, default=64, help="randomised scenarios")
+    parser.add_argument("--out", type=Path, default=Path("results/tf32_baselines.json"))
+    args = parser.parse_args()
+    cfg = CompareConfig(methods=list(METHODS), n_random=args.n, paper_form=False, rerun=False)
+    scene = make_scene(cfg.sim_config())
+    robot = scene.robot
+    params = QPParams.create(dtype=robot.dtype)
+    rcfg = RolloutConfig(points_per_obstacle=cfg.points_per_obstacle, ik_iters=cfg.ik_iters)
+    n_steps = round(cfg.duration_s / cfg.control_dt)
+    keys = jax.random.split(jax.random.PRNGKey(cfg.seed), args.n)
+    kw = cfg.randomized_kwargs()
+    batch = jax.jit(
+        jax.vmap(lambda k: randomized_scenario(k, robot, duration_s=cfg.duration_s, **kw))
+    )(keys)
+    paper = jax.tree.map(lambda x: x[None], paper_scenario(robot, duration_s=cfg.duration_s))
+    paper_key = jax.random.PRNGKey(cfg.seed)[None]
+    entries = controllers(cfg, robot, distance_models(cfg, robot))
+    result = platform_info() | {"git_revision": git_revision(), "n_random": args.n,
+                                "methods": {}}  # fmt: skip
+    for m in METHODS:
+        for variant, tf32 in (("float32", False), ("tf32_gauss_newton", True)):
+            ctrl = dataclasses.replace(entries[m], emulate_tf32=tf32)
+            rows = {}
+            runs = (("paper", paper, paper_key), ("randomized", batch, keys))
+            for name, scn, k in runs:
+                r = evaluate(scene, ctrl, params, scn, k, n_steps, rcfg)
+                rows[name] = {
+                    "collision_free": float(np.mean(r["collision_free"])),
+                    "mean_pos_error": float(np.mean(r["mean_pos_error"])),
+                    "max_accel": float(np.mean(r["max_accel"])),
+                    "min_d_env": float(np.min(r["min_d_env"])),
+                }
+            result["methods"].setdefault(m, {})[variant] = rows
+            print(m, variant, json.dumps(rows), flush=True)
+    atomic_write_text(args.out, json.dumps(result, indent=2))
+    print(json.dumps(result, indent=2))
+
+
+if __name__ == "__main__":
+    main()
