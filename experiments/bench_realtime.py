@@ -97,13 +97,10 @@ def replay(rt: Controller, states, clouds):
 def rounds(controllers: dict[str, Controller], states, clouds, n: int):
     """`replay` of each controller in turn, n rounds: the latencies of all rounds, dq and
     stage means of the first."""
-    out: dict[str, tuple] = {}
-    for _ in range(n):
-        for name, rt in controllers.items():
-            lat, dq, stages = replay(rt, states, clouds)
-            out[name] = (np.concatenate([out[name][0], lat]), *out[name][1:]) if name in out \
-                else (lat, dq, stages)  # fmt: skip
-    return out
+    runs = [{name: replay(rt, states, clouds) for name, rt in controllers.items()}
+            for _ in range(n)]  # fmt: skip
+    return {name: (np.concatenate([r[name][0] for r in runs]), *runs[0][name][1:])
+            for name in controllers}  # fmt: skip
 
 
 def stats(lat: np.ndarray) -> dict:

@@ -23,13 +23,9 @@ import numpy as np
 
 from gms_jax.bench import platform_info
 from gms_jax.config import CompareConfig
-from gms_jax.control import QPParams
 from gms_jax.provenance import atomic_write_text, git_revision
-from gms_jax.sim.compare import controllers, distance_models
+from gms_jax.sim.compare import controllers, distance_models, setup
 from gms_jax.sim.evaluate import evaluate
-from gms_jax.sim.rollout import RolloutConfig
-from gms_jax.sim.scenario import paper_scenario, randomized_scenario
-from gms_jax.sim.scene import make_scene
 
 METHODS = ("dawn_ik", "collision_ik")
 
@@ -40,17 +36,9 @@ def main():
     parser.add_argument("--out", type=Path, default=Path("results/tf32_baselines.json"))
     args = parser.parse_args()
     cfg = CompareConfig(methods=list(METHODS), n_random=args.n, paper_form=False, rerun=False)
-    scene = make_scene(cfg.sim_config())
-    robot = scene.robot
-    params = QPParams.create(dtype=robot.dtype)
-    rcfg = RolloutConfig(points_per_obstacle=cfg.points_per_obstacle, ik_iters=cfg.ik_iters)
-    n_steps = round(cfg.duration_s / cfg.control_dt)
-    keys = jax.random.split(jax.random.PRNGKey(cfg.seed), args.n)
-    kw = cfg.randomized_kwargs()
-    batch = jax.jit(
-        jax.vmap(lambda k: randomized_scenario(k, robot, duration_s=cfg.duration_s, **kw))
-    )(keys)
-    paper = jax.tree.map(lambda x: x[None], paper_scenario(robot, duration_s=cfg.duration_s))
+    su = setup(cfg)
+    robot = su.scene.robot
+    paper = jax.tree.map(lambda x: x[None], su.paper)
     paper_key = jax.random.PRNGKey(cfg.seed)[None]
     entries = controllers(cfg, robot, distance_models(cfg, robot))
     result = platform_info() | {"git_revision": git_revision(), "n_random": args.n,
@@ -59,9 +47,9 @@ def main():
         for variant, tf32 in (("float32", False), ("tf32_gauss_newton", True)):
             ctrl = dataclasses.replace(entries[m], emulate_tf32=tf32)
             rows = {}
-            runs = (("paper", paper, paper_key), ("randomized", batch, keys))
+            runs = (("paper", paper, paper_key), ("randomized", su.randomized, su.keys))
             for name, scn, k in runs:
-                r = evaluate(scene, ctrl, params, scn, k, n_steps, rcfg)
+                r = evaluate(su.scene, ctrl, su.params, scn, k, su.n_steps, su.rollout)
                 rows[name] = {
                     "collision_free": float(np.mean(r["collision_free"])),
                     "mean_pos_error": float(np.mean(r["mean_pos_error"])),

@@ -40,8 +40,14 @@ from gms_jax.sim.evaluate import (
 )
 from gms_jax.sim.metrics import contact_name
 from gms_jax.sim.rollout import RolloutConfig
-from gms_jax.sim.scenario import obstacles_at, paper_scenario, randomized_scenario, targets_at
-from gms_jax.sim.scene import make_scene
+from gms_jax.sim.scenario import (
+    Scenario,
+    obstacles_at,
+    paper_scenario,
+    randomized_scenario,
+    targets_at,
+)
+from gms_jax.sim.scene import Scene, make_scene
 from gms_jax.viz import distance_figure, trajectory_figure
 
 log = logging.getLogger(__name__)
@@ -205,24 +211,47 @@ def _fmt(ci, digits=3, pct=False):
     return f"{ci[0]:.{digits}f} [{ci[1]:.{digits}f}, {ci[2]:.{digits}f}]"
 
 
+@dataclasses.dataclass(frozen=True)
+class Setup:
+    """What every method of a comparison runs on: the scene, the paper's QP parameters, the
+    rollout options and length, the `paper` scenario and the n_random randomised ones (a
+    batch, with their PRNG keys)."""
+
+    scene: Scene
+    params: QPParams
+    rollout: RolloutConfig
+    n_steps: int
+    paper: Scenario
+    keys: jax.Array
+    randomized: Scenario
+
+
+def setup(cfg: CompareConfig) -> Setup:
+    """The comparison's scene, parameters and scenarios (`Setup`) for cfg."""
+    scene = make_scene(cfg.sim_config())
+    robot = scene.robot
+    keys = jax.random.split(jax.random.PRNGKey(cfg.seed), cfg.n_random)
+    kw = cfg.randomized_kwargs()
+    randomized = jax.jit(
+        jax.vmap(lambda k: randomized_scenario(k, robot, duration_s=cfg.duration_s, **kw))
+    )(keys)
+    return Setup(
+        scene=scene, params=QPParams.create(dtype=robot.dtype),
+        rollout=RolloutConfig(points_per_obstacle=cfg.points_per_obstacle,
+                              ik_iters=cfg.ik_iters),
+        n_steps=round(cfg.duration_s / cfg.control_dt),
+        paper=paper_scenario(robot, duration_s=cfg.duration_s), keys=keys, randomized=randomized,
+    )  # fmt: skip
+
+
 def run_compare(cfg: CompareConfig, out_dir: Path) -> dict:
     """Runs the comparison and writes its artefacts under out_dir (see module docstring)."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    scene = make_scene(cfg.sim_config())
+    su = setup(cfg)
+    scene, params, rcfg, n_steps = su.scene, su.params, su.rollout, su.n_steps
+    paper, keys, randomized = su.paper, su.keys, su.randomized
     robot = scene.robot
-    params = QPParams.create(dtype=robot.dtype)
     models = distance_models(cfg, robot)
-    rcfg = RolloutConfig(points_per_obstacle=cfg.points_per_obstacle, ik_iters=cfg.ik_iters)
-    n_steps = round(cfg.duration_s / cfg.control_dt)
-    paper = paper_scenario(robot, duration_s=cfg.duration_s)
-    keys = jax.random.split(jax.random.PRNGKey(cfg.seed), cfg.n_random)
-    randomized = jax.jit(
-        jax.vmap(
-            lambda k: randomized_scenario(
-                k, robot, duration_s=cfg.duration_s, **cfg.randomized_kwargs()
-            )
-        )
-    )(keys)
     times = np.arange(n_steps) * cfg.control_dt
     forced = forced_contact(randomized, jnp.asarray(times, robot.dtype))
 
