@@ -124,3 +124,19 @@ def test_first_contact_names_the_part_that_touched(robot, random_q):
     m = update_metrics(m, t=0.05, d_env=jnp.ones(2), d_self=-0.01, part=SELF_CONTACT, **kw)
     out = summary(m)
     assert int(out["first_contact"]) == 2 and contact_name(-1) == "none"
+
+
+def test_table_names_the_colliding_scenarios():
+    from gms_jax.sim.compare import _contacts, _which
+
+    m = {
+        "collision_free": np.array([1, 0, 1, 0, 0], np.float32),
+        "diverged": np.array([False, False, False, False, True]),
+        "first_contact": np.array([-1, 15, -1, 2, 3]),
+    }
+    forced = np.array([False, False, False, True, False])
+    # Rollout 4 diverged: counted apart, never as a collision.
+    assert _which(m, forced) == "1, 3*"
+    assert _which(m, forced, most=1) == "1, +1 more"
+    assert _contacts(m, ~forced) == "right link 5 x1"
+    assert _which({**m, "collision_free": np.ones(5)}, forced) == "none"

@@ -192,11 +192,26 @@ class _MethodCache:
         atomic_write_bytes(self._path(method), buf.getvalue())
 
 
+def _collided(m) -> np.ndarray:
+    """(B,) bool: the rollouts that collided (diverged ones are counted apart)."""
+    return ~m["diverged"] & ~m["collision_free"].astype(bool)
+
+
+def _which(m, forced, most: int = 12) -> str:
+    """'142, 758*' : the indices of the colliding rollouts (* where contact is forced), the
+    first `most`, so that a failure can be replayed (`randomized_scenario` of key i)."""
+    idx, forced = np.flatnonzero(_collided(m)), np.asarray(forced)
+    parts = [f"{i}{'*' if forced[i] else ''}" for i in idx[:most]]
+    if idx.size > most:
+        parts.append(f"+{idx.size - most} more")
+    return ", ".join(parts) if parts else "none"
+
+
 def _contacts(m, keep) -> str:
     """'left link 2 x1, arm-arm x3' over the colliding rollouts (of `keep`, if given)."""
     if "first_contact" not in m:
         return "(not recorded)"
-    sel = ~m["diverged"] & ~m["collision_free"].astype(bool)
+    sel = _collided(m)
     if keep is not None:
         sel &= keep
     codes, counts = np.unique(m["first_contact"][sel], return_counts=True)
@@ -367,12 +382,14 @@ def run_compare(cfg: CompareConfig, out_dir: Path) -> dict:
         "",
         "## What touched first in the collisions of randomised rollouts (exact geometry)",
         "",
-        "| method | without forced contact | all |",
-        "|---|---|---|",
+        "| method | without forced contact | all | which (scenario index; * forced) |",
+        "|---|---|---|---|",
     ]
     for method in entries:
         m = randoms[method]
-        lines.append(f"| {method} | {_contacts(m, ~forced)} | {_contacts(m, None)} |")
+        lines.append(
+            f"| {method} | {_contacts(m, ~forced)} | {_contacts(m, None)} | {_which(m, forced)} |"
+        )
     lines += [
         "",
         f"Forced contact: a target within obstacle radius + {FORCED_MARGIN} m of an obstacle, "
@@ -402,6 +419,7 @@ def run_compare(cfg: CompareConfig, out_dir: Path) -> dict:
         "random_all": random_rows,
         "random_not_forced": random_free_rows,
         "forced_contact": int(forced.sum()),
+        "collided": {m: np.flatnonzero(_collided(randoms[m])).tolist() for m in entries},
         "recordings": recordings,
         "paper_qp_collision_free": None if paper_qp is None else paper_qp["collision_free"],
         "paper_qp_random_not_forced_collision_free_rate": None
