@@ -8,8 +8,10 @@ are timed in the same run on the same inputs, each as the controller calls it: d
 gradient w.r.t. q for both arms over a masked cloud (`env_evals_per_s` = configurations x
 points per second; the network runs on every point of each arm, its gradient at the per-link
 minimisers), and d_self value and gradient (`self_evals_per_s`, configurations per second).
-Networks: the paper's 4 x 256 (random weights; the speed does not depend on them) or the
-checkpoints given. `ratio_exact_over_learned` > 1 means the network is faster.
+Networks: the paper's 4 x 256 (random weights; the speed does not depend on them) with the
+paper's inputs (`learned`) and with `features=kinematic` (`learned_kinematic`: the forward
+kinematics inside the network), or the checkpoints given. `ratio_exact_over_<model>` > 1 means
+the network is faster.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ import jax.numpy as jnp
 from gms_jax import robot as R
 from gms_jax.bench import merge_results, platform_info, time_fn
 from gms_jax.distance import LearnedDistance, NetConfig, make_net
+from gms_jax.distance.kinematic import KinematicChain
 from gms_jax.geometry import ExactCapsuleDistance
 
 SIZES = {  # (configurations, points), self configurations
@@ -32,11 +35,12 @@ SIZES = {  # (configurations, points), self configurations
 }
 
 
-def random_networks(robot) -> LearnedDistance:
+def random_networks(robot, features: str = "sincos") -> LearnedDistance:
     key = jax.random.PRNGKey(0)
     arm = robot.arms
-    env = make_net(NetConfig(kind="env"), arm.q_min[0], arm.q_max[0])
-    slf = make_net(NetConfig(kind="self"), robot.q_min, robot.q_max)
+    chain = KinematicChain.from_robot(robot)
+    env = make_net(NetConfig(kind="env", features=features), arm.q_min[0], arm.q_max[0], chain)
+    slf = make_net(NetConfig(kind="self", features=features), robot.q_min, robot.q_max, chain)
     return LearnedDistance(robot=robot, env_params=env.init(key, jnp.zeros(7), jnp.zeros(3)),
                            self_params=slf.init(key, jnp.zeros(14)), env_net=env,
                            self_net=slf)  # fmt: skip
@@ -53,13 +57,15 @@ def main():
     section = "gpu" if info["platform"] == "gpu" else "cpu"
     robot = R.load_dual_arm(dtype=jnp.float32)
     if args.env_checkpoint and args.self_checkpoint:
-        learned = LearnedDistance.from_checkpoints(robot, args.env_checkpoint, args.self_checkpoint)
+        learned = {"learned": LearnedDistance.from_checkpoints(robot, args.env_checkpoint,
+                                                               args.self_checkpoint)}  # fmt: skip
     else:
-        learned = random_networks(robot)
-    models = {"learned": learned, "exact": ExactCapsuleDistance(robot)}
-    out = {**info, "dtype": "float32", "networks": {"env": learned.env_net.cfg.to_dict(),
-                                                 "self": learned.self_net.cfg.to_dict()}, "env": [],
-           "self": []}  # fmt: skip
+        learned = {"learned": random_networks(robot),
+                   "learned_kinematic": random_networks(robot, "kinematic")}  # fmt: skip
+    models = {**learned, "exact": ExactCapsuleDistance(robot)}
+    nets = {name: {"env": m.env_net.cfg.to_dict(), "self": m.self_net.cfg.to_dict()}
+            for name, m in learned.items()}  # fmt: skip
+    out = {**info, "dtype": "float32", "networks": nets, "env": [], "self": []}
     key = jax.random.PRNGKey(1)
     for b, n in SIZES[section]["env"]:
         kq, kp = jax.random.split(jax.random.fold_in(key, b * n))
@@ -73,7 +79,8 @@ def main():
             t = time_fn(fn, q, points, mask, reps=args.reps)
             row[f"{name}_env_evals_per_s"] = b * n / t["median_s"]
             row[f"{name}_time_ms"] = 1e3 * t["median_s"]
-        row["ratio_exact_over_learned"] = row["exact_time_ms"] / row["learned_time_ms"]
+        for name in learned:
+            row[f"ratio_exact_over_{name}"] = row["exact_time_ms"] / row[f"{name}_time_ms"]
         out["env"].append(row)
     for b in SIZES[section]["self"]:
         q = jax.random.uniform(jax.random.fold_in(key, b), (b, 14), minval=robot.q_min,
@@ -83,7 +90,8 @@ def main():
             t = time_fn(jax.jit(jax.vmap(model.d_self)), q, reps=args.reps)
             row[f"{name}_self_evals_per_s"] = b / t["median_s"]
             row[f"{name}_time_ms"] = 1e3 * t["median_s"]
-        row["ratio_exact_over_learned"] = row["exact_time_ms"] / row["learned_time_ms"]
+        for name in learned:
+            row[f"ratio_exact_over_{name}"] = row["exact_time_ms"] / row[f"{name}_time_ms"]
         out["self"].append(row)
     print(json.dumps(merge_results(args.out, section, out), indent=2))
 

@@ -124,12 +124,55 @@ def _fd(f, q, h=1e-6):
     return np.stack([(f(q + e * h) - f(q - e * h)) / (2 * h) for e in np.eye(q.shape[0])], -1)
 
 
-def test_learned_model_gradients_match_finite_differences(robot):
-    """float64 networks (random weights, smooth activation): autodiff rows == central FD."""
+def test_kinematic_features_are_the_link_frame_geometry(robot):
+    """`features="kinematic"`: the capsule distance of the point's link-frame coordinates is
+    the oracle's per-link distance, and the keypoint distances are those between the arms'
+    world capsule endpoints; a checkpoint carries (and restores) its chain."""
+    from gms_jax.distance.kinematic import KinematicChain, env_point_features, self_features
+    from gms_jax.geometry.oracle import env_link_labels
+    from gms_jax.robot import capsules_world
+
+    chain = KinematicChain.from_robot(robot)
+    rng = np.random.default_rng(5)
+    q = jnp.asarray(rng.uniform(robot.q_min, robot.q_max))
+    pts = jnp.asarray(rng.uniform(-0.8, 0.8, (16, 3)))
     arm = robot.arms
-    env_net = make_net(NetConfig(kind="env", hidden=(32, 32)), arm.q_min[0], arm.q_max[0])
-    self_net = make_net(NetConfig(kind="self", hidden=(32, 32), pair_heads=True), robot.q_min,
-                        robot.q_max)  # fmt: skip
+    in_base = (pts - arm.base_pos[0]) @ arm.base_rot[0]
+    local = np.asarray(env_point_features(chain, q[:7], in_base)).reshape(16, 9, 3)
+    frame = np.asarray(arm.capsule_frame)
+    a, b = np.asarray(arm.capsule_a[0]), np.asarray(arm.capsule_b[0])
+    p = local[:, frame]  # (16, 12, 3): each point in each capsule's frame
+    t = np.clip(np.einsum("nkx,kx->nk", p - a, b - a) / np.einsum("kx,kx->k", b - a, b - a), 0, 1)
+    radius = np.asarray(arm.capsule_radius[0])
+    d_caps = np.linalg.norm(p - (a + t[..., None] * (b - a)), axis=-1) - radius
+    d_link = np.full((16, 9), np.inf)
+    for k, f in enumerate(frame):
+        d_link[:, f] = np.minimum(d_link[:, f], d_caps[:, k])
+    want = np.asarray(env_link_labels(robot, q, pts))[0].T  # (16, 9) left arm
+    np.testing.assert_allclose(d_link, want, atol=1e-12)
+    caps = capsules_world(robot, q)
+    ends = [np.concatenate([np.asarray(caps.a[i]), np.asarray(caps.b[i])]) for i in (0, 1)]
+    want = np.linalg.norm(ends[0][:, None] - ends[1][None], axis=-1).reshape(-1)
+    np.testing.assert_allclose(np.asarray(self_features(chain, q)), np.sqrt(want**2 + 1e-6),
+                               atol=1e-12)  # fmt: skip
+    with pytest.raises(ValueError, match="KinematicChain"):
+        make_net(NetConfig(kind="env", features="kinematic"), arm.q_min[0], arm.q_max[0])
+    other = arm.replace(joint_axis=arm.joint_axis.at[1, 0].set(arm.joint_axis[1, 0][::-1]))
+    with pytest.raises(ValueError, match="identical arms"):
+        KinematicChain.from_robot(robot.replace(arms=other))
+
+
+@pytest.mark.parametrize("features", ["sincos", "kinematic"])
+def test_learned_model_gradients_match_finite_differences(robot, features, tmp_path):
+    """float64 networks (random weights, smooth activation): autodiff rows == central FD."""
+    from gms_jax.distance.kinematic import KinematicChain
+
+    arm = robot.arms
+    chain = KinematicChain.from_robot(robot)
+    env_net = make_net(NetConfig(kind="env", hidden=(32, 32), features=features), arm.q_min[0],
+                       arm.q_max[0], chain)  # fmt: skip
+    self_net = make_net(NetConfig(kind="self", hidden=(32, 32), pair_heads=True,
+                                  features=features), robot.q_min, robot.q_max, chain)  # fmt: skip
     key = jax.random.PRNGKey(0)
     q0 = jnp.zeros(7)
     model = LearnedDistance(
@@ -143,26 +186,32 @@ def test_learned_model_gradients_match_finite_differences(robot):
     points = jnp.asarray(rng.uniform(-0.5, 0.8, (24, 3)))
     mask = jnp.asarray(rng.uniform(size=24) > 0.2)
     q = jnp.asarray(C.Q_HOME) + 0.1
+    env3 = jax.jit(lambda x: model.env_rows(x, points, mask, 3))  # one compile: FD reuses it
     d, g = jax.jit(model.d_env)(q, points, mask)
-    np.testing.assert_allclose(g, _fd(lambda x: np.asarray(model.d_env(x, points, mask)[0]), q),
-                               atol=1e-6)  # fmt: skip
-    d3, g3 = jax.jit(lambda x: model.env_rows(x, points, mask, 3))(q)
+    d3, g3 = env3(q)
     np.testing.assert_allclose(d3[:, 0], d, atol=1e-12)
-    np.testing.assert_allclose(g3, _fd(lambda x: np.asarray(model.env_rows(x, points, mask, 3)[0]),
-                                       q), atol=1e-6)  # fmt: skip
-    ds, gs = model.d_self(q)
-    np.testing.assert_allclose(gs, _fd(lambda x: np.asarray(model.d_self(x)[0]), q), atol=1e-6)
+    np.testing.assert_allclose(g3, _fd(lambda x: np.asarray(env3(x)[0]), q), atol=1e-6)
+    np.testing.assert_allclose(g, g3[:, 0], atol=1e-12)
+    self4 = jax.jit(lambda x: model.self_rows(x, 4))
+    ds, gs = jax.jit(model.d_self)(q)
     # Pair heads: the k nearest pairs as rows, ascending, the first being d_self.
     assert model.max_self_rows == C.N_CAPSULES**2
-    d4, g4 = jax.jit(lambda x: model.self_rows(x, 4))(q)
+    d4, g4 = self4(q)
     assert np.all(np.diff(np.asarray(d4)) >= 0) and np.isclose(d4[0], ds, atol=1e-12)
-    np.testing.assert_allclose(g4, _fd(lambda x: np.asarray(model.self_rows(x, 4)[0]), q),
-                               atol=1e-6)  # fmt: skip
+    np.testing.assert_allclose(g4, _fd(lambda x: np.asarray(self4(x)[0]), q), atol=1e-6)
+    np.testing.assert_allclose(gs, g4[0], atol=1e-12)
     with pytest.raises(ValueError, match="k must be"):
         model.self_rows(q, 145)
     # An empty cloud: +inf and zero gradient, as the exact model.
     d, g = model.d_env(q, points, jnp.zeros(24, bool))
     assert np.all(np.isinf(d)) and not np.asarray(g).any()
+    # The checkpoint restores the same function (the chain travels in the manifest).
+    save_checkpoint(tmp_path / "s", self_net, model.self_params, geometry_hash=geometry_hash(robot))
+    back = load_checkpoint(tmp_path / "s", "self", geometry_hash(robot))
+    assert back.net == self_net
+    np.testing.assert_array_equal(
+        back.net.apply(back.params, q), self_net.apply(model.self_params, q)
+    )
 
 
 def test_learned_model_in_the_qp_and_a_rollout(trained, robot32):

@@ -16,6 +16,7 @@ from gms_jax import constants as C
 from gms_jax.control import Controller as JaxController
 from gms_jax.control import Observation, QPParams
 from gms_jax.distance import LearnedDistance, NetConfig, make_net, save_checkpoint
+from gms_jax.distance.kinematic import KinematicChain
 from gms_jax.export import ExportConfig, export_bundle
 from gms_jax.perception.cloud import remove_robot_points, vicinity_mask
 from gms_jax.realtime import (
@@ -33,10 +34,12 @@ from gms_jax.robot.ik import ik_dls
 N_POINTS = 128
 
 
-def _checkpoint(path, robot, kind, hidden, activation, seed):
-    cfg = NetConfig(kind=kind, hidden=hidden, activation=activation, pair_heads=kind == "self")
+def _checkpoint(path, robot, kind, hidden, activation, seed, features="sincos"):
+    cfg = NetConfig(kind=kind, hidden=hidden, activation=activation, pair_heads=kind == "self",
+                    features=features)  # fmt: skip
     lo, hi = np.asarray(robot.q_min), np.asarray(robot.q_max)
-    net = make_net(cfg, lo[:7] if kind == "env" else lo, hi[:7] if kind == "env" else hi)
+    net = make_net(cfg, lo[:7] if kind == "env" else lo, hi[:7] if kind == "env" else hi,
+                   KinematicChain.from_robot(robot))  # fmt: skip
     q = jnp.zeros(cfg.n_joints, jnp.float32)
     params = net.init(
         jax.random.PRNGKey(seed), q, jnp.zeros(3, jnp.float32) if kind == "env" else None
@@ -67,6 +70,31 @@ def bundle(tmp_path_factory, robot, checkpoints):
     return out
 
 
+@pytest.fixture(scope="session")
+def kin_checkpoints(tmp_path_factory, robot):
+    """Both networks with `features="kinematic"` (forward kinematics inside the network)."""
+    root = tmp_path_factory.mktemp("kin")
+    env = _checkpoint(root / "env", robot, "env", (32, 32), "silu", 3, "kinematic")
+    self_ = _checkpoint(root / "self", robot, "self", (32, 32), "silu", 4, "kinematic")
+    return env, self_
+
+
+@pytest.fixture(scope="session")
+def kin_bundle(tmp_path_factory, robot, kin_checkpoints):
+    out = tmp_path_factory.mktemp("kin_bundle") / "b"
+    export_bundle(out, *kin_checkpoints, QPParams.create(), ExportConfig())
+    return out
+
+
+BUNDLES = pytest.mark.parametrize("kind", ["sincos", "kinematic"])
+
+
+def _bundle_and_checkpoints(request, kind):
+    if kind == "kinematic":
+        return request.getfixturevalue("kin_bundle"), request.getfixturevalue("kin_checkpoints")
+    return request.getfixturevalue("bundle"), request.getfixturevalue("checkpoints")
+
+
 def test_bundle_round_trip(bundle, checkpoints, robot):
     b = read_bundle(bundle)
     m = b.manifest
@@ -86,10 +114,15 @@ def test_bundle_round_trip(bundle, checkpoints, robot):
     assert rt.env_net.dtype == np.float32 and m["controller"]["net_dtype"] == "float32"
 
 
-def test_onnx_matches_flax(bundle, checkpoints):
+@BUNDLES
+def test_onnx_matches_flax(request, kind):
     import onnxruntime as ort
 
     from gms_jax.distance import load_checkpoint
+
+    bundle, checkpoints = _bundle_and_checkpoints(request, kind)
+    for net in ("env", "self"):
+        assert read_bundle(bundle).manifest["networks"][net]["net"]["features"] == kind
 
     rng = np.random.default_rng(3)
     for kind, ckpt in zip(("env", "self"), checkpoints, strict=True):
@@ -301,12 +334,15 @@ def test_env_gate_skips_far_links(bundle, robot):
     assert resolve_env_gate(ExportConfig(env_gate=0.25), Unevaluated()) == 0.25
 
 
-def test_parity_with_the_jax_controller(bundle, checkpoints, robot):
+@BUNDLES
+def test_parity_with_the_jax_controller(request, kind, robot):
     """1,000 random states, 4 env rows per arm and 4 arm-arm rows of a pair-head self network:
     the numpy step's dq equals the JAX controller's (float64) to 1e-5 rad (the median state to
     ~1e-16; rows free, binding and infeasible); with float32 network arithmetic to 1e-5 rad in
     >= 98 % of them (a state near a discontinuity, e.g. two links tied for a row, may take the
-    other branch)."""
+    other branch). Both input features: the paper's (sin/cos) and `kinematic` (the numpy
+    chain rule through the forward kinematics against JAX's autodiff)."""
+    bundle, checkpoints = _bundle_and_checkpoints(request, kind)
     model = LearnedDistance.from_checkpoints(robot, *checkpoints)
     c = read_bundle(bundle).controller
     ctrl = JaxController(robot=robot, distance=model, barrier="log", env_rows=c["env_rows"],

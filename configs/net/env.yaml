@@ -2,4 +2,5 @@
 kind: env
 hidden: [256, 256, 256, 256]   # the paper's 4 x 256
 activation: silu               # smooth gradients for the QP (relu / leaky_relu available)
-features: sincos               # [x, sin q, cos q] (FACTS 8)
+features: sincos               # [x, sin q, cos q] (FACTS 8); kinematic: + the point in the 9 link
+                               # frames by the arm's forward kinematics (gms_jax/distance/kinematic.py)

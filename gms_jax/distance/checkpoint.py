@@ -26,6 +26,7 @@ from safetensors.numpy import load as st_load
 from safetensors.numpy import save as st_save
 
 from gms_jax import constants as C
+from gms_jax.distance.kinematic import KinematicChain
 from gms_jax.distance.nets import DistanceMLP, NetConfig, make_net
 from gms_jax.provenance import atomic_write_bytes, atomic_write_text, git_revision, sha256_file
 
@@ -101,7 +102,9 @@ def save_checkpoint(
             "q_lo": list(net.q_lo),
             "q_hi": list(net.q_hi),
             "features": net.cfg.features,
-            "rule": "x = 2 (q - q_lo) / (q_hi - q_lo) - 1; sincos adds sin q, cos q",
+            "rule": "x = 2 (q - q_lo) / (q_hi - q_lo) - 1; sincos adds sin q, cos q; "
+            "kinematic adds the forward-kinematics features of gms_jax.distance.kinematic",
+            **({"kinematics": net.chain.to_dict()} if net.chain is not None else {}),
         },
         "joint_order": joint_order(net.cfg.kind),
         "outputs": output_names(net.cfg),
@@ -176,7 +179,13 @@ def load_checkpoint(
     except (TypeError, ValueError) as e:
         raise CheckpointError(f"{path}: bad architecture in the manifest ({e})") from e
     norm = manifest["normalisation"]
-    net = make_net(cfg, norm["q_lo"], norm["q_hi"])
+    chain = None
+    if cfg.features == "kinematic":
+        try:
+            chain = KinematicChain.from_dict(norm["kinematics"])
+        except (KeyError, TypeError, ValueError) as e:
+            raise CheckpointError(f"{path}: kinematic network without a valid chain ({e})") from e
+    net = make_net(cfg, norm["q_lo"], norm["q_hi"], chain)
     template = _init_template(net)
     stored = _read_verified(path, PARAMS_FILE, manifest)
     want = traverse_util.flatten_dict(template, sep="/")

@@ -11,7 +11,10 @@ per-pair analogue of the per-link env outputs, each a smoother function of fewer
 the minimum. Consumers take the minimum over the outputs (`min_distance`) for either head.
 
 Joint inputs are normalised by the limits to [-1, 1] (x = 2 (q - lo) / (hi - lo) - 1) and, with
-`features="sincos"`, expanded to [x, sin q, cos q] (FACTS 8). Points enter in metres.
+`features="sincos"`, expanded to [x, sin q, cos q] (FACTS 8). Points enter in metres. With
+`features="kinematic"` the network also runs the arm's forward kinematics on its input and sees
+[x, sin q, cos q] plus the point in every link frame (env) or the distances between the arms'
+keypoints (self); see `kinematic.py`. Such a network carries its `KinematicChain`.
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ import jax
 import jax.numpy as jnp
 
 from gms_jax import constants as C
+from gms_jax.distance.kinematic import KinematicChain, env_point_features, self_features
 
 ACTIVATIONS = {
     "relu": nn.relu,
@@ -34,7 +38,7 @@ ACTIVATIONS = {
     "softplus": nn.softplus,
     "tanh": nn.tanh,
 }
-FEATURES = ("raw", "sincos")
+FEATURES = ("raw", "sincos", "kinematic")
 KINDS = ("env", "self")
 
 
@@ -47,7 +51,8 @@ class NetConfig:
         hidden: widths of the hidden layers (the paper: 4 x 256).
         activation: one of ACTIVATIONS. `silu` by default: smooth, so the gradient the QP uses
             is continuous (ReLU networks have piecewise-constant input gradients).
-        features: `raw` (normalised joints) or `sincos` ([x, sin q, cos q], FACTS 8).
+        features: `raw` (normalised joints), `sincos` ([x, sin q, cos q], FACTS 8) or
+            `kinematic` (sincos plus forward-kinematics features, `kinematic.py`).
         pair_heads: `self` only: one output per capsule pair instead of the minimum alone.
     """
 
@@ -96,7 +101,7 @@ def min_distance(outputs: jax.Array) -> jax.Array:
 def joint_features(q: jax.Array, q_lo: jax.Array, q_hi: jax.Array, features: str) -> jax.Array:
     """(..., n) joint angles -> network input features (..., n or 3n)."""
     x = 2.0 * (q - q_lo) / (q_hi - q_lo) - 1.0
-    if features == "sincos":
+    if features in ("sincos", "kinematic"):
         return jnp.concatenate([x, jnp.sin(q), jnp.cos(q)], axis=-1)
     return x
 
@@ -107,11 +112,13 @@ class DistanceMLP(nn.Module):
     Attributes:
         cfg: the `NetConfig`.
         q_lo, q_hi: joint normalisation bounds (tuples, static) [rad].
+        chain: the robot's `KinematicChain` (`features="kinematic"` only, else None).
     """
 
     cfg: NetConfig
     q_lo: tuple[float, ...]
     q_hi: tuple[float, ...]
+    chain: KinematicChain | None = None
 
     @nn.compact
     def __call__(self, q: jax.Array, point: jax.Array | None = None) -> jax.Array:
@@ -119,14 +126,22 @@ class DistanceMLP(nn.Module):
         lo = jnp.asarray(self.q_lo, q.dtype)
         hi = jnp.asarray(self.q_hi, q.dtype)
         x = joint_features(q, lo, hi, self.cfg.features)
+        chain = self.chain
+        kinematic = self.cfg.features == "kinematic"
+        if kinematic and chain is None:
+            raise ValueError("a kinematic-feature network needs its KinematicChain")
         if self.cfg.kind == "env":
             if point is None:
                 raise ValueError("EnvDistanceNet needs a point (..., 3) in the arm's base frame")
-            batch = jnp.broadcast_shapes(x.shape[:-1], point.shape[:-1])
+            p = env_point_features(chain, q, point) if chain is not None else point
+            batch = jnp.broadcast_shapes(x.shape[:-1], p.shape[:-1])
             x = jnp.concatenate(
-                [jnp.broadcast_to(x, (*batch, x.shape[-1])), jnp.broadcast_to(point, (*batch, 3))],
+                [jnp.broadcast_to(x, (*batch, x.shape[-1])),
+                 jnp.broadcast_to(p, (*batch, p.shape[-1]))],
                 axis=-1,
-            )
+            )  # fmt: skip
+        elif chain is not None:
+            x = jnp.concatenate([x, self_features(chain, q)], axis=-1)
         act = ACTIVATIONS[self.cfg.activation]
         # The platform's fast matmul (TF32 on a recent NVIDIA GPU), not the library-wide
         # `highest` of gms_jax.numerics: the weights are fitted to ~mm, not to float32 bits.
@@ -136,10 +151,14 @@ class DistanceMLP(nn.Module):
         return dense(self.cfg.n_outputs)(x)
 
 
-def make_net(cfg: NetConfig, q_lo, q_hi) -> DistanceMLP:
-    """The network of `cfg` with joint normalisation bounds q_lo, q_hi (sequences) [rad]."""
+def make_net(cfg: NetConfig, q_lo, q_hi, chain: KinematicChain | None = None) -> DistanceMLP:
+    """The network of `cfg` with joint normalisation bounds q_lo, q_hi (sequences) [rad]; `chain`
+    is required for (and kept only by) `features="kinematic"`."""
     lo = tuple(float(v) for v in q_lo)
     hi = tuple(float(v) for v in q_hi)
     if len(lo) != cfg.n_joints or len(hi) != cfg.n_joints:
         raise ValueError(f"q_lo / q_hi must have {cfg.n_joints} entries for a {cfg.kind} net")
-    return DistanceMLP(cfg=cfg, q_lo=lo, q_hi=hi)
+    if cfg.features == "kinematic" and chain is None:
+        raise ValueError("net.features=kinematic needs the robot's KinematicChain")
+    return DistanceMLP(cfg=cfg, q_lo=lo, q_hi=hi,
+                       chain=chain if cfg.features == "kinematic" else None)  # fmt: skip

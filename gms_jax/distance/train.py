@@ -25,6 +25,7 @@ import optax
 
 from gms_jax.distance import data as D
 from gms_jax.distance.checkpoint import load_checkpoint, load_opt_state, save_checkpoint
+from gms_jax.distance.kinematic import KinematicChain
 from gms_jax.distance.nets import NetConfig, make_net, min_distance
 from gms_jax.robot import geometry_hash
 from gms_jax.robot.model import DualArm
@@ -190,7 +191,7 @@ def train(
     lo, hi = (
         (robot.arms.q_min[0], robot.arms.q_max[0]) if kind == "env" else (robot.q_min, robot.q_max)
     )
-    net = make_net(net_cfg, np.asarray(lo), np.asarray(hi))
+    net = make_net(net_cfg, np.asarray(lo), np.asarray(hi), KinematicChain.from_robot(robot))
     tx = optimizer(cfg)
     ghash = geometry_hash(robot)
     dtype = robot.dtype

@@ -175,7 +175,7 @@ def _network_files(ckpt: Checkpoint) -> tuple[bytes, bytes, dict, float | None]:
     flat = traverse_util.flatten_dict(ckpt.params, sep="/")
     weights = {k: np.ascontiguousarray(np.asarray(v, np.float32)) for k, v in flat.items()}
     net = ckpt.net
-    model = mlp_to_onnx(net.cfg, net.q_lo, net.q_hi, weights)
+    model = mlp_to_onnx(net.cfg, net.q_lo, net.q_hi, weights, net.chain)
     params32 = {"params": {k: v for k, v in ckpt.params["params"].items()}}
 
     def apply(q, point):

@@ -3,8 +3,10 @@
 Inputs and outputs, float32, batch axis `B`:
   env:  q (B, 7) [rad], point (B, 3) [m, arm base frame]  ->  d (B, 9) [m] per link
   self: q (B, 14) [rad]                                     ->  d (B, 1) [m]
-The graph contains the whole `DistanceMLP`: joint normalisation, sin/cos features, the Dense
-layers and the activation, so a consumer needs nothing but the model file.
+The graph contains the whole `DistanceMLP`: joint normalisation, sin/cos features (and, for
+`features="kinematic"`, the forward kinematics of `gms_jax.distance.kinematic`: the point in
+the 9 link frames, or the 576 keypoint distances), the Dense layers and the activation, so a
+consumer needs nothing but the model file.
 """
 
 from __future__ import annotations
@@ -13,6 +15,8 @@ import numpy as np
 import onnx
 from onnx import TensorProto, helper, numpy_helper
 
+from gms_jax import constants as C
+from gms_jax.distance.kinematic import KEYPOINT_EPS, KinematicChain
 from gms_jax.distance.nets import NetConfig
 
 OPSET = 17
@@ -53,17 +57,93 @@ def _activation(gr: _Graph, name: str, x: str) -> str:
     raise ValueError(f"no ONNX form for activation {name!r}")
 
 
-def mlp_to_onnx(cfg: NetConfig, q_lo, q_hi, weights: dict[str, np.ndarray]) -> onnx.ModelProto:
-    """ONNX model of a distance network; weights as flattened `params/Dense_i/{kernel,bias}`."""
+def _ints(gr: _Graph, values) -> str:
+    name = f"i{len(gr.inits)}"
+    gr.inits.append(numpy_helper.from_array(np.asarray(values, np.int64), name))
+    return name
+
+
+def _fk(gr: _Graph, q: str, chain: KinematicChain, arm: int | None, offset: int):
+    """Frames (pos (B, 3, 1), rot (B, 3, 3)) of one arm, joints q[:, offset : offset + 7],
+    base `arm` of the chain or the identity (None), as `gms_jax.robot.kinematics.arm_fk`."""
+    k = chain.arrays(np.float64)
+    zero = gr.op(
+        "Unsqueeze",
+        gr.op("Mul", gr.op("Gather", q, _ints(gr, offset), axis=1), gr.const(0.0)),
+        _ints(gr, [1, 2]),
+    )  # (B, 1, 1) zeros
+    base_p = np.zeros(3) if arm is None else k["base_pos"][arm]
+    base_r = np.eye(3) if arm is None else k["base_rot"][arm]
+    pos = [gr.op("Add", gr.const(base_p[:, None]), zero)]
+    rot = [gr.op("Add", gr.const(base_r), zero)]
+    for i in range(C.N_FRAMES - 1):
+        p = gr.op("Add", pos[-1], gr.op("MatMul", rot[-1], gr.const(k["body_pos"][i][:, None])))
+        r = gr.op("MatMul", rot[-1], gr.const(k["body_rot"][i]))
+        if i < C.N_ARM_JOINTS:
+            anchor_i = gr.const(k["joint_anchor"][i][:, None])
+            anchor = gr.op("Add", p, gr.op("MatMul", r, anchor_i))
+            x, y, z = k["joint_axis"][i]
+            K = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+            theta = gr.op("Sub", gr.op("Gather", q, _ints(gr, offset + i), axis=1),
+                          gr.const(k["q_ref"][i]))  # fmt: skip
+            theta = gr.op("Unsqueeze", theta, _ints(gr, [1, 2]))
+            turn = gr.op("Add", gr.op("Add", gr.const(np.eye(3)),
+                                      gr.op("Mul", gr.op("Sin", theta), gr.const(K))),
+                         gr.op("Mul", gr.op("Sub", gr.const(1.0), gr.op("Cos", theta)),
+                               gr.const(K @ K)))  # fmt: skip
+            r = gr.op("MatMul", r, turn)
+            p = gr.op("Sub", anchor, gr.op("MatMul", r, anchor_i))
+        pos.append(p)
+        rot.append(r)
+    return pos, rot
+
+
+def _env_kinematic(gr: _Graph, chain: KinematicChain) -> str:
+    """(B, 27): the point in the 9 link frames, R_i^T (p - o_i)."""
+    pos, rot = _fk(gr, "q", chain, None, 0)
+    point = gr.op("Unsqueeze", "point", _ints(gr, [2]))  # (B, 3, 1)
+    parts = []
+    for p, r in zip(pos, rot, strict=True):
+        diff = gr.op("Transpose", gr.op("Sub", point, p), perm=[0, 2, 1])  # (B, 1, 3)
+        parts.append(gr.op("Reshape", gr.op("MatMul", diff, r), _ints(gr, [-1, 3])))
+    return gr.op("Concat", *parts, axis=1)
+
+
+def _self_kinematic(gr: _Graph, chain: KinematicChain) -> str:
+    """(B, 576): smoothed distances between the left (rows) and right (columns) keypoints."""
+    k = chain.arrays(np.float64)
+    arms = []
+    for arm in (0, 1):
+        pos, rot = _fk(gr, "q", chain, arm, arm * C.N_ARM_JOINTS)
+        kps = [gr.op("Add", pos[f], gr.op("MatMul", rot[f], gr.const(end[c][:, None])))
+               for end in (k["capsule_a"], k["capsule_b"])
+               for c, f in enumerate(chain.capsule_frame)]  # fmt: skip
+        arms.append(gr.op("Concat", *kps, axis=2))  # (B, 3, 24)
+    diff = gr.op("Sub", gr.op("Unsqueeze", arms[0], _ints(gr, [3])),
+                 gr.op("Unsqueeze", arms[1], _ints(gr, [2])))  # (B, 3, 24, 24)  # fmt: skip
+    sq = gr.op("ReduceSumSquare", diff, axes=[1], keepdims=0)
+    dist = gr.op("Sqrt", gr.op("Add", sq, gr.const(KEYPOINT_EPS**2)))
+    return gr.op("Reshape", dist, _ints(gr, [-1, (2 * C.N_CAPSULES) ** 2]))
+
+
+def mlp_to_onnx(cfg: NetConfig, q_lo, q_hi, weights: dict[str, np.ndarray],
+                chain: KinematicChain | None = None) -> onnx.ModelProto:  # fmt: skip
+    """ONNX model of a distance network; weights as flattened `params/Dense_i/{kernel,bias}`;
+    `chain` for a kinematic-feature network."""
+    if cfg.features == "kinematic" and chain is None:
+        raise ValueError("a kinematic-feature network needs its KinematicChain for ONNX")
     gr = _Graph()
     n = cfg.n_joints
     q_lo, q_hi = np.asarray(q_lo, np.float64), np.asarray(q_hi, np.float64)
     scale = gr.const(2.0 / (q_hi - q_lo))
     x = gr.op("Sub", gr.op("Mul", gr.op("Sub", "q", gr.const(q_lo)), scale), gr.const(1.0))
     parts = [x]
-    if cfg.features == "sincos":
+    if cfg.features != "raw":
         parts += [gr.op("Sin", "q"), gr.op("Cos", "q")]
-    if cfg.kind == "env":
+    if cfg.features == "kinematic":
+        assert chain is not None
+        parts.append(_env_kinematic(gr, chain) if cfg.kind == "env" else _self_kinematic(gr, chain))
+    elif cfg.kind == "env":
         parts.append("point")
     h = gr.op("Concat", *parts, axis=1) if len(parts) > 1 else parts[0]
     n_layers = len(cfg.hidden) + 1

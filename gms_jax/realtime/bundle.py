@@ -122,7 +122,12 @@ def _network(path: Path, manifest: dict, kind: str) -> NumpyMLP:
     q_lo, q_hi = np.asarray(norm["q_lo"], np.float64), np.asarray(norm["q_hi"], np.float64)
     if q_lo.shape != (n_q,) or q_hi.shape != (n_q,) or not np.all(q_hi > q_lo):
         _fail(path, f"{kind} network: bad normalisation bounds")
-    n_in = n_q * (3 if norm["features"] == "sincos" else 1) + (3 if kind == "env" else 0)
+    features = norm["features"]
+    if features not in ("raw", "sincos", "kinematic"):
+        _fail(path, f"{kind} network: unknown input features {features!r}")
+    n_extra = {"env": 3 * C.N_FRAMES if features == "kinematic" else 3,
+               "self": (2 * C.N_CAPSULES) ** 2 if features == "kinematic" else 0}[kind]  # fmt: skip
+    n_in = n_q * (1 if features == "raw" else 3) + n_extra
     n_out = C.N_FRAMES if kind == "env" else C.N_CAPSULES**2 if arch.get("pair_heads") else 1
     widths = [n_in, *arch["hidden"], n_out]
     kernels: list[np.ndarray] = []

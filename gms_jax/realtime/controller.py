@@ -32,6 +32,7 @@ import numpy as np
 
 from gms_jax.realtime import qp
 from gms_jax.realtime.bundle import Bundle, read_bundle
+from gms_jax.realtime.features import KinematicFeatures
 from gms_jax.realtime.geometry import Segments, bounding_box, in_box, point_features
 from gms_jax.realtime.kinematics import HAND, ArmChain, damped_pinv_apply, ik_dls, pose_error
 
@@ -209,6 +210,7 @@ class Controller:
         second = np.searchsorted(frames, np.arange(HAND + 1), side="right") - 1
         self.link_first = np.concatenate([first, first + len(frames)])
         self.link_second = np.concatenate([second, second + len(frames)])
+        self.features = KinematicFeatures(self.chain.frame_in_joint, frames)
         self.reset()
 
     @classmethod
@@ -397,10 +399,17 @@ class Controller:
         d = np.full(2 * k + ks, np.inf)
         index, links = selection
         owner = np.repeat([0, 1], [len(i) for i in index])
+        kinematic = self.env_net.kinematic or self.self_net.kinematic
+        S = self.chain.frames(q) if kinematic else None
         if owner.size:
-            local = [(kept[i] - self.base_pos[arm]) @ self.base_rot[arm]
-                     for arm, i in enumerate(index)]  # fmt: skip
-            out, cache = self.env_net.forward(q.reshape(2, 7), np.concatenate(local), owner)
+            if self.env_net.kinematic:
+                L = self.features.links(S)
+                world = np.concatenate([kept[i] for i in index])
+                extra = self.features.env(L, world, [len(i) for i in index])
+            else:
+                extra = np.concatenate([(kept[i] - self.base_pos[arm]) @ self.base_rot[arm]
+                                        for arm, i in enumerate(index)])  # fmt: skip
+            out, cache = self.env_net.forward(q.reshape(2, 7), extra, owner)
             rows, outs, slots = [], [], []
             start = 0
             for arm, i in enumerate(index):
@@ -417,12 +426,21 @@ class Controller:
                 outs.append(near)
                 slots.append((arm, near.size))
                 start += len(i)
-            g = self.env_net.grad_q(cache, np.concatenate(rows), np.concatenate(outs))
+            rows_ = np.concatenate(rows)
+            g, g_x = self.env_net.input_grad(cache, rows_, np.concatenate(outs))
+            if g_x is not None:
+                g = g + self.features.env_grad(S, L, world[rows_], owner[rows_], g_x)
             j = 0
             for arm, m in slots:
                 grad[k * arm : k * arm + m, 7 * arm : 7 * arm + 7] = g[j : j + m]
                 j += m
-        d[2 * k :], grad[2 * k :] = self.self_net.smallest(q, ks)
+        if self.self_net.kinematic:
+            x, x_cache = self.features.self_(*self._capsules(S))
+            d[2 * k :], grad[2 * k :] = self.self_net.smallest(
+                q, ks, x, lambda g_x: self.features.self_grad(S, x_cache, g_x)
+            )
+        else:
+            d[2 * k :], grad[2 * k :] = self.self_net.smallest(q, ks)
         return d, grad
 
     def _slsqp(self, h, g, A, b, lo, hi, on, q, kept, selection) -> qp.QPResult:

@@ -1,13 +1,17 @@
 """The distance networks in numpy: forward over many points, backward to the joints.
 
 Same function as `gms_jax.distance.nets.DistanceMLP`: joint features x = 2 (q - lo) / (hi - lo)
-- 1 (and, with `sincos`, [x, sin q, cos q]), for the env network concatenated with a point in
-the arm's base frame, then Dense layers with the activation and a linear output layer.
+- 1 (and, with `sincos` or `kinematic`, [x, sin q, cos q]), concatenated with the `extra`
+inputs: for the env network a point in the arm's base frame (or, `kinematic`, the point in the
+9 link frames), for a `kinematic` self network the 576 keypoint distances (the caller computes
+these: `realtime.features`); then Dense layers with the activation and a linear output layer.
 
-The first layer of the env network is split into its joint rows and its point rows: the joint
-part (features @ W_q + b) is one vector per arm and step, the point part one (P, 3) x (3, H)
-product, so a step costs what P points through the hidden layers cost. `grad_q` backpropagates
-chosen outputs at chosen points to the joint angles (the QP's row gradients).
+The first layer is split into its joint rows and its extra rows: the joint part
+(features @ W_q + b) is one vector per arm and step, the extra part one (P, n_extra) x
+(n_extra, H) product, so a step costs what P points through the hidden layers cost. `grad_q`
+backpropagates chosen outputs at chosen points to the joint angles (the QP's row gradients);
+for a `kinematic` network `input_grad` also returns the gradient w.r.t. the extra inputs, which
+the caller takes through the forward kinematics.
 """
 
 from __future__ import annotations
@@ -69,7 +73,7 @@ class NumpyMLP:
 
     Attributes:
         kind: `env` or `self`.
-        features: `raw` or `sincos`.
+        features: `raw`, `sincos` or `kinematic`.
         activation: activation name.
         q_lo, q_hi: (n,) joint normalisation bounds [rad].
         kernels, biases: per Dense layer, (in, out) and (out,).
@@ -92,13 +96,17 @@ class NumpyMLP:
         return self.kernels[-1].shape[1]
 
     @property
+    def kinematic(self) -> bool:
+        return self.features == "kinematic"
+
+    @property
     def n_features(self) -> int:
-        return self.n_joints * (3 if self.features == "sincos" else 1)
+        return self.n_joints * (1 if self.features == "raw" else 3)
 
     def _features(self, q: np.ndarray) -> np.ndarray:
         """(B, n) joints -> (B, n_features)."""
         x = 2.0 * (q - self.q_lo) / (self.q_hi - self.q_lo) - 1.0
-        if self.features == "sincos":
+        if self.features != "raw":
             return np.concatenate([x, np.sin(q), np.cos(q)], axis=-1)
         return x
 
@@ -106,7 +114,7 @@ class NumpyMLP:
         """Chain rule through the features: g (k, n_features) at q (k, n) -> (k, n)."""
         n = self.n_joints
         out = g[:, :n] * (2.0 / (self.q_hi - self.q_lo))
-        if self.features == "sincos":
+        if self.features != "raw":
             out += g[:, n : 2 * n] * np.cos(q) - g[:, 2 * n :] * np.sin(q)
         return out
 
@@ -118,22 +126,26 @@ class NumpyMLP:
 
     @functools.cached_property
     def _backward_kernels(self) -> tuple[np.ndarray, ...]:
-        """Transposed views of the kernels (the first one cut to the joint-feature rows): the
-        backward pass reads the forward pass's arrays (BLAS transposes them), so a step keeps
-        one copy of the weights in cache, not two (a transposed copy cost ~2x per step)."""
-        ks = [self.kernels[0][: self.n_features], *self.kernels[1:]]
+        """Transposed views of the kernels (the first one cut to the joint-feature rows unless
+        the extra inputs depend on q, `kinematic`): the backward pass reads the forward pass's
+        arrays (BLAS transposes them), so a step keeps one copy of the weights in cache, not
+        two (a transposed copy cost ~2x per step)."""
+        first = self.kernels[0] if self.kinematic else self.kernels[0][: self.n_features]
+        ks = [first, *self.kernels[1:]]
         return tuple(k.T for k in ks)
 
     @property
     def dtype(self):
         return self.kernels[0].dtype
 
-    def forward(self, q: np.ndarray, points: np.ndarray | None = None, owner=None):
+    def forward(self, q: np.ndarray, extra: np.ndarray | None = None, owner=None):
         """Outputs and the cache for `grad_q`.
 
         Args:
             q: (B, n_joints) joint angles [rad] (B = 2 arms for env, 1 for self).
-            points: env only, (P, 3) in the base frame of arm owner[j] [m].
+            extra: the inputs after the joint features (module docstring): env (P, 3) points
+                in the base frame of arm owner[j] [m] or (P, 27) link-frame coordinates; a
+                kinematic self network (B, 576).
             owner: env only, (P,) int index into q of each point.
 
         Returns:
@@ -143,34 +155,51 @@ class NumpyMLP:
         w0, b0 = self.kernels[0], self.biases[0]
         nf = self.n_features
         pre = f @ w0[:nf] + b0
-        if points is not None:
-            pre = pre[owner] + points.astype(self.dtype) @ w0[nf:]
+        if extra is not None:
+            pre = (pre if owner is None else pre[owner]) + extra.astype(self.dtype) @ w0[nf:]
         pres = [pre]
         h = _act(self.activation, pre)
         for w, b in zip(self.kernels[1:-1], self.biases[1:-1], strict=True):
             pre = h @ w + b
             pres.append(pre)
             h = _act(self.activation, pre)
-        q_rows = q if points is None else q[owner]
+        q_rows = q if owner is None else q[owner]
         return h @ self.kernels[-1] + self.biases[-1], (q_rows, pres)
 
-    def grad_q(self, cache, rows: np.ndarray, outputs: np.ndarray) -> np.ndarray:
-        """d output[rows[j], outputs[j]] / dq (of the row's own joints) for each j: (k, n)."""
+    def input_grad(self, cache, rows: np.ndarray, outputs: np.ndarray):
+        """For each j, d output[rows[j], outputs[j]] w.r.t. the row's own joints through the
+        joint features (k, n), and (`kinematic` only, else None) w.r.t. the extra inputs
+        (k, n_extra)."""
         q_rows, pres = cache
         back = self._backward_kernels
         g = back[-1][outputs]  # (k, H)
         for i in range(len(pres) - 1, -1, -1):
             g = g * _act_grad(self.activation, pres[i][rows])
             g = g @ back[i]
-        return self._feature_grad(q_rows[rows], g.astype(np.float64))
+        g = g.astype(np.float64)
+        nf = self.n_features
+        dq = self._feature_grad(q_rows[rows], g[:, :nf])
+        return dq, (g[:, nf:] if self.kinematic else None)
 
-    def smallest(self, q: np.ndarray, k: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    def grad_q(self, cache, rows: np.ndarray, outputs: np.ndarray) -> np.ndarray:
+        """d output[rows[j], outputs[j]] / dq (of the row's own joints) for each j: (k, n);
+        for a network whose extra inputs do not depend on q (not `kinematic`)."""
+        if self.kinematic:
+            raise ValueError("a kinematic network's q-gradient needs the chain: input_grad")
+        return self.input_grad(cache, rows, outputs)[0]
+
+    def smallest(self, q: np.ndarray, k: int = 1, extra=None, extra_grad=None):
         """The k smallest outputs (k,) ascending (ties: the lower index first, as
         `jax.lax.top_k`) and their gradients (k, n_joints) at q (n_joints,): d_self rows, the
-        k nearest capsule pairs of a pair-head network (as `LearnedDistance.self_rows`)."""
-        out, cache = self.forward(q[None])
+        k nearest capsule pairs of a pair-head network (as `LearnedDistance.self_rows`).
+        A kinematic network takes its `extra` (n_extra,) at q and `extra_grad`, the map of
+        extra-input gradients (k, n_extra) to joint gradients (k, n_joints)."""
+        out, cache = self.forward(q[None], None if extra is None else extra[None])
         j = np.argsort(out[0], kind="stable")[:k]
-        return out[0, j].astype(np.float64), self.grad_q(cache, np.zeros(j.size, int), j)
+        dq, dx = self.input_grad(cache, np.zeros(j.size, int), j)
+        if dx is not None:
+            dq = dq + extra_grad(dx)
+        return out[0, j].astype(np.float64), dq
 
     def value_and_grad(self, q: np.ndarray) -> tuple[float, np.ndarray]:
         """The smallest output (d_self: the single output, or the nearest capsule pair of a

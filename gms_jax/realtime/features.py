@@ -1,0 +1,92 @@
+"""The kinematic input features of the distance networks in numpy, and their chain rule to q.
+
+As `gms_jax.distance.kinematic` (`features="kinematic"`), from the joint frames S (2, 9, 4, 4)
+of `ArmChain.frames`:
+- env: a point p in the 9 link frames, R_i^T (p - o_i) (27 numbers per point);
+- self: the smoothed distances sqrt(|k_l - k_r|^2 + eps^2) between the 24 capsule endpoints
+  of the left arm (rows) and of the right arm (columns), 576 numbers.
+The gradients use the hinge geometry of S: joint j turns everything after it about its world
+axis z_j through its anchor a_j, so d x / d q_j = z_j x (x - a_j) for a point x fixed to a
+frame after joint j, and d (R_i^T (p - o_i)) / d q_j = -R_i^T (z_j x (p - a_j)).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from gms_jax.realtime.kinematics import N_ARM, N_FRAMES
+
+KEYPOINT_EPS = 1e-3  # [m], as gms_jax.distance.kinematic
+
+
+class KinematicFeatures:
+    """Features and gradients for one robot.
+
+    Args:
+        frame_in_joint: (2, 9, 4, 4) joint frame <- link frame (`ArmChain.frame_in_joint`).
+        cap_frame: (12,) frame of each capsule.
+    """
+
+    def __init__(self, frame_in_joint: np.ndarray, cap_frame: np.ndarray):
+        self.frame_in_joint = frame_in_joint
+        frames = np.concatenate([cap_frame, cap_frame])  # keypoints: a of all, then b
+        self.keypoint_frame = np.eye(N_FRAMES)[:, frames]  # (9, 24) one-hot
+
+    @staticmethod
+    def _hinges(S: np.ndarray, arm) -> tuple[np.ndarray, np.ndarray]:
+        """World axes z_j and anchors a_j (..., 7, 3) of the arms `arm`."""
+        J = S[arm, 1 : N_ARM + 1]
+        return J[..., :3, 2], J[..., :3, 3]
+
+    # ---- env --------------------------------------------------------------------------------
+
+    def links(self, S: np.ndarray) -> np.ndarray:
+        """Link frames (2, 9, 4, 4) world <- link i."""
+        return S @ self.frame_in_joint
+
+    def env(self, L: np.ndarray, points: np.ndarray, counts) -> np.ndarray:
+        """(P, 27): world points (P, 3), the first counts[0] of the left arm, the rest of the
+        right, in that arm's link frames L: p R_i - o_i R_i for all i as one (3, 27) product."""
+        rot, pos = L[:, :, :3, :3], L[:, :, :3, 3]
+        M = rot.transpose(0, 2, 1, 3).reshape(2, 3, 3 * N_FRAMES)  # M[a, x, 3 i + y] = R_i[x, y]
+        offset = np.einsum("aix,aixy->aiy", pos, rot).reshape(2, 3 * N_FRAMES)
+        n = counts[0]
+        return np.concatenate([points[:n] @ M[0] - offset[0], points[n:] @ M[1] - offset[1]])
+
+    def env_grad(self, S: np.ndarray, L: np.ndarray, points: np.ndarray, owner: np.ndarray,
+                 g: np.ndarray) -> np.ndarray:  # fmt: skip
+        """(k, 7): gradients (k, 27) w.r.t. the link-frame coordinates of world points (k, 3)
+        of arms owner (k,) -> w.r.t. that arm's joints."""
+        world = np.einsum("kixy,kiy->kix", L[owner, :, :3, :3], g.reshape(-1, N_FRAMES, 3))
+        after = np.cumsum(world[:, ::-1], axis=1)[:, ::-1]  # sum over frames i >= f
+        G = after[:, 1 : N_ARM + 1]  # joint j moves frames j + 1 ..
+        z, a = self._hinges(S, owner)
+        return -np.einsum("kjx,kjx->kj", z, np.cross(points[:, None, :] - a, G))
+
+    # ---- self -------------------------------------------------------------------------------
+
+    def self_(self, cap_a: np.ndarray, cap_b: np.ndarray):
+        """(576,) keypoint distances and what `self_grad` needs, from the world capsule
+        endpoints (2, 12, 3)."""
+        kp = np.concatenate([cap_a, cap_b], axis=1)  # (2, 24, 3)
+        diff = kp[0][:, None, :] - kp[1][None, :, :]  # (24, 24, 3)
+        dist = np.sqrt(np.einsum("lrx,lrx->lr", diff, diff) + KEYPOINT_EPS**2)
+        return dist.reshape(-1), (kp, dist)
+
+    def self_grad(self, S: np.ndarray, cache, g: np.ndarray) -> np.ndarray:
+        """(k, 14): gradients (k, 576) w.r.t. the keypoint distances -> w.r.t. q."""
+        kp, dist = cache
+        w = g.reshape(-1, *dist.shape) / dist  # (k, 24 left, 24 right)
+        # Force on each keypoint: sum over the other arm's of w (k_l - k_r), as matrix products.
+        force = (w.sum(2)[..., None] * kp[0] - w @ kp[1],
+                 w.sum(1)[..., None] * kp[1] - w.transpose(0, 2, 1) @ kp[0])  # fmt: skip
+        out = np.empty((g.shape[0], 2 * N_ARM))
+        for arm in (0, 1):
+            F = force[arm]  # (k, 24, 3) on the keypoints of this arm
+            per_frame = self.keypoint_frame @ np.stack([np.cross(kp[arm], F), F])  # (2, k, 9, 3)
+            after = np.cumsum(per_frame[:, :, ::-1], axis=2)[:, :, ::-1][:, :, 1 : N_ARM + 1]
+            z, a = self._hinges(S, arm)
+            out[:, N_ARM * arm : N_ARM * (arm + 1)] = np.einsum(
+                "jx,kjx->kj", z, after[0] - np.cross(a, after[1])
+            )
+        return out
