@@ -18,6 +18,7 @@ filter:
   recover_within: 10
 distance:
   hidden: [64, 64]
+  features: sincos    # the paper's inputs; kinematic: forward-kinematics features (README)
   steps: 600
   env_batch: 4
   self_batch: 1024

@@ -148,6 +148,7 @@ class DistanceStageConfig:
 
     Attributes:
         hidden: hidden widths of both networks.
+        features: their input features (`gms_jax.distance.nets.FEATURES`).
         steps: optimiser steps per network.
         env_batch: configurations per env step (each with 1,320 points).
         self_batch: configurations per self step.
@@ -155,6 +156,7 @@ class DistanceStageConfig:
     """
 
     hidden: list[int] = field(default_factory=lambda: [64, 64])
+    features: str = "sincos"
     steps: int = 600
     env_batch: int = 4
     self_batch: int = 1024
@@ -167,6 +169,10 @@ class DistanceStageConfig:
                 raise ValueError(f"distance.{name} must be >= 1, got {getattr(self, name)}")
         if not self.hidden or min(self.hidden) < 1:
             raise ValueError(f"distance.hidden must be widths >= 1, got {self.hidden}")
+        from gms_jax.distance.nets import FEATURES
+
+        if self.features not in FEATURES:
+            raise ValueError(f"distance.features must be one of {FEATURES}, got {self.features!r}")
 
 
 @dataclass

@@ -24,11 +24,12 @@ def run(cfg: PipelineConfig, out_dir: Path) -> StageResult:
         train_cfg = TrainConfig(steps=d.steps, batch=batch, lr=3e-3, warmup=50,
                                 eval_every=max(d.steps // 4, 1), checkpoint_every=d.steps,
                                 val_size=16 if kind == "env" else 2048, seed=cfg.seed)  # fmt: skip
-        record = train(NetConfig(kind=kind, hidden=tuple(d.hidden)), train_cfg, robot, path,
-                       progress=False)  # fmt: skip
+        net = NetConfig(kind=kind, hidden=tuple(d.hidden), features=d.features)
+        record = train(net, train_cfg, robot, path, progress=False)
         ev = evaluate_checkpoint(path, robot, size, seed=1000 + cfg.seed)["metrics"]
         first, last = record["history"][0]["val_mae"], record["final"]["val_mae"]
-        rows.append((f"{kind} network ({'x'.join(map(str, d.hidden))}, {d.steps} steps)",
+        rows.append((f"{kind} network ({'x'.join(map(str, d.hidden))}, {d.features}, "
+                     f"{d.steps} steps)",
                      f"val MAE {1e3 * first:.0f} -> {1e3 * last:.0f} mm in "
                      f"{record['train_time_s']:.0f} s; held-out MAE {1e3 * ev['mae']:.1f} mm, "
                      f"band {1e3 * ev['band_mae']:.1f} mm, grad cosine "

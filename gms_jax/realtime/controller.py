@@ -288,7 +288,7 @@ class Controller:
 
         t = clock()
         selection = self._link_points(d_caps)  # fixed for the step: SQP / SLSQP reuse it
-        d, grad = self._distances(q, kept, selection)
+        d, grad = self._distances(q, kept, selection, S)
         stages["distance"] = clock() - t
 
         t = clock()
@@ -391,16 +391,18 @@ class Controller:
         left = rows < 9
         return [np.unique(picked[left]), np.unique(picked[~left])], links
 
-    def _distances(self, q, kept, selection):
+    def _distances(self, q, kept, selection, S=None):
         """Row distances (R,) and gradients (R, 14) in row order (env left, env right, self)
-        at q, the env network on the `_link_points` selection."""
+        at q (joint frames S at q, if known), the env network on the `_link_points`
+        selection."""
         k, ks = self.env_rows, self.self_rows
         grad = np.zeros((2 * k + ks, 14))
         d = np.full(2 * k + ks, np.inf)
         index, links = selection
         owner = np.repeat([0, 1], [len(i) for i in index])
         kinematic = self.env_net.kinematic or self.self_net.kinematic
-        S = self.chain.frames(q) if kinematic else None
+        if kinematic and S is None:
+            S = self.chain.frames(q)
         if owner.size:
             if self.env_net.kinematic:
                 L = self.features.links(S)

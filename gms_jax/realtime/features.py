@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from gms_jax.realtime.kinematics import N_ARM, N_FRAMES
+from gms_jax.realtime.kinematics import N_ARM, N_FRAMES, cross
 
 KEYPOINT_EPS = 1e-3  # [m], as gms_jax.distance.kinematic
 
@@ -30,7 +30,8 @@ class KinematicFeatures:
     def __init__(self, frame_in_joint: np.ndarray, cap_frame: np.ndarray):
         self.frame_in_joint = frame_in_joint
         frames = np.concatenate([cap_frame, cap_frame])  # keypoints: a of all, then b
-        self.keypoint_frame = np.eye(N_FRAMES)[:, frames]  # (9, 24) one-hot
+        # Joint j moves keypoint l iff l's frame comes after it: (24, 7, 1).
+        self.keypoint_moves = (frames[:, None] > np.arange(N_ARM)[None])[..., None]
 
     @staticmethod
     def _hinges(S: np.ndarray, arm) -> tuple[np.ndarray, np.ndarray]:
@@ -61,7 +62,7 @@ class KinematicFeatures:
         after = np.cumsum(world[:, ::-1], axis=1)[:, ::-1]  # sum over frames i >= f
         G = after[:, 1 : N_ARM + 1]  # joint j moves frames j + 1 ..
         z, a = self._hinges(S, owner)
-        return -np.einsum("kjx,kjx->kj", z, np.cross(points[:, None, :] - a, G))
+        return -np.einsum("kjx,kjx->kj", z, cross(points[:, None, :] - a, G))
 
     # ---- self -------------------------------------------------------------------------------
 
@@ -80,13 +81,9 @@ class KinematicFeatures:
         # Force on each keypoint: sum over the other arm's of w (k_l - k_r), as matrix products.
         force = (w.sum(2)[..., None] * kp[0] - w @ kp[1],
                  w.sum(1)[..., None] * kp[1] - w.transpose(0, 2, 1) @ kp[0])  # fmt: skip
-        out = np.empty((g.shape[0], 2 * N_ARM))
-        for arm in (0, 1):
-            F = force[arm]  # (k, 24, 3) on the keypoints of this arm
-            per_frame = self.keypoint_frame @ np.stack([np.cross(kp[arm], F), F])  # (2, k, 9, 3)
-            after = np.cumsum(per_frame[:, :, ::-1], axis=2)[:, :, ::-1][:, :, 1 : N_ARM + 1]
-            z, a = self._hinges(S, arm)
-            out[:, N_ARM * arm : N_ARM * (arm + 1)] = np.einsum(
-                "jx,kjx->kj", z, after[0] - np.cross(a, after[1])
-            )
-        return out
+        # Keypoint Jacobians d k_l / d q_j = z_j x (k_l - a_j) (2, 24, 7, 3), both arms at once.
+        z, a = self._hinges(S, slice(None))
+        jac = cross(z[:, None], kp[:, :, None] - a[:, None]) * self.keypoint_moves
+        k = g.shape[0]
+        return np.concatenate([force[arm].reshape(k, -1) @ jac[arm].transpose(0, 2, 1).reshape(
+            -1, N_ARM) for arm in (0, 1)], axis=1)  # fmt: skip

@@ -23,6 +23,14 @@ N_FRAMES = 9
 HAND = 8
 
 
+def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b over the last axis (3), broadcast: np.cross without its axis bookkeeping (~5x
+    faster on the small arrays of a step)."""
+    ax, ay, az = a[..., 0], a[..., 1], a[..., 2]
+    bx, by, bz = b[..., 0], b[..., 1], b[..., 2]
+    return np.stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], axis=-1)
+
+
 def _homogeneous(rot: np.ndarray, pos: np.ndarray) -> np.ndarray:
     T = np.zeros((*rot.shape[:-2], 4, 4))
     T[..., :3, :3] = rot
@@ -112,11 +120,7 @@ class ArmChain:
         axes = S[:, 1 : N_ARM + 1, :3, 2]  # (2, 7, 3)
         r = tcp[:, None, :3, 3] - S[:, 1 : N_ARM + 1, :3, 3]
         jac = np.empty((2, 6, N_ARM))
-        ax, ay, az = axes[..., 0], axes[..., 1], axes[..., 2]
-        rx, ry, rz = r[..., 0], r[..., 1], r[..., 2]
-        jac[:, 0] = ay * rz - az * ry
-        jac[:, 1] = az * rx - ax * rz
-        jac[:, 2] = ax * ry - ay * rx
+        jac[:, :3] = cross(axes, r).transpose(0, 2, 1)
         jac[:, 3:] = axes.transpose(0, 2, 1)
         return jac
 

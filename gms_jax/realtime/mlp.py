@@ -129,10 +129,14 @@ class NumpyMLP:
         """Transposed views of the kernels (the first one cut to the joint-feature rows unless
         the extra inputs depend on q, `kinematic`): the backward pass reads the forward pass's
         arrays (BLAS transposes them), so a step keeps one copy of the weights in cache, not
-        two (a transposed copy cost ~2x per step)."""
-        first = self.kernels[0] if self.kinematic else self.kernels[0][: self.n_features]
-        ks = [first, *self.kernels[1:]]
-        return tuple(k.T for k in ks)
+        two (a transposed copy cost ~2x per step). A kinematic network's first kernel is the
+        exception, a contiguous transposed copy: OpenBLAS's transposed path is slow for its
+        wide (576 + 42)-row kernel (60 vs 10 us at 4 rows x 128)."""
+        if self.kinematic:
+            first = np.ascontiguousarray(self.kernels[0].T)
+        else:
+            first = self.kernels[0][: self.n_features].T
+        return (first, *(k.T for k in self.kernels[1:]))
 
     @property
     def dtype(self):
