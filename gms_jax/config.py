@@ -156,7 +156,7 @@ class DistanceStageConfig:
     """
 
     hidden: list[int] = field(default_factory=lambda: [64, 64])
-    features: str = "sincos"
+    features: str = "kinematic"
     steps: int = 600
     env_batch: int = 4
     self_batch: int = 1024

@@ -2,5 +2,6 @@
 kind: env
 hidden: [256, 256, 256, 256]   # the paper's 4 x 256
 activation: silu               # smooth gradients for the QP (relu / leaky_relu available)
-features: sincos               # [x, sin q, cos q] (FACTS 8); kinematic: + the point in the 9 link
-                               # frames by the arm's forward kinematics (gms_jax/distance/kinematic.py)
+features: kinematic            # [x, sin q, cos q] + the point in the 9 link frames by the arm's forward
+                               # kinematics (gms_jax/distance/kinematic.py); sincos: the paper's inputs
+                               # [x, sin q, cos q] and the point (FACTS 8)

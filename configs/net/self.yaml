@@ -2,5 +2,6 @@
 kind: self
 hidden: [256, 256, 256, 256]
 activation: silu
-features: sincos               # kinematic: + distances between the arms' 48 capsule endpoints (FK)
+features: kinematic            # [x, sin q, cos q] + the 576 distances between the arms' capsule
+                               # endpoints (forward kinematics); sincos: the paper's [x, sin q, cos q]
 pair_heads: true               # true: one output per capsule pair (12 x 12), d_self their minimum
