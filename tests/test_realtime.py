@@ -53,37 +53,39 @@ def _checkpoint(path, robot, kind, hidden, activation, seed, features="sincos"):
     return path
 
 
-@pytest.fixture(scope="session")
-def checkpoints(tmp_path_factory, robot):
-    root = tmp_path_factory.mktemp("ckpt")
-    env = _checkpoint(root / "env", robot, "env", (32, 32), "silu", 1)
-    self_ = _checkpoint(root / "self", robot, "self", (32, 32), "silu", 2)
+def _networks(root, robot, features, seed):
+    env = _checkpoint(root / "env", robot, "env", (32, 32), "silu", seed, features)
+    self_ = _checkpoint(root / "self", robot, "self", (32, 32), "silu", seed + 1, features)
     # An evaluation beside the env checkpoint: the export's `auto` gate is 0.2 m + its max error.
     (env / "eval.json").write_text(json.dumps({"metrics": {"max_abs_error": 0.1}}))
     return env, self_
 
 
-@pytest.fixture(scope="session")
-def bundle(tmp_path_factory, robot, checkpoints):
-    out = tmp_path_factory.mktemp("bundle") / "b"
+def _export(tmp_path_factory, name, checkpoints):
+    out = tmp_path_factory.mktemp(name) / "b"
     export_bundle(out, *checkpoints, QPParams.create(), ExportConfig())
     return out
 
 
 @pytest.fixture(scope="session")
-def kin_checkpoints(tmp_path_factory, robot):
-    """Both networks with `features="kinematic"` (forward kinematics inside the network)."""
-    root = tmp_path_factory.mktemp("kin")
-    env = _checkpoint(root / "env", robot, "env", (32, 32), "silu", 3, "kinematic")
-    self_ = _checkpoint(root / "self", robot, "self", (32, 32), "silu", 4, "kinematic")
-    return env, self_
+def checkpoints(tmp_path_factory, robot):
+    return _networks(tmp_path_factory.mktemp("ckpt"), robot, "sincos", 1)
 
 
 @pytest.fixture(scope="session")
-def kin_bundle(tmp_path_factory, robot, kin_checkpoints):
-    out = tmp_path_factory.mktemp("kin_bundle") / "b"
-    export_bundle(out, *kin_checkpoints, QPParams.create(), ExportConfig())
-    return out
+def bundle(tmp_path_factory, checkpoints):
+    return _export(tmp_path_factory, "bundle", checkpoints)
+
+
+@pytest.fixture(scope="session")
+def kin_checkpoints(tmp_path_factory, robot):
+    """Both networks with `features="kinematic"` (forward kinematics inside the network)."""
+    return _networks(tmp_path_factory.mktemp("kin"), robot, "kinematic", 3)
+
+
+@pytest.fixture(scope="session")
+def kin_bundle(tmp_path_factory, kin_checkpoints):
+    return _export(tmp_path_factory, "kin_bundle", kin_checkpoints)
 
 
 BUNDLES = pytest.mark.parametrize("kind", ["sincos", "kinematic"])

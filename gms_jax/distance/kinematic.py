@@ -22,11 +22,11 @@ geometry hash ties both to the robot.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from types import SimpleNamespace
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from flax import struct
 
 from gms_jax import constants as C
 from gms_jax.robot.kinematics import arm_fk
@@ -95,26 +95,14 @@ class KinematicChain:
         return {f: np.asarray(getattr(self, f), dtype) for f in _FIELDS}
 
 
-@struct.dataclass
-class _Chain:
-    """The fields `arm_fk` reads, for one arm."""
-
-    base_pos: jax.Array
-    base_rot: jax.Array
-    body_pos: jax.Array
-    body_rot: jax.Array
-    joint_axis: jax.Array
-    joint_anchor: jax.Array
-    q_ref: jax.Array
-
-
-def _chain(k: KinematicChain, dtype, base: int | None) -> _Chain:
-    """Arm chain with base `base` (0 left, 1 right) or the identity (None: base frame)."""
+def _chain(k: KinematicChain, dtype, base: int | None) -> SimpleNamespace:
+    """The fields `arm_fk` reads, for one arm with base `base` (0 left, 1 right) or the
+    identity (None: the arm's base frame)."""
     arr = k.arrays(dtype)
     pos = np.zeros(3, dtype) if base is None else arr["base_pos"][base]
     rot = np.eye(3, dtype=dtype) if base is None else arr["base_rot"][base]
-    return _Chain(base_pos=jnp.asarray(pos), base_rot=jnp.asarray(rot),
-                  **{f: jnp.asarray(arr[f]) for f in _CHAIN_FIELDS})  # fmt: skip
+    return SimpleNamespace(base_pos=jnp.asarray(pos), base_rot=jnp.asarray(rot),
+                           **{f: jnp.asarray(arr[f]) for f in _CHAIN_FIELDS})  # fmt: skip
 
 
 def env_point_features(k: KinematicChain, q: jax.Array, point: jax.Array) -> jax.Array:
