@@ -140,3 +140,37 @@ def test_table_names_the_colliding_scenarios():
     assert _which(m, forced, most=1) == "1, +1 more"
     assert _contacts(m, ~forced) == "right link 5 x1"
     assert _which({**m, "collision_free": np.ones(5)}, forced) == "none"
+
+
+def test_replay_reproduces_a_table_rollout_and_names_the_perception_gap():
+    """`replay(cfg, i)` is rollout i of the table's batch (same metrics as `evaluate`), with
+    the distance to the perceived cloud never below the exact one (noise-free surface points);
+    its contact report gives the gap at the first contact."""
+    from gms_jax.config import CompareConfig
+    from gms_jax.sim.compare import controllers, distance_models, setup
+    from gms_jax.sim.evaluate import evaluate
+    from gms_jax.sim.replay import Replay, replay
+
+    cfg = CompareConfig(methods=["unfiltered"], n_random=3, duration_s=0.5, paper_form=False,
+                        rerun=False, points_per_obstacle=16)  # fmt: skip
+    runs, forced = replay(cfg, 2)
+    su = setup(cfg)
+    ctrl = controllers(cfg, su.scene.robot, distance_models(cfg, su.scene.robot))["unfiltered"]
+    batch = evaluate(su.scene, ctrl, su.params, su.randomized, su.keys, su.n_steps, su.rollout)
+    r = runs["unfiltered"]
+    assert r.d_env.shape == (20, 2) and r.d_cloud.shape == (20, 2) and not forced
+    for k, v in r.metrics.items():
+        np.testing.assert_allclose(v, batch[k][2], rtol=1e-9, err_msg=k)
+    assert np.all(r.d_cloud >= r.d_env - 1e-9)
+    with pytest.raises(ValueError, match="index"):
+        replay(cfg, 3)
+    # A contact at step 2 of the right arm, 4 mm deep, the nearest perceived point 10 mm off.
+    d_env = np.array([[0.3, 0.05], [0.3, 0.01], [0.3, -0.004], [0.3, 0.02]])
+    hit = Replay(t=np.arange(4) * 0.025, d_env=d_env, d_cloud=d_env + np.array([0.0, 0.014]),
+                 d_self=np.full(4, 0.3), rows=np.zeros((4, 3)), env_rows=1,
+                 metrics={"collision_free": False, "first_contact": 15, "min_d_env": -0.004,
+                          "min_d_self": 0.3})  # fmt: skip
+    c = hit.contact()
+    assert c["first_contact"] == "right link 5" and c["arm"] == "right"
+    assert c["first_collision_s"] == pytest.approx(0.05)
+    assert c["perception_gap_at_contact"] == pytest.approx(0.014)

@@ -4,6 +4,7 @@ from gms_jax.viz.figures import (
     distance_figure,
     draw_capsules,
     histogram_figure,
+    replay_figure,
     scene_figure,
     trajectory_figure,
 )
@@ -12,6 +13,7 @@ __all__ = [
     "distance_figure",
     "draw_capsules",
     "histogram_figure",
+    "replay_figure",
     "scene_figure",
     "trajectory_figure",
 ]

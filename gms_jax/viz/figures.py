@@ -115,6 +115,40 @@ def distance_figure(path: Path, traces: dict, dt: float,
     return path
 
 
+def replay_figure(path: Path, replays: dict, lam: float, title: str = "") -> Path:
+    """Per method (rows) and arm (columns): the exact distance to the obstacles (solid), to the
+    nearest perceived cloud point (dashed) and the controller's nearest env row (dotted) over
+    time; below 0 shaded, the first contact marked (`gms_jax.sim.replay`)."""
+    n = len(replays)
+    fig, axes = plt.subplots(n, 2, figsize=(12, 2.8 * n), sharex=True, squeeze=False)
+    for row, (label, r) in enumerate(replays.items()):
+        env_rows = r.env_rows
+        contact = r.contact()
+        for arm in range(2):
+            ax = axes[row, arm]
+            ax.plot(r.t, r.d_env[:, arm], color=ARM_COLOURS[arm], lw=1.3, label="exact d_env")
+            ax.plot(r.t, np.where(np.isfinite(r.d_cloud[:, arm]), r.d_cloud[:, arm], np.nan),
+                    "--", color="k", lw=1, label="to the nearest perceived point")  # fmt: skip
+            own = r.rows[:, arm * env_rows : (arm + 1) * env_rows].min(axis=1)
+            ax.plot(r.t, np.where(np.isfinite(own), own, np.nan), ":", color="tab:green",
+                    lw=1.2, label="controller's nearest env row")  # fmt: skip
+            ax.axhspan(min(-0.02, ax.get_ylim()[0]), 0.0, color="tab:red", alpha=0.1)
+            ax.axhline(lam, color="k", ls="--", lw=0.6)
+            if "first_collision_s" in contact:
+                ax.axvline(contact["first_collision_s"], color="tab:red", lw=0.8)
+            ax.set(ylim=(max(ax.get_ylim()[0], -0.05), 0.4), ylabel="[m]",
+                   title=f"{label}: {('left', 'right')[arm]} arm")  # fmt: skip
+    axes[0, 0].legend(fontsize=7)
+    for ax in axes[-1]:
+        ax.set_xlabel("time [s]")
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def trajectory_figure(path: Path, traces: dict, targets: np.ndarray,
                       obstacles: np.ndarray, valid: np.ndarray) -> Path:  # fmt: skip
     """Top view (x-y) and side view (x-z) of TCP paths per method (traces[m]: (T, 2, 3)),
