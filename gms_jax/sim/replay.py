@@ -82,8 +82,8 @@ def replay(cfg: CompareConfig, index: int) -> tuple[dict[str, Replay], bool]:
         rec, m = trace(su.scene, ctrl, su.params, scenario, su.keys[index], su.n_steps,
                        su.rollout)  # fmt: skip
         d_cloud, _ = cloud(rec.q, rec.points, rec.mask)
-        out[name] = Replay(t=times, d_env=rec.d_env, d_cloud=np.asarray(d_cloud),
-                           d_self=rec.d_self, rows=rec.info.d,
+        out[name] = Replay(t=times, d_env=np.asarray(rec.d_env), d_cloud=np.asarray(d_cloud),
+                           d_self=np.asarray(rec.d_self), rows=np.asarray(rec.info.d),
                            env_rows=ctrl.env_rows * (2 if ctrl.opposed_rows else 1),
                            metrics=m)  # fmt: skip
     return out, forced
