@@ -33,7 +33,6 @@ from gms_jax.robot.kinematics import arm_fk
 from gms_jax.robot.model import DualArm
 
 KEYPOINT_EPS = 1e-3  # [m] smoothing of the keypoint distances at 0
-N_KEYPOINTS = 2 * C.N_CAPSULES  # per arm: both endpoints of each capsule
 _CHAIN_FIELDS = ("body_pos", "body_rot", "joint_axis", "joint_anchor", "q_ref")
 _FIELDS = (*_CHAIN_FIELDS, "base_pos", "base_rot", "capsule_a", "capsule_b")
 
@@ -139,7 +138,3 @@ def self_features(k: KinematicChain, q: jax.Array) -> jax.Array:
         return jnp.sqrt(jnp.sum(diff * diff, -1) + KEYPOINT_EPS**2).reshape(-1)
 
     return jnp.vectorize(one, signature="(14)->(n)")(q)
-
-
-def n_kinematic_features(kind: str) -> int:
-    return 3 * C.N_FRAMES if kind == "env" else N_KEYPOINTS**2
