@@ -1,0 +1,39 @@
+net:
+  kind: self
+  hidden:
+  - 256
+  - 256
+  - 256
+  - 256
+  activation: silu
+  features: kinematic
+  pair_heads: true
+train:
+  env:
+    steps: 1000000
+    batch: 64
+    lr: 0.001
+    warmup: 500
+    eval_every: 2000
+    checkpoint_every: 10000
+    val_size: 64
+    time_budget_s: 520
+    grad_weight: 0.0
+  self:
+    steps: 1000000
+    batch: 8192
+    lr: 0.001
+    warmup: 500
+    eval_every: 2000
+    checkpoint_every: 10000
+    val_size: 20000
+    time_budget_s: 470
+    grad_weight: 0.0
+eval_size:
+  env: 256
+  self: 100000
+seed: 0
+eval_seed: 1000
+testset_dir: outputs/testsets
+resume: null
+progress: false
