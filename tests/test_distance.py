@@ -23,6 +23,7 @@ from gms_jax.distance import (
     train,
 )
 from gms_jax.distance.data import local_arm
+from gms_jax.distance.train import fit_total
 from gms_jax.geometry.oracle import self_distance_matrix
 from gms_jax.robot import geometry_hash
 
@@ -257,6 +258,15 @@ def test_bad_configs_name_the_field():
         TrainConfig(steps=0)
     with pytest.raises(ValueError, match=r"train\.lr"):
         TrainConfig(lr=1e-5, lr_end=1e-3)
+
+
+def test_time_budget_only_shortens_the_plan():
+    # 1,000 planned steps, 400 done, 60 s left: at 10 steps/s 600 more fit (the plan stands);
+    # at 5 steps/s (another job on the card) only 300 more; past the budget it stops now.
+    assert fit_total(1000, 400, 10.0, 60.0) == 1000
+    assert fit_total(1000, 400, 5.0, 60.0) == 700
+    assert fit_total(1000, 400, 5.0, -3.0) == 400
+    assert fit_total(1000, 400, 1e6, 60.0) == 1000  # never longer than planned
 
 
 def test_evaluation_metrics_on_known_numbers():

@@ -1,8 +1,9 @@
 # @package _global_
 # Full models (4 x 256) on one GPU. Each run is time-boxed: after 200 timed steps its length is
-# fixed to what fits time_budget_s (compile included), and the cosine schedule ends there.
-# 520 s each: one network alone on the card, within the 10-minute goal and one device call
-# (env alone for 466 s reached 4.3 mm, results/train_distance_gpu.json).
+# fixed to what fits time_budget_s (compile included), shortened at every evaluation where the
+# rate since the last one no longer fits it (another job on the card), and the cosine schedule
+# ends there. 520 s each: one network alone on the card, within the 10-minute goal and one
+# device call (results/train_distance_gpu.json).
 net:
   hidden: [256, 256, 256, 256]
 train:

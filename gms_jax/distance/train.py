@@ -47,7 +47,9 @@ class TrainConfig:
         val_size: validation configurations (env) or samples (self), fixed from seed + 1.
         seed: data and initialisation seed.
         time_budget_s: if set, the run's length is fixed after CALIBRATION_STEPS steps to what
-            fits the budget (at most `steps`), and the schedule decays to lr_end at its end.
+            fits the budget (at most `steps`) and shortened at every evaluation where the rate
+            since the last one says it no longer fits (e.g. another job took part of the card);
+            the schedule decays to lr_end at its end (`fit_total`).
     """
 
     steps: int = 2000
@@ -92,6 +94,13 @@ def learning_rate(cfg: TrainConfig, step: int, total: int) -> float:
         return cfg.lr_end + (cfg.lr - cfg.lr_end) * step / max(warmup, 1)
     frac = min(1.0, (step - warmup) / max(total - warmup, 1))
     return cfg.lr_end + 0.5 * (cfg.lr - cfg.lr_end) * (1 + np.cos(np.pi * frac))
+
+
+def fit_total(total: int, done: int, rate: float, remaining_s: float) -> int:
+    """Length of a time-budgeted run after `done` steps: the steps that `rate` [steps/s] fits
+    into `remaining_s`, never more than the planned `total` (the schedule only shortens) nor
+    fewer than `done`."""
+    return max(done, min(total, done + int(rate * max(remaining_s, 0.0))))
 
 
 def optimizer(cfg: TrainConfig) -> optax.GradientTransformation:
@@ -252,26 +261,31 @@ def train(
     total = int(manifest_total) if manifest_total else cfg.steps
     end = total if stop_after is None else min(total, start + stop_after)
     done = start
-    t_half = t0
+    mark_step, mark_t = start, t0
     try:
         k = start - 1
         while k + 1 < end:
             k += 1
             lr = learning_rate(cfg, k, total)
             params, opt_state, value = step(params, opt_state, jnp.int32(k), jnp.float32(lr))
-            if cfg.time_budget_s is not None and k + 1 - start == CALIBRATION_STEPS:
-                jax.block_until_ready(value)  # steps per second after compilation
-                rate = CALIBRATION_STEPS / 2 / (time.perf_counter() - t_half)
-                fits = int(rate * (cfg.time_budget_s - (time.perf_counter() - t0)))
-                total = min(total, k + 1 + max(fits, 0))
+            done = k + 1
+            timed = done - start
+            if cfg.time_budget_s is not None and (
+                timed == CALIBRATION_STEPS
+                or (timed > CALIBRATION_STEPS and done % cfg.eval_every == 0)
+            ):
+                jax.block_until_ready(value)  # steps per second since the last measurement
+                now = time.perf_counter()
+                rate = (done - mark_step) / (now - mark_t)
+                total = fit_total(total, done, rate, cfg.time_budget_s - (now - t0))
                 end = min(end, total)
+                mark_step, mark_t = done, now
                 if bar is not None:
                     bar.total = total
                     bar.refresh()
-            elif cfg.time_budget_s is not None and k + 1 - start == CALIBRATION_STEPS // 2:
-                jax.block_until_ready(value)
-                t_half = time.perf_counter()
-            done = k + 1
+            elif cfg.time_budget_s is not None and timed == CALIBRATION_STEPS // 2:
+                jax.block_until_ready(value)  # compiled: the rate is timed from here
+                mark_step, mark_t = done, time.perf_counter()
             if done % cfg.eval_every == 0 or done == end:
                 metrics = {k_: float(v) for k_, v in validate(params, val).items()}
                 metrics["loss"] = float(value)
