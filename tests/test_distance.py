@@ -274,10 +274,14 @@ def test_evaluation_metrics_on_known_numbers():
 
     a = np.array([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0], [0.0, 0.0]])
     b = np.array([[1.0, 0.0], [1.0, 0.0], [-1.0, -1.0], [1.0, 0.0]])  # cos 1, 0, -1, (none)
-    c = _cosines(a, b, np.array([-0.1, 0.05, 0.1, 0.1]))
+    c = _cosines(a, b, np.array([-0.1, 0.05, 0.1, 0.1]), np.array([2, 0, 2, 1]), n_links=3)
     assert c["grad_cosine_band"] == pytest.approx(0.0)
     assert c["grad_cosine_band_median"] == pytest.approx(0.0)
     assert c["grad_cosine_band_outside"] == pytest.approx(-0.5)  # samples 2 and 3 (d >= 0)
+    assert c["grad_cosine_band_inside"] == pytest.approx(1.0)  # sample 1 (d < 0)
+    by_link = c["grad_cosine_band_by_link"]  # link 1: only the zero gradient (no cosine)
+    assert by_link[0] == pytest.approx(0.0) and by_link[1] is None
+    assert by_link[2] == pytest.approx(0.0)  # samples 1 and 3: cos 1 and -1
     true = np.array([0.05, 0.08, 0.095, 0.3])
     pred = np.array([0.12, 0.07, 0.2, 0.3])  # 0.05 called safe; 0.095 is not below 0.09
     s = _summary(pred, true, lam=0.1, band=0.2)

@@ -8,7 +8,11 @@ distance, the minimum of the per-link outputs; for `self` the arm-arm minimum):
   exact gradient, over (up to `max_grad_samples`) band samples with a nonzero exact gradient;
   beside it, on the same samples, its median (`grad_cosine_band_median`) and its mean over
   the samples outside the robot (0 <= d < band, `grad_cosine_band_outside`: inside a capsule
-  the exact gradient turns over across the axis, and the QP never sees such points);
+  the exact gradient turns over across the axis, and the QP never sees such points), its
+  mean inside (`grad_cosine_band_inside`, d < 0) and, for `env`, per link nearest the point
+  (`grad_cosine_band_by_link`, 9 values, null where a link has no sample): where the smooth
+  network cannot follow the exact distance's kinks (the capsule axes, the ties between
+  overlapping capsules of a link);
 - false_safe_rate: P(predicted d >= lambda | true d < lambda - 0.01 m): of the truly unsafe
   samples, the fraction the network calls safe (with `false_safe_count` and the denominator);
 - link_mae (env): the per-link outputs' MAE.
@@ -54,9 +58,9 @@ def _summary(pred, true, lam, band) -> dict:
     }
 
 
-def _cosines(a, b, true) -> dict:
+def _cosines(a, b, true, link=None, n_links: int = 9) -> dict:
     """grad_cosine_band and its breakdown (module docstring) of gradients a, b (S, n) at
-    samples of true distance `true` (S,)."""
+    samples of true distance `true` (S,), nearest link `link` (S,) if given."""
     num = np.sum(a * b, -1)
     den = np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1)
     ok = den > 1e-12
@@ -66,9 +70,14 @@ def _cosines(a, b, true) -> dict:
     def mean(x):
         return float(np.mean(x)) if x.size else float("nan")
 
-    return {"grad_cosine_band": mean(cos),
-            "grad_cosine_band_median": float(np.median(cos)) if cos.size else float("nan"),
-            "grad_cosine_band_outside": mean(cos[outside])}  # fmt: skip
+    out = {"grad_cosine_band": mean(cos),
+           "grad_cosine_band_median": float(np.median(cos)) if cos.size else float("nan"),
+           "grad_cosine_band_outside": mean(cos[outside]),
+           "grad_cosine_band_inside": mean(cos[~outside])}  # fmt: skip
+    if link is not None:
+        by_link = [cos[link[ok] == i] for i in range(n_links)]
+        out["grad_cosine_band_by_link"] = [mean(c) if c.size else None for c in by_link]
+    return out
 
 
 def evaluate_env(
@@ -100,7 +109,8 @@ def evaluate_env(
         return g_net, g_true
 
     g_net, g_true = jax.jit(jax.vmap(grads))(qs.astype(arm.q_min.dtype), ps.astype(arm.q_min.dtype))
-    out |= _cosines(np.asarray(g_net), np.asarray(g_true), true[pick])
+    nearest = labels[ci, pi].argmin(-1)
+    out |= _cosines(np.asarray(g_net), np.asarray(g_true), true[pick], nearest, labels.shape[-1])
     out["grad_samples"] = int(pick.size)
     return out, {"true": true, "pred": pred}
 
@@ -175,12 +185,17 @@ def write_evaluation(out_dir: Path, kind: str, metrics: dict, figure: Path | Non
         ("99th percentile |error|", f"{1e3 * metrics['p99_abs_error']:.2f} mm"),
         ("max |error|", f"{1e3 * metrics['max_abs_error']:.2f} mm"),
         ("gradient cosine in band", f"{metrics['grad_cosine_band']:.4f}"),
-        ("gradient cosine in band: median / outside the robot",
+        ("gradient cosine in band: median / outside the robot / inside",
          f"{metrics.get('grad_cosine_band_median', float('nan')):.4f} / "
-         f"{metrics.get('grad_cosine_band_outside', float('nan')):.4f}"),
+         f"{metrics.get('grad_cosine_band_outside', float('nan')):.4f} / "
+         f"{metrics.get('grad_cosine_band_inside', float('nan')):.4f}"),
         ("false-safe rate", f"{100 * metrics['false_safe_rate']:.3f} % "
          f"({metrics['false_safe_count']} of {metrics['unsafe_samples']})"),
     ]  # fmt: skip
+    if "grad_cosine_band_by_link" in metrics:
+        by_link = " / ".join("-" if c is None else f"{c:.3f}"
+                             for c in metrics["grad_cosine_band_by_link"])  # fmt: skip
+        rows.append(("gradient cosine in band by nearest link (link0 .. hand)", by_link))
     lines = [f"# {kind} network evaluation", "", "| metric | value |", "|---|---|"]
     lines += [f"| {k} | {v} |" for k, v in rows]
     for k, v in (extra or {}).items():
