@@ -16,9 +16,10 @@ walls of the room, outside the arms' vicinity). Per N, over the replayed steps:
 latency p50 / p99 / max [us] over `--rounds` replays of each variant taken in turn (so that
 the machine's slow spells fall on all alike), the mean time per stage, `ratio_vs_slsqp` =
 slsqp_paper p50 / ours p50 (`ratio_vs_slsqp_same_points` beside it), and the effect of the
-shortcuts (largest |dq_ours - dq_full| and the share of steps where they differ by more than
-1e-6 rad). Pinned to
-one core with one BLAS thread. Prints one JSON object and writes results/bench_realtime.json.
+shortcuts on dq against `full`: all of ours together (`shortcuts_*`) and each alone
+(`shortcut_effects`: the gate, the candidates, half as many candidates, float32), as the
+largest |ddq| and the shares of steps where it exceeds 1e-6 and 1e-4 rad. Pinned to one core
+with one BLAS thread. Prints one JSON object and writes results/bench_realtime.json.
 """
 
 import os
@@ -103,6 +104,13 @@ def rounds(controllers: dict[str, Controller], states, clouds, n: int):
             for name in controllers}  # fmt: skip
 
 
+def dq_effect(dq: np.ndarray, ref: np.ndarray) -> dict:
+    """How far dq (steps, 14) is from the reference step's."""
+    diff = np.abs(dq - ref).max(axis=1)
+    return {"max_abs_ddq": float(diff.max()), "steps_differing_1e-6": float(np.mean(diff > 1e-6)),
+            "steps_differing_1e-4": float(np.mean(diff > 1e-4))}  # fmt: skip
+
+
 def stats(lat: np.ndarray) -> dict:
     return {"p50_us": float(np.percentile(lat, 50)), "p99_us": float(np.percentile(lat, 99)),
             "max_us": float(lat.max())}  # fmt: skip
@@ -136,6 +144,15 @@ def main():
         "slsqp_paper": Controller.from_bundle(args.bundle, net_dtype="float32", **every, **slsqp),
         "slsqp_same_points": Controller.from_bundle(args.bundle, **mine, **slsqp),
     }
+    exact = {"candidates": None, "env_gate": None, "net_dtype": "float64"}
+    alone = {  # each shortcut of ours on its own, against `full`
+        "env_gate": exact | {"env_gate": ours.env_gate},
+        "candidates": exact | {"candidates": ours.candidates},
+        "half_candidates": exact | {"candidates": max(1, (ours.candidates or 2) // 2)},
+        "float32": exact | {"net_dtype": "float32"},
+    }
+    alone = {name: Controller.from_bundle(args.bundle, deadline_s=10.0, **kw)
+             for name, kw in alone.items()}  # fmt: skip
     run = run_loop(ours, paper_scenario(load_dual_arm()), rate_hz=40.0, duration_s=18.0,
                    realtime=False)  # fmt: skip
     pick = np.linspace(0, run.steps - 1, args.states).round().astype(int)
@@ -165,7 +182,11 @@ def main():
         gc.freeze()  # as the real-time loop: the collector never scans JAX's objects mid-step
         runs = rounds({"ours": ours, **variants}, states, clouds, args.rounds)
         lat, dq, stages = runs.pop("ours")
-        diff = np.abs(dq - runs["full"][1]).max(axis=1)
+        ref = runs["full"][1]
+        together = dq_effect(dq, ref)
+        effects = {
+            name: dq_effect(replay(rt, states, clouds)[1], ref) for name, rt in alone.items()
+        }
         p50 = {name: np.percentile(r[0], 50) for name, r in runs.items()}
         result["points"][str(n)] = {
             "ours": stats(lat), **{name: stats(r[0]) for name, r in runs.items()},
@@ -174,8 +195,8 @@ def main():
                                                 / np.percentile(lat, 50)),
             "stages_mean_us": stages,
             "stages_mean_us_slsqp_paper": runs["slsqp_paper"][2],
-            "shortcuts_max_abs_ddq": float(diff.max()),
-            "shortcuts_steps_differing_1e-6": float(np.mean(diff > 1e-6)),
+            **{f"shortcuts_{k}": v for k, v in together.items()},
+            "shortcut_effects": effects,
         }  # fmt: skip
     result["goals"] = {"p99_us_at_2000": 1000.0, "ratio_vs_slsqp": 20.0}
     atomic_write_text(args.out, json.dumps(result, indent=2))
