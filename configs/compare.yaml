@@ -23,6 +23,8 @@ distance: exact          # exact | learned | both (learned needs the two checkpo
 env_checkpoint: null     # e.g. outputs/distance/env/<run>
 self_checkpoint: null    # e.g. outputs/distance/self/<run>
 rerun: true
+chunk: null              # randomised rollouts per compiled call, each saved when done; null: all at once
+                         # on a GPU, 64 on a CPU
 randomized: {}            # randomized_scenario options: +randomized.obstacles=targets, +randomized.orbit_speed_range=[0.3,1.0]
 
 hydra:

@@ -106,6 +106,7 @@ class FilterStageConfig:
 
 
 DISTANCES = ("exact", "learned", "both")
+CHUNK_CPU = 64  # compare.chunk on a CPU: a saved chunk and a progress step every few minutes
 
 
 def _cpu_sweep() -> dict[str, Any]:
@@ -229,6 +230,9 @@ class CompareConfig:
             `@learned`, side by side with the exact ones).
         env_checkpoint, self_checkpoint: checkpoint directories of the learned networks.
         rerun: write one .rrd per method of the `paper` rollout (needs rerun-sdk).
+        chunk: randomised rollouts per compiled call (`sim.evaluate`); each finished chunk is
+            saved, so a stopped run loses at most one, and the progress bar moves per chunk.
+            None: all at once on an accelerator (the fastest), CHUNK_CPU on a CPU.
         randomized: keyword overrides of `gms_jax.sim.randomized_scenario` for the randomised
             scenarios, e.g. {obstacles: targets} or {orbit_speed_range: [0.3, 1.0]}.
     """
@@ -260,6 +264,7 @@ class CompareConfig:
     env_checkpoint: str | None = None
     self_checkpoint: str | None = None
     rerun: bool = True
+    chunk: int | None = None
     randomized: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self):
@@ -277,6 +282,8 @@ class CompareConfig:
             raise ValueError("compare.n_random must be >= 1 and compare.duration_s > 0")
         if self.env_rows < 1 or self.self_rows < 1:
             raise ValueError("compare.env_rows and compare.self_rows must be >= 1")
+        if self.chunk is not None and self.chunk < 1:
+            raise ValueError(f"compare.chunk must be null or >= 1, got {self.chunk}")
         if self.distance not in DISTANCES:
             raise ValueError(f"compare.distance must be one of {DISTANCES}, got {self.distance!r}")
         if self.distance != "exact" and not (self.env_checkpoint and self.self_checkpoint):

@@ -1,5 +1,7 @@
 """MJX scene, rollouts and metrics: every controller runs, scan == step loop, bad configs."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -142,21 +144,61 @@ def test_table_names_the_colliding_scenarios():
     assert _which({**m, "collision_free": np.ones(5)}, forced) == "none"
 
 
-def test_replay_reproduces_a_table_rollout_and_names_the_perception_gap():
-    """`replay(cfg, i)` is rollout i of the table's batch (same metrics as `evaluate`), with
-    the distance to the perceived cloud never below the exact one (noise-free surface points);
-    its contact report gives the gap at the first contact."""
+@pytest.fixture(scope="module")
+def table_batch():
+    """A tiny Table I (3 randomised scenarios, 0.5 s, unfiltered): its config, setup,
+    controller and the metrics of one `evaluate` call over all three."""
     from gms_jax.config import CompareConfig
     from gms_jax.sim.compare import controllers, distance_models, setup
     from gms_jax.sim.evaluate import evaluate
-    from gms_jax.sim.replay import Replay, replay
 
     cfg = CompareConfig(methods=["unfiltered"], n_random=3, duration_s=0.5, paper_form=False,
                         rerun=False, points_per_obstacle=16)  # fmt: skip
-    runs, forced = replay(cfg, 2)
     su = setup(cfg)
     ctrl = controllers(cfg, su.scene.robot, distance_models(cfg, su.scene.robot))["unfiltered"]
     batch = evaluate(su.scene, ctrl, su.params, su.randomized, su.keys, su.n_steps, su.rollout)
+    return cfg, su, ctrl, batch
+
+
+def test_chunked_table_equals_one_batch_and_resumes_after_a_stop(table_batch, tmp_path):
+    """Rollouts in chunks (the last one filled up) give the one-batch metrics; Table I saves
+    each finished chunk and a rerun computes only the rest."""
+    from gms_jax.sim.compare import _evaluate_resumable, _MethodCache
+    from gms_jax.sim.evaluate import evaluate
+
+    cfg, su, ctrl, batch = table_batch
+    seen = []
+    chunked = evaluate(su.scene, ctrl, su.params, su.randomized, su.keys, su.n_steps, su.rollout,
+                       chunk=2, on_chunk=lambda m: seen.append(len(m["diverged"])))  # fmt: skip
+    assert seen == [2, 3]
+    for k, v in batch.items():
+        np.testing.assert_allclose(chunked[k], v, rtol=1e-9, err_msg=k)
+    with pytest.raises(ValueError, match="chunk"):
+        evaluate(su.scene, ctrl, su.params, su.randomized, su.keys, su.n_steps, su.rollout,
+                 chunk=0)  # fmt: skip
+    # A run stopped after its first chunk of 2: the rerun computes rollout 2 alone.
+    cfg = dataclasses.replace(cfg, chunk=2)
+    cache = _MethodCache(tmp_path / "methods", cfg)
+    cache.save_partial("unfiltered", {k: v[:2] for k, v in batch.items()})
+    res = _evaluate_resumable(cache, "unfiltered", cfg, su.scene, ctrl, su.params, su.randomized,
+                              su.keys, su.n_steps, su.rollout)  # fmt: skip
+    for k, v in batch.items():
+        np.testing.assert_allclose(res[k], v, rtol=1e-9, err_msg=k)
+    partial = cache.load_partial("unfiltered")
+    assert partial is not None and len(partial["diverged"]) == 3
+    cache.save("unfiltered", {"paper": {}, "d_env": np.zeros(1), "d_self": np.zeros(1),
+                              "tcp": np.zeros(1), "random": res})  # fmt: skip
+    assert cache.load_partial("unfiltered") is None  # the finished method replaces its chunks
+
+
+def test_replay_reproduces_a_table_rollout_and_names_the_perception_gap(table_batch):
+    """`replay(cfg, i)` is rollout i of the table's batch (same metrics as `evaluate`), with
+    the distance to the perceived cloud never below the exact one (noise-free surface points);
+    its contact report gives the gap at the first contact."""
+    from gms_jax.sim.replay import Replay, replay
+
+    cfg, _, _, batch = table_batch
+    runs, forced = replay(cfg, 2)
     r = runs["unfiltered"]
     assert r.d_env.shape == (20, 2) and r.d_cloud.shape == (20, 2) and not forced
     for k, v in r.metrics.items():

@@ -1,6 +1,7 @@
 """Table I (paper, Table I; FACTS 7): every method on the `paper` scenario and on N randomised
 scenarios, from the same run, with 95 % intervals; figures and rerun recordings. Each method's
-results are kept under `methods/` as it finishes; a rerun into the same directory resumes.
+results are kept under `methods/` as it finishes, and the randomised rollouts of the method
+under way chunk by chunk (`CompareConfig.chunk`); a rerun into the same directory resumes.
 
 "Forced contact" (randomised scenarios): a scenario whose TCP targets alone put a hand into an
 obstacle (a target within the obstacle radius + FORCED_MARGIN of its centre at some time) or the
@@ -25,7 +26,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from gms_jax.config import CompareConfig
+from gms_jax.config import CHUNK_CPU, CompareConfig
 from gms_jax.control import Controller, QPParams
 from gms_jax.geometry import ExactCapsuleDistance
 from gms_jax.provenance import atomic_write_bytes, atomic_write_text
@@ -150,7 +151,8 @@ class _MethodCache:
 
     def __init__(self, root: Path, cfg: CompareConfig):
         self.root = root
-        conf = {k: v for k, v in dataclasses.asdict(cfg).items() if k not in ("methods", "rerun")}
+        conf = {k: v for k, v in dataclasses.asdict(cfg).items()
+                if k not in ("methods", "rerun", "chunk")}  # fmt: skip
         if not conf.get("opposed_rows"):
             conf.pop("opposed_rows", None)  # off: directories written before the option resume
         digest = hashlib.sha256(json.dumps(conf, sort_keys=True, default=str).encode()).hexdigest()
@@ -179,6 +181,19 @@ class _MethodCache:
                     "random": {k[len("random/"):]: z[k] for k in z.files
                                if k.startswith("random/")}}  # fmt: skip
 
+    def load_partial(self, method: str) -> dict[str, np.ndarray] | None:
+        """The randomised rollouts finished so far of a method under way (None: none)."""
+        path = self._path(method).with_suffix(".partial.npz")
+        if not path.exists():
+            return None
+        with np.load(path) as z:
+            return {k[len("random/") :]: z[k] for k in z.files if k.startswith("random/")}
+
+    def save_partial(self, method: str, random: dict) -> None:
+        buf = io.BytesIO()
+        np.savez(buf, **{f"random/{k}": v for k, v in random.items()})
+        atomic_write_bytes(self._path(method).with_suffix(".partial.npz"), buf.getvalue())
+
     def save(self, method: str, res: dict) -> None:
         buf = io.BytesIO()
         np.savez(
@@ -190,6 +205,7 @@ class _MethodCache:
             **{f"random/{k}": v for k, v in res["random"].items()},
         )
         atomic_write_bytes(self._path(method), buf.getvalue())
+        self._path(method).with_suffix(".partial.npz").unlink(missing_ok=True)
 
 
 def _collided(m) -> np.ndarray:
@@ -259,6 +275,29 @@ def setup(cfg: CompareConfig) -> Setup:
     )  # fmt: skip
 
 
+def _evaluate_resumable(cache: _MethodCache, method: str, cfg: CompareConfig, scene, ctrl,
+                        params, randomized, keys, n_steps, rcfg) -> dict:  # fmt: skip
+    """`evaluate` of one method in chunks, each saved as it finishes (a stopped run resumes
+    after the last), with a progress bar on a terminal."""
+    from tqdm.auto import tqdm
+
+    chunk = cfg.chunk or (CHUNK_CPU if jax.default_backend() == "cpu" else cfg.n_random)
+    done = cache.load_partial(method)
+    n_done = 0 if done is None else len(next(iter(done.values())))
+    if n_done:
+        log.info("%s: %d of %d randomised rollouts loaded from %s", method, n_done,
+                 cfg.n_random, cache.root)  # fmt: skip
+    with tqdm(total=cfg.n_random, initial=n_done, unit="rollout", desc=method,
+              disable=None) as bar:  # fmt: skip
+
+        def saved(m):
+            cache.save_partial(method, m)
+            bar.update(len(m["diverged"]) - bar.n)
+
+        return evaluate(scene, ctrl, params, randomized, keys, n_steps, rcfg, chunk=chunk,
+                        done=done, on_chunk=saved)  # fmt: skip
+
+
 def run_compare(cfg: CompareConfig, out_dir: Path) -> dict:
     """Runs the comparison and writes its artefacts under out_dir (see module docstring)."""
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -284,7 +323,8 @@ def run_compare(cfg: CompareConfig, out_dir: Path) -> dict:
             if cfg.rerun:
                 _record(out_dir / f"paper_{method}.rrd", robot, rec, paper, method, cfg)
             t1 = time.perf_counter()
-            mr = evaluate(scene, ctrl, params, randomized, keys, n_steps, rcfg)
+            mr = _evaluate_resumable(cache, method, cfg, scene, ctrl, params, randomized, keys,
+                                     n_steps, rcfg)  # fmt: skip
             log.info("[%d/%d] %s: paper scenario %.0f s, %d randomised rollouts %.0f s", i,
                      len(entries), method, t1 - t0, cfg.n_random,
                      time.perf_counter() - t1)  # fmt: skip

@@ -7,6 +7,7 @@ metrics come back to the host as numpy. Diverged rollouts are flagged, never ave
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
@@ -28,12 +29,38 @@ def evaluate(
     keys: jax.Array,
     n_steps: int,
     cfg: RolloutConfig = DEFAULT_ROLLOUT,
+    *,
+    chunk: int | None = None,
+    done: dict[str, np.ndarray] | None = None,
+    on_chunk: Callable[[dict[str, np.ndarray]], None] | None = None,
 ) -> dict[str, np.ndarray]:
-    """Per-rollout metrics (`metrics.summary`) of a batch of scenarios (leading axis B)."""
+    """Per-rollout metrics (`metrics.summary`) of a batch of scenarios (leading axis B).
+
+    Args:
+        chunk: rollouts per compiled call (None: all B at once). The last chunk is filled up
+            with copies of the last scenario, so one shape compiles.
+        done: the metrics of the first rollouts, from an interrupted run; they are not rerun.
+        on_chunk: called with the metrics of every rollout so far after each chunk (progress
+            bars, partial saves).
+    """
     run = jax.jit(
         jax.vmap(lambda s, k: summary(rollout(scene, controller, params, s, k, n_steps, cfg)[1]))
     )
-    return {k: np.asarray(v) for k, v in run(scenarios, keys).items()}
+    n = keys.shape[0]
+    size = n if chunk is None else min(int(chunk), n)
+    if size < 1:
+        raise ValueError(f"chunk must be >= 1, got {chunk}")
+    out = done
+    start = 0 if done is None else len(next(iter(done.values())))
+    for lo in range(start, n, size):
+        idx = np.minimum(np.arange(lo, lo + size), n - 1)
+        part = run(jax.tree.map(lambda x, i=idx: x[i], scenarios), keys[idx])
+        part = {k: np.asarray(v)[: n - lo] for k, v in part.items()}
+        out = part if out is None else {k: np.concatenate([out[k], part[k]]) for k in part}
+        if on_chunk is not None:
+            on_chunk(out)
+    assert out is not None
+    return out
 
 
 def trace(
