@@ -138,20 +138,20 @@ def main():
                                    {"candidates": args.candidates})  # fmt: skip
     every = {"candidates": None, "env_gate": None, "deadline_s": 10.0}
     slsqp = {"qp_solver": "slsqp", "slsqp_maxiter": 2}
+    exact = every | {"net_dtype": "float64"}  # the JAX controller's step
     ours = Controller.from_bundle(args.bundle, **mine)
     variants = {
-        "full": Controller.from_bundle(args.bundle, net_dtype="float64", **every),
+        "full": Controller.from_bundle(args.bundle, **exact),
         "slsqp_paper": Controller.from_bundle(args.bundle, net_dtype="float32", **every, **slsqp),
         "slsqp_same_points": Controller.from_bundle(args.bundle, **mine, **slsqp),
     }
-    exact = {"candidates": None, "env_gate": None, "net_dtype": "float64"}
     alone = {  # each shortcut of ours on its own, against `full`
-        "env_gate": exact | {"env_gate": ours.env_gate},
-        "candidates": exact | {"candidates": ours.candidates},
-        "half_candidates": exact | {"candidates": max(1, (ours.candidates or 2) // 2)},
-        "float32": exact | {"net_dtype": "float32"},
+        "env_gate": {"env_gate": ours.env_gate},
+        "candidates": {"candidates": ours.candidates},
+        "half_candidates": {"candidates": max(1, (ours.candidates or 2) // 2)},
+        "float32": {"net_dtype": "float32"},
     }
-    alone = {name: Controller.from_bundle(args.bundle, deadline_s=10.0, **kw)
+    alone = {name: Controller.from_bundle(args.bundle, **(exact | kw))
              for name, kw in alone.items()}  # fmt: skip
     run = run_loop(ours, paper_scenario(load_dual_arm()), rate_hz=40.0, duration_s=18.0,
                    realtime=False)  # fmt: skip

@@ -168,8 +168,8 @@ class _MethodCache:
             atomic_write_text(stamp, json.dumps({"digest": digest, "config": conf}, indent=2,
                                                 default=str))  # fmt: skip
 
-    def _path(self, method: str) -> Path:
-        return self.root / (re.sub(r"[^A-Za-z0-9_.-]", "_", method) + ".npz")
+    def _path(self, method: str, suffix: str = ".npz") -> Path:
+        return self.root / (re.sub(r"[^A-Za-z0-9_.-]", "_", method) + suffix)
 
     def load(self, method: str) -> dict | None:
         path = self._path(method)
@@ -177,22 +177,20 @@ class _MethodCache:
             return None
         with np.load(path) as z:
             return {"paper": json.loads(str(z["paper"])), "d_env": z["d_env"],
-                    "d_self": z["d_self"], "tcp": z["tcp"],
-                    "random": {k[len("random/"):]: z[k] for k in z.files
-                               if k.startswith("random/")}}  # fmt: skip
+                    "d_self": z["d_self"], "tcp": z["tcp"], "random": _unprefixed(z)}  # fmt: skip
 
     def load_partial(self, method: str) -> dict[str, np.ndarray] | None:
         """The randomised rollouts finished so far of a method under way (None: none)."""
-        path = self._path(method).with_suffix(".partial.npz")
+        path = self._path(method, PARTIAL)
         if not path.exists():
             return None
         with np.load(path) as z:
-            return {k[len("random/") :]: z[k] for k in z.files if k.startswith("random/")}
+            return _unprefixed(z)
 
     def save_partial(self, method: str, random: dict) -> None:
         buf = io.BytesIO()
-        np.savez(buf, **{f"random/{k}": v for k, v in random.items()})
-        atomic_write_bytes(self._path(method).with_suffix(".partial.npz"), buf.getvalue())
+        np.savez(buf, **_prefixed(random))
+        atomic_write_bytes(self._path(method, PARTIAL), buf.getvalue())
 
     def save(self, method: str, res: dict) -> None:
         buf = io.BytesIO()
@@ -202,10 +200,21 @@ class _MethodCache:
             d_env=res["d_env"],
             d_self=res["d_self"],
             tcp=res["tcp"],
-            **{f"random/{k}": v for k, v in res["random"].items()},
+            **_prefixed(res["random"]),
         )
         atomic_write_bytes(self._path(method), buf.getvalue())
-        self._path(method).with_suffix(".partial.npz").unlink(missing_ok=True)
+        self._path(method, PARTIAL).unlink(missing_ok=True)
+
+
+PARTIAL = ".partial.npz"  # a method's finished chunks, until the method is done
+
+
+def _prefixed(random: dict) -> dict:
+    return {f"random/{k}": v for k, v in random.items()}
+
+
+def _unprefixed(z) -> dict[str, np.ndarray]:
+    return {k[len("random/") :]: z[k] for k in z.files if k.startswith("random/")}
 
 
 def _collided(m) -> np.ndarray:
@@ -283,7 +292,7 @@ def _evaluate_resumable(cache: _MethodCache, method: str, cfg: CompareConfig, sc
 
     chunk = cfg.chunk or (CHUNK_CPU if jax.default_backend() == "cpu" else cfg.n_random)
     done = cache.load_partial(method)
-    n_done = 0 if done is None else len(next(iter(done.values())))
+    n_done = 0 if done is None else len(done["diverged"])
     if n_done:
         log.info("%s: %d of %d randomised rollouts loaded from %s", method, n_done,
                  cfg.n_random, cache.root)  # fmt: skip
