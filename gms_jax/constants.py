@@ -34,6 +34,15 @@ CAPSULES = (
     "link6", "link7a", "link7b", "hand_a", "hand_b",
 )  # fmt: skip
 N_CAPSULES = len(CAPSULES)
+# The frame of each capsule, and per frame its first and second capsule (the same one twice
+# for a one-capsule link): a link's distance is min(d[first], d[second]).
+CAPSULE_FRAMES = tuple(
+    LINK_BODIES.index(n[:-1].rstrip("_") if n[-1] in "ab" else n) for n in CAPSULES
+)
+LINK_CAPSULES = (
+    tuple(CAPSULE_FRAMES.index(f) for f in range(N_FRAMES)),
+    tuple(len(CAPSULE_FRAMES) - 1 - CAPSULE_FRAMES[::-1].index(f) for f in range(N_FRAMES)),
+)
 TCP_SITE = "tcp"
 QD_MAX_NUMERIC = "qd_max"
 ACTUATORS = tuple(f"actuator{i}" for i in range(1, N_ARM_JOINTS + 1))

@@ -106,6 +106,11 @@ def test_data_is_deterministic_and_labels_are_exact(robot32, tmp_path):
     b2 = jax.jit(env_batch, static_argnums=2)(jax.random.PRNGKey(4), arm, 2)
     np.testing.assert_array_equal(np.asarray(b1.points), np.asarray(b2.points))
     assert b1.points.shape == (2, 12 * 110, 3) and b1.labels.shape == (2, 12 * 110, 9)
+    # Per-capsule labels (for capsule heads): each link's label is its capsules' minimum.
+    caps = np.asarray(b1.capsule_labels)
+    assert caps.shape == (2, 12 * 110, 12)
+    first, second = C.LINK_CAPSULES
+    np.testing.assert_array_equal(np.minimum(caps[..., first], caps[..., second]), b1.labels)
     inside = np.asarray(b1.labels.min(-1))[:, :25]  # the first 25 points lie inside capsule 0
     assert np.all(inside <= 1e-6)
     s1 = self_batch(jax.random.PRNGKey(1), robot32, 256)
@@ -170,8 +175,10 @@ def test_learned_model_gradients_match_finite_differences(robot, features, tmp_p
 
     arm = robot.arms
     chain = KinematicChain.from_robot(robot)
-    env_net = make_net(NetConfig(kind="env", hidden=(32, 32), features=features), arm.q_min[0],
-                       arm.q_max[0], chain)  # fmt: skip
+    # The kinematic network with capsule heads: each link the minimum of its capsules' heads.
+    env_cfg = NetConfig(kind="env", hidden=(32, 32), features=features,
+                        capsule_heads=features == "kinematic")  # fmt: skip
+    env_net = make_net(env_cfg, arm.q_min[0], arm.q_max[0], chain)
     self_net = make_net(NetConfig(kind="self", hidden=(32, 32), pair_heads=True,
                                   features=features), robot.q_min, robot.q_max, chain)  # fmt: skip
     key = jax.random.PRNGKey(0)
@@ -187,12 +194,18 @@ def test_learned_model_gradients_match_finite_differences(robot, features, tmp_p
     points = jnp.asarray(rng.uniform(-0.5, 0.8, (24, 3)))
     mask = jnp.asarray(rng.uniform(size=24) > 0.2)
     q = jnp.asarray(C.Q_HOME) + 0.1
+    first, second = (list(i) for i in C.LINK_CAPSULES)
     env3 = jax.jit(lambda x: model.env_rows(x, points, mask, 3))  # one compile: FD reuses it
     d, g = jax.jit(model.d_env)(q, points, mask)
     d3, g3 = env3(q)
     np.testing.assert_allclose(d3[:, 0], d, atol=1e-12)
     np.testing.assert_allclose(g3, _fd(lambda x: np.asarray(env3(x)[0]), q), atol=1e-6)
     np.testing.assert_allclose(g, g3[:, 0], atol=1e-12)
+    if env_cfg.capsule_heads:
+        heads = env_net.apply(model.env_params, q[:7], points, per_capsule=True)  # (24, 12)
+        links = env_net.apply(model.env_params, q[:7], points)  # (24, 9)
+        assert heads.shape == (24, 12) and links.shape == (24, 9)
+        np.testing.assert_array_equal(links, jnp.minimum(heads[:, first], heads[:, second]))
     self4 = jax.jit(lambda x: model.self_rows(x, 4))
     ds, gs = jax.jit(model.d_self)(q)
     # Pair heads: the k nearest pairs as rows, ascending, the first being d_self.
@@ -254,6 +267,8 @@ def test_bad_configs_name_the_field():
         NetConfig(hidden=())
     with pytest.raises(ValueError, match=r"net\.pair_heads"):
         NetConfig(kind="env", pair_heads=True)
+    with pytest.raises(ValueError, match=r"net\.capsule_heads"):
+        NetConfig(kind="self", capsule_heads=True)
     with pytest.raises(ValueError, match=r"train\.steps"):
         TrainConfig(steps=0)
     with pytest.raises(ValueError, match=r"train\.lr"):
@@ -274,7 +289,11 @@ def test_evaluation_metrics_on_known_numbers():
 
     a = np.array([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0], [0.0, 0.0]])
     b = np.array([[1.0, 0.0], [1.0, 0.0], [-1.0, -1.0], [1.0, 0.0]])  # cos 1, 0, -1, (none)
-    c = _cosines(a, b, np.array([-0.1, 0.05, 0.1, 0.1]), np.array([2, 0, 2, 1]), n_links=3)
+    crease = np.array([False, True, True, True])  # samples 2, 3 (and 4, no cosine) near one
+    c = _cosines(a, b, np.array([-0.1, 0.05, 0.1, 0.1]), np.array([2, 0, 2, 1]), n_links=3,
+                 crease=crease)  # fmt: skip
+    assert c["grad_cosine_band_crease"] == pytest.approx(-0.5)
+    assert c["grad_cosine_band_crease_share"] == pytest.approx(3.0 / 3.0)  # (1 + 2) of 0 + 1 + 2
     assert c["grad_cosine_band"] == pytest.approx(0.0)
     assert c["grad_cosine_band_median"] == pytest.approx(0.0)
     assert c["grad_cosine_band_outside"] == pytest.approx(-0.5)  # samples 2 and 3 (d >= 0)

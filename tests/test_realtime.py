@@ -35,8 +35,10 @@ N_POINTS = 128
 
 
 def _checkpoint(path, robot, kind, hidden, activation, seed, features="sincos"):
+    # The kinematic env network has capsule heads (each link the minimum of two heads).
     cfg = NetConfig(kind=kind, hidden=hidden, activation=activation, pair_heads=kind == "self",
-                    features=features)  # fmt: skip
+                    features=features,
+                    capsule_heads=kind == "env" and features == "kinematic")  # fmt: skip
     lo, hi = np.asarray(robot.q_min), np.asarray(robot.q_max)
     net = make_net(cfg, lo[:7] if kind == "env" else lo, hi[:7] if kind == "env" else hi,
                    KinematicChain.from_robot(robot))  # fmt: skip
@@ -380,6 +382,29 @@ def test_parity_with_the_jax_controller(request, kind, robot):
     assert max(err64) <= 1e-5 and np.median(err64) <= 1e-12, (max(err64), np.median(err64))
     assert np.mean(np.asarray(err32) <= 1e-5) >= 0.98, sorted(err32)[-10:]
     assert np.mean(agree) >= 0.98, np.mean(agree)
+
+
+def test_env_rows_match_the_jax_model(tmp_path, kin_checkpoints, robot):
+    """The numpy env rows (distance and joint gradient of every link, 9 rows per arm) equal
+    `LearnedDistance.env_rows` in float64, here for a network with capsule heads: a link's row
+    is the minimum of its capsules' heads and its gradient that of the nearer head."""
+    export_bundle(tmp_path / "b", *kin_checkpoints, QPParams.create(), ExportConfig(env_rows=9))
+    model = LearnedDistance.from_checkpoints(robot, *kin_checkpoints)
+    rt = Controller.from_bundle(tmp_path / "b", net_dtype="float64", candidates=None,
+                                env_gate=None)  # fmt: skip
+    assert rt.env_net.link_heads == C.LINK_CAPSULES
+    rows = jax.jit(lambda q, p, m: model.env_rows(q, p, m, 9))
+    rng = np.random.default_rng(5)
+    for _ in range(8):
+        q, _, _, pts = _state(robot, rng)
+        S = rt.chain.frames(q)
+        kept, d_caps = rt._filter(S, pts)
+        d, g = rt._distances(q, kept, rt._link_points(d_caps), S)
+        padded = np.zeros((N_POINTS, 3))
+        padded[: len(kept)] = kept
+        d_j, g_j = rows(jnp.asarray(q), jnp.asarray(padded), jnp.arange(N_POINTS) < len(kept))
+        np.testing.assert_allclose(d[:18], np.asarray(d_j).reshape(-1), rtol=0, atol=1e-9)
+        np.testing.assert_allclose(g[:18], np.asarray(g_j).reshape(18, 14), rtol=0, atol=1e-8)
 
 
 def test_realtime_imports_no_jax(bundle, robot):

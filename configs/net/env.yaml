@@ -5,3 +5,5 @@ activation: silu               # smooth gradients for the QP (relu / leaky_relu 
 features: kinematic            # [x, sin q, cos q] + the point in the 9 link frames by the arm's forward
                                # kinematics (gms_jax/distance/kinematic.py); sincos: the paper's inputs
                                # [x, sin q, cos q] and the point (FACTS 8)
+capsule_heads: false           # true: one head per capsule (12), each link the minimum of its heads
+                               # (follows the crease where a two-capsule link's capsules meet)

@@ -108,6 +108,7 @@ def save_checkpoint(
         },
         "joint_order": joint_order(net.cfg.kind),
         "outputs": output_names(net.cfg),
+        **({"heads": list(C.CAPSULES)} if net.cfg.capsule_heads else {}),
         "units": UNITS,
         "geometry_hash": geometry_hash,
         "git_revision": git_revision(),
@@ -229,7 +230,7 @@ def load_opt_state(path: Path, template):
 
 def output_names(cfg: NetConfig) -> list[str]:
     """The meaning of each network output, in order (the distance is their minimum)."""
-    if cfg.kind == "env":
+    if cfg.kind == "env":  # capsule heads: the heads' minimum per link, still 9 outputs
         return list(C.LINK_BODIES)
     if cfg.pair_heads:
         return [f"d({a}, {b})" for a in C.CAPSULES for b in C.CAPSULES]

@@ -78,11 +78,13 @@ class SelfSampling:
 
 @struct.dataclass
 class EnvBatch:
-    """q (B, 7) [rad]; points (B, P, 3) in the arm's base frame [m]; labels (B, P, 9) [m]."""
+    """q (B, 7) [rad]; points (B, P, 3) in the arm's base frame [m]; labels (B, P, 9) per link
+    and capsule_labels (B, P, 12) per capsule [m]."""
 
     q: jax.Array
     points: jax.Array
     labels: jax.Array
+    capsule_labels: jax.Array
 
 
 @struct.dataclass
@@ -159,8 +161,10 @@ def env_batch(key: jax.Array, arm: ArmModel, n_q: int, s: EnvSampling = EnvSampl
     lo, hi = widened_limits(arm.q_min, arm.q_max, s.widen)
     q = lo + jax.random.uniform(kq, (n_q, 7), lo.dtype) * (hi - lo)
     points = jax.vmap(lambda k, qi: _env_points(k, arm, qi, s))(jax.random.split(kp, n_q), q)
-    labels = jax.vmap(lambda qi, p: link_labels(arm, qi, p))(q, points)
-    return EnvBatch(q=q, points=points, labels=labels)
+    caps = jax.vmap(lambda qi, p: arm_point_distances(arm, qi, p))(q, points)  # (B, 12, P)
+    labels = per_link_min(arm.capsule_frame, caps)
+    return EnvBatch(q=q, points=points, labels=jnp.swapaxes(labels, 1, 2),
+                    capsule_labels=jnp.swapaxes(caps, 1, 2))  # fmt: skip
 
 
 def self_distance(robot: DualArm, q: jax.Array) -> jax.Array:

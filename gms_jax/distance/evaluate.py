@@ -12,7 +12,10 @@ distance, the minimum of the per-link outputs; for `self` the arm-arm minimum):
   mean inside (`grad_cosine_band_inside`, d < 0) and, for `env`, per link nearest the point
   (`grad_cosine_band_by_link`, 9 values, null where a link has no sample): where the smooth
   network cannot follow the exact distance's kinks (the capsule axes, the ties between
-  overlapping capsules of a link);
+  overlapping capsules of a link), and (`env`) its mean near such a tie,
+  `grad_cosine_band_crease`: samples whose nearest link has two capsules whose distances
+  differ by less than CREASE (5 cm), with `grad_cosine_band_crease_share`, their part of the
+  total deficit sum(1 - cosine);
 - false_safe_rate: P(predicted d >= lambda | true d < lambda - 0.01 m): of the truly unsafe
   samples, the fraction the network calls safe (with `false_safe_count` and the denominator);
 - link_mae (env): the per-link outputs' MAE.
@@ -28,14 +31,17 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from gms_jax import constants as C
 from gms_jax.distance.data import link_labels, local_arm, self_distance
 from gms_jax.distance.nets import DistanceMLP, min_distance
+from gms_jax.geometry.oracle import arm_point_distances
 from gms_jax.provenance import atomic_write_text
 from gms_jax.robot.model import DualArm
 
 BAND = 0.2
 LAMBDA = 0.1
 UNSAFE_MARGIN = 0.01
+CREASE = 0.05  # [m] a two-capsule link's capsules within this of each other: near its crease
 
 
 def _summary(pred, true, lam, band) -> dict:
@@ -58,9 +64,10 @@ def _summary(pred, true, lam, band) -> dict:
     }
 
 
-def _cosines(a, b, true, link=None, n_links: int = 9) -> dict:
+def _cosines(a, b, true, link=None, n_links: int = 9, crease=None) -> dict:
     """grad_cosine_band and its breakdown (module docstring) of gradients a, b (S, n) at
-    samples of true distance `true` (S,), nearest link `link` (S,) if given."""
+    samples of true distance `true` (S,), nearest link `link` (S,) and `crease` (S,) bool
+    (near a tie of the nearest link's two capsules) if given."""
     num = np.sum(a * b, -1)
     den = np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1)
     ok = den > 1e-12
@@ -77,6 +84,12 @@ def _cosines(a, b, true, link=None, n_links: int = 9) -> dict:
     if link is not None:
         by_link = [cos[link[ok] == i] for i in range(n_links)]
         out["grad_cosine_band_by_link"] = [mean(c) if c.size else None for c in by_link]
+    if crease is not None:
+        near = crease[ok]
+        out["grad_cosine_band_crease"] = mean(cos[near])
+        out["grad_cosine_band_crease_share"] = float(
+            np.sum(1.0 - cos[near]) / max(np.sum(1.0 - cos), 1e-30)
+        )
     return out
 
 
@@ -110,7 +123,14 @@ def evaluate_env(
 
     g_net, g_true = jax.jit(jax.vmap(grads))(qs.astype(arm.q_min.dtype), ps.astype(arm.q_min.dtype))
     nearest = labels[ci, pi].argmin(-1)
-    out |= _cosines(np.asarray(g_net), np.asarray(g_true), true[pick], nearest, labels.shape[-1])
+    caps = np.asarray(jax.jit(jax.vmap(lambda qi, p: arm_point_distances(arm, qi, p[None])[:, 0]))(
+        qs.astype(arm.q_min.dtype), ps.astype(arm.q_min.dtype)))  # (S, 12)  # fmt: skip
+    first, second = (np.asarray(i) for i in C.LINK_CAPSULES)
+    rows = np.arange(pick.size)
+    gap = np.abs(caps[rows, first[nearest]] - caps[rows, second[nearest]])
+    crease = (first[nearest] != second[nearest]) & (gap < CREASE)
+    out |= _cosines(np.asarray(g_net), np.asarray(g_true), true[pick], nearest, labels.shape[-1],
+                    crease)  # fmt: skip
     out["grad_samples"] = int(pick.size)
     return out, {"true": true, "pred": pred}
 
@@ -196,6 +216,10 @@ def write_evaluation(out_dir: Path, kind: str, metrics: dict, figure: Path | Non
         by_link = " / ".join("-" if c is None else f"{c:.3f}"
                              for c in metrics["grad_cosine_band_by_link"])  # fmt: skip
         rows.append(("gradient cosine in band by nearest link (link0 .. hand)", by_link))
+    if "grad_cosine_band_crease" in metrics:
+        rows.append((f"gradient cosine in band near a two-capsule link's crease (< {CREASE} m)",
+                     f"{metrics['grad_cosine_band_crease']:.4f} (share of the deficit "
+                     f"{100 * metrics['grad_cosine_band_crease_share']:.0f} %)"))  # fmt: skip
     lines = [f"# {kind} network evaluation", "", "| metric | value |", "|---|---|"]
     lines += [f"| {k} | {v} |" for k, v in rows]
     for k, v in (extra or {}).items():

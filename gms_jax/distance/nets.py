@@ -9,6 +9,12 @@ base transform (its geometry hash is in every checkpoint manifest). With `pair_h
 output per (left capsule, right capsule) pair (12 x 12, row-major) whose minimum is d_self: the
 per-pair analogue of the per-link env outputs, each a smoother function of fewer joints than
 the minimum. Consumers take the minimum over the outputs (`min_distance`) for either head.
+With `capsule_heads` (env), one head per capsule (12: links 5, 7 and the hand are two capsules
+each) and the per-link output is the minimum of its link's heads, computed inside the network:
+a link of two capsules has a crease where the two capsules' distances cross (inside the
+robot above all), which one smooth output cannot follow but the minimum of two smooth heads
+can; the network still returns 9 per-link outputs, and `per_capsule=True` gives the heads
+(trained on per-capsule labels).
 
 Joint inputs are normalised by the limits to [-1, 1] (x = 2 (q - lo) / (hi - lo) - 1) and, with
 `features="sincos"`, expanded to [x, sin q, cos q] (FACTS 8). Points enter in metres. With
@@ -54,6 +60,8 @@ class NetConfig:
         features: `raw` (normalised joints), `sincos` ([x, sin q, cos q], FACTS 8) or
             `kinematic` (sincos plus forward-kinematics features, `kinematic.py`).
         pair_heads: `self` only: one output per capsule pair instead of the minimum alone.
+        capsule_heads: `env` only: one head per capsule, each link's output the minimum of
+            its heads (module docstring).
     """
 
     kind: str = "env"
@@ -61,6 +69,7 @@ class NetConfig:
     activation: str = "silu"
     features: str = "sincos"
     pair_heads: bool = False
+    capsule_heads: bool = False
 
     def __post_init__(self):
         if self.kind not in KINDS:
@@ -77,6 +86,8 @@ class NetConfig:
         object.__setattr__(self, "hidden", hidden)
         if self.pair_heads and self.kind != "self":
             raise ValueError("net.pair_heads is for the self network (env has per-link outputs)")
+        if self.capsule_heads and self.kind != "env":
+            raise ValueError("net.capsule_heads is for the env network (self has pair_heads)")
 
     @property
     def n_joints(self) -> int:
@@ -84,9 +95,15 @@ class NetConfig:
 
     @property
     def n_outputs(self) -> int:
+        """Outputs of the network's function (env: one per link)."""
         if self.kind == "env":
             return C.N_FRAMES
         return C.N_CAPSULES**2 if self.pair_heads else 1
+
+    @property
+    def n_heads(self) -> int:
+        """Width of the output layer (`n_outputs` unless `capsule_heads`)."""
+        return C.N_CAPSULES if self.capsule_heads else self.n_outputs
 
     def to_dict(self) -> dict:
         return {**asdict(self), "hidden": list(self.hidden)}
@@ -96,6 +113,12 @@ def min_distance(outputs: jax.Array) -> jax.Array:
     """(..., n_outputs) network outputs -> (...) the distance they stand for (their minimum:
     env over links, self over capsule pairs or the single output)."""
     return outputs.min(axis=-1)
+
+
+def capsule_to_link(heads: jax.Array) -> jax.Array:
+    """(..., 12) per-capsule distances -> (..., 9) per link (the minimum over its capsules)."""
+    first, second = C.LINK_CAPSULES
+    return jnp.minimum(heads[..., list(first)], heads[..., list(second)])
 
 
 def joint_features(q: jax.Array, q_lo: jax.Array, q_hi: jax.Array, features: str) -> jax.Array:
@@ -121,8 +144,13 @@ class DistanceMLP(nn.Module):
     chain: KinematicChain | None = None
 
     @nn.compact
-    def __call__(self, q: jax.Array, point: jax.Array | None = None) -> jax.Array:
-        """q (..., n_joints) [rad], point (..., 3) [m] for `env` -> (..., n_outputs) [m]."""
+    def __call__(
+        self, q: jax.Array, point: jax.Array | None = None, per_capsule: bool = False
+    ) -> jax.Array:
+        """q (..., n_joints) [rad], point (..., 3) [m] for `env` -> (..., n_outputs) [m], or
+        with `per_capsule` (a `capsule_heads` network) the heads (..., 12) [m]."""
+        if per_capsule and not self.cfg.capsule_heads:
+            raise ValueError("per_capsule needs a network with net.capsule_heads")
         lo = jnp.asarray(self.q_lo, q.dtype)
         hi = jnp.asarray(self.q_hi, q.dtype)
         x = joint_features(q, lo, hi, self.cfg.features)
@@ -148,7 +176,8 @@ class DistanceMLP(nn.Module):
         dense = functools.partial(nn.Dense, precision=jax.lax.Precision.DEFAULT)
         for width in self.cfg.hidden:
             x = act(dense(width)(x))
-        return dense(self.cfg.n_outputs)(x)
+        out = dense(self.cfg.n_heads)(x)
+        return out if per_capsule or not self.cfg.capsule_heads else capsule_to_link(out)
 
 
 def make_net(cfg: NetConfig, q_lo, q_hi, chain: KinematicChain | None = None) -> DistanceMLP:

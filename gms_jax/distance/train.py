@@ -1,7 +1,8 @@
 """Training of the distance networks (optax), data generated inside the jitted step.
 
-Loss: L1 on every output (env: each link's distance; self: the minimum, or with pair heads
-each capsule pair's distance plus the L1 of their minimum), weighted by
+Loss: L1 on every output (env: each link's distance, or with capsule heads each capsule's;
+self: the minimum, or with pair heads each capsule pair's distance plus the L1 of their
+minimum), weighted by
 1 + band_weight below `band` (the region the QP acts in); optionally + grad_weight x the L1
 error of the directional derivative along a random joint direction v (one JVP of the network
 and one of the exact geometry per sample: gradient matching at the cost of a forward pass).
@@ -23,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from gms_jax import constants as C
 from gms_jax.distance import data as D
 from gms_jax.distance.checkpoint import load_checkpoint, load_opt_state, save_checkpoint
 from gms_jax.distance.kinematic import KinematicChain
@@ -126,9 +128,15 @@ def make_batch_fn(kind: str, robot: DualArm, cfg: TrainConfig):
 
 def make_loss(net, kind: str, robot: DualArm, cfg: TrainConfig):
     arm = D.local_arm(robot) if kind == "env" else None
+    if arm is not None and net.cfg.capsule_heads and tuple(arm.capsule_frame) != C.CAPSULE_FRAMES:
+        raise ValueError(f"capsule heads assume the capsules of constants.CAPSULES (frames "
+                         f"{C.CAPSULE_FRAMES}); this robot's are {arm.capsule_frame}")  # fmt: skip
 
     def loss(params, batch, key):
-        if kind == "env":
+        if kind == "env" and net.cfg.capsule_heads:
+            pred = net.apply(params, batch.q[:, None, :], batch.points, per_capsule=True)
+            label = batch.capsule_labels  # (B, P, 12)
+        elif kind == "env":
             pred = net.apply(params, batch.q[:, None, :], batch.points)  # (B, P, 9)
             label = batch.labels
         elif net.cfg.pair_heads:

@@ -153,6 +153,10 @@ def mlp_to_onnx(cfg: NetConfig, q_lo, q_hi, weights: dict[str, np.ndarray],
         h = gr.op("Add", gr.op("MatMul", h, w), b)
         if i < n_layers - 1:
             h = _activation(gr, cfg.activation, h)
+    if cfg.capsule_heads:  # each link the minimum of its capsules' heads (nets.capsule_to_link)
+        first, second = C.LINK_CAPSULES
+        h = gr.op("Min", gr.op("Gather", h, _ints(gr, first), axis=1),
+                  gr.op("Gather", h, _ints(gr, second), axis=1))  # fmt: skip
     gr.nodes.append(helper.make_node("Identity", [h], ["d"]))
     inputs = [helper.make_tensor_value_info("q", TensorProto.FLOAT, ["B", n])]
     if cfg.kind == "env":

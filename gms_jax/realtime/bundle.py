@@ -128,7 +128,11 @@ def _network(path: Path, manifest: dict, kind: str) -> NumpyMLP:
     n_extra = {"env": 3 * C.N_FRAMES if features == "kinematic" else 3,
                "self": (2 * C.N_CAPSULES) ** 2 if features == "kinematic" else 0}[kind]  # fmt: skip
     n_in = n_q * (1 if features == "raw" else 3) + n_extra
-    n_out = C.N_FRAMES if kind == "env" else C.N_CAPSULES**2 if arch.get("pair_heads") else 1
+    capsule_heads = kind == "env" and bool(arch.get("capsule_heads", False))
+    if capsule_heads:
+        n_out = C.N_CAPSULES
+    else:
+        n_out = C.N_FRAMES if kind == "env" else C.N_CAPSULES**2 if arch.get("pair_heads") else 1
     widths = [n_in, *arch["hidden"], n_out]
     kernels: list[np.ndarray] = []
     biases: list[np.ndarray] = []
@@ -144,8 +148,13 @@ def _network(path: Path, manifest: dict, kind: str) -> NumpyMLP:
     if len(weights) != 2 * (len(widths) - 1):
         _fail(path, f"{WEIGHTS[kind]}: {len(weights)} tensors, the architecture has "
                     f"{2 * (len(widths) - 1)}")  # fmt: skip
+    frames = tuple(int(f) for f in manifest["robot"]["capsule_frame"])
+    if capsule_heads and frames != C.CAPSULE_FRAMES:
+        _fail(path, f"env network: capsule heads need the capsules {C.CAPSULES} (frames "
+                    f"{C.CAPSULE_FRAMES}), the robot has frames {frames}")  # fmt: skip
     return NumpyMLP(kind=kind, features=norm["features"], activation=arch["activation"],
-                    q_lo=q_lo, q_hi=q_hi, kernels=tuple(kernels), biases=tuple(biases))  # fmt: skip
+                    q_lo=q_lo, q_hi=q_hi, kernels=tuple(kernels), biases=tuple(biases),
+                    link_heads=C.LINK_CAPSULES if capsule_heads else None)  # fmt: skip
 
 
 def read_bundle(path: str | Path) -> Bundle:

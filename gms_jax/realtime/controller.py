@@ -412,6 +412,7 @@ class Controller:
                 extra = np.concatenate([(kept[i] - self.base_pos[arm]) @ self.base_rot[arm]
                                         for arm, i in enumerate(index)])  # fmt: skip
             out, cache = self.env_net.forward(q.reshape(2, 7), extra, owner)
+            out, heads = self.env_net.per_link(out)  # (P, 9); capsule heads: which head
             rows, outs, slots = [], [], []
             start = 0
             for arm, i in enumerate(index):
@@ -425,7 +426,7 @@ class Controller:
                 near = near[np.isfinite(d_link[near])]
                 d[k * arm : k * arm + near.size] = d_link[near]
                 rows.append(start + idx[near])
-                outs.append(near)
+                outs.append(near if heads is None else heads[start + idx[near], near])
                 slots.append((arm, near.size))
                 start += len(i)
             rows_ = np.concatenate(rows)

@@ -77,6 +77,8 @@ class NumpyMLP:
         activation: activation name.
         q_lo, q_hi: (n,) joint normalisation bounds [rad].
         kernels, biases: per Dense layer, (in, out) and (out,).
+        link_heads: an env network with capsule heads: per link, its first and second head
+            (the link's output is their minimum, `per_link`); None: one output per link.
     """
 
     kind: str
@@ -86,6 +88,7 @@ class NumpyMLP:
     q_hi: np.ndarray
     kernels: tuple[np.ndarray, ...]
     biases: tuple[np.ndarray, ...]
+    link_heads: tuple[tuple[int, ...], tuple[int, ...]] | None = None
 
     @property
     def n_joints(self) -> int:
@@ -169,6 +172,16 @@ class NumpyMLP:
             h = _act(self.activation, pre)
         q_rows = q if owner is None else q[owner]
         return h @ self.kernels[-1] + self.biases[-1], (q_rows, pres)
+
+    def per_link(self, out: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """Env outputs (P, n_outputs) -> per-link distances (P, 9) and, for capsule heads, the
+        head (P, 9) each comes from (the output index `input_grad` takes; None otherwise)."""
+        if self.link_heads is None:
+            return out, None
+        first, second = (np.asarray(i) for i in self.link_heads)
+        a, b = out[:, first], out[:, second]
+        from_second = b < a
+        return np.where(from_second, b, a), np.where(from_second, second, first)
 
     def input_grad(self, cache, rows: np.ndarray, outputs: np.ndarray):
         """For each j, d output[rows[j], outputs[j]] w.r.t. the row's own joints through the
