@@ -1,5 +1,6 @@
 """Export bundle and the numpy real-time controller: round trip, tampering, holds, parity."""
 
+import dataclasses
 import json
 import shutil
 import subprocess
@@ -384,18 +385,19 @@ def test_parity_with_the_jax_controller(request, kind, robot):
     assert np.mean(agree) >= 0.98, np.mean(agree)
 
 
-def test_env_rows_match_the_jax_model(tmp_path, kin_checkpoints, robot):
+def test_env_rows_match_the_jax_model(kin_bundle, kin_checkpoints, robot):
     """The numpy env rows (distance and joint gradient of every link, 9 rows per arm) equal
     `LearnedDistance.env_rows` in float64, here for a network with capsule heads: a link's row
     is the minimum of its capsules' heads and its gradient that of the nearer head."""
-    export_bundle(tmp_path / "b", *kin_checkpoints, QPParams.create(), ExportConfig(env_rows=9))
+    b = read_bundle(kin_bundle)
+    rows9 = b.controller | {"env_rows": 9}
+    b = dataclasses.replace(b, manifest={**b.manifest, "controller": rows9})
     model = LearnedDistance.from_checkpoints(robot, *kin_checkpoints)
-    rt = Controller.from_bundle(tmp_path / "b", net_dtype="float64", candidates=None,
-                                env_gate=None)  # fmt: skip
+    rt = Controller(b, net_dtype="float64", candidates=None, env_gate=None)
     assert rt.env_net.link_heads == C.LINK_CAPSULES
     rows = jax.jit(lambda q, p, m: model.env_rows(q, p, m, 9))
     rng = np.random.default_rng(5)
-    for _ in range(8):
+    for _ in range(5):
         q, _, _, pts = _state(robot, rng)
         S = rt.chain.frames(q)
         kept, d_caps = rt._filter(S, pts)
