@@ -129,10 +129,10 @@ def _network(path: Path, manifest: dict, kind: str) -> NumpyMLP:
                "self": (2 * C.N_CAPSULES) ** 2 if features == "kinematic" else 0}[kind]  # fmt: skip
     n_in = n_q * (1 if features == "raw" else 3) + n_extra
     capsule_heads = kind == "env" and bool(arch.get("capsule_heads", False))
-    if capsule_heads:
-        n_out = C.N_CAPSULES
+    if kind == "env":
+        n_out = C.N_CAPSULES if capsule_heads else C.N_FRAMES
     else:
-        n_out = C.N_FRAMES if kind == "env" else C.N_CAPSULES**2 if arch.get("pair_heads") else 1
+        n_out = C.N_CAPSULES**2 if arch.get("pair_heads") else 1
     widths = [n_in, *arch["hidden"], n_out]
     kernels: list[np.ndarray] = []
     biases: list[np.ndarray] = []

@@ -173,12 +173,19 @@ class NumpyMLP:
         q_rows = q if owner is None else q[owner]
         return h @ self.kernels[-1] + self.biases[-1], (q_rows, pres)
 
+    @functools.cached_property
+    def _link_heads(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """`link_heads` as index arrays, built once (not on every step)."""
+        if self.link_heads is None:
+            return None
+        return np.asarray(self.link_heads[0]), np.asarray(self.link_heads[1])
+
     def per_link(self, out: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         """Env outputs (P, n_outputs) -> per-link distances (P, 9) and, for capsule heads, the
         head (P, 9) each comes from (the output index `input_grad` takes; None otherwise)."""
-        if self.link_heads is None:
+        if self._link_heads is None:
             return out, None
-        first, second = (np.asarray(i) for i in self.link_heads)
+        first, second = self._link_heads
         a, b = out[:, first], out[:, second]
         from_second = b < a
         return np.where(from_second, b, a), np.where(from_second, second, first)
