@@ -15,11 +15,14 @@ walls of the room, outside the arms' vicinity). Per N, over the replayed steps:
 - `slsqp_same_points`: SLSQP as above on our points (candidates, gate): the solver alone;
 latency p50 / p99 / max [us] over `--rounds` replays of each variant taken in turn (so that
 the machine's slow spells fall on all alike), the mean time per stage, `ratio_vs_slsqp` =
-slsqp_paper p50 / ours p50 (`ratio_vs_slsqp_same_points` beside it), and the effect of the
-shortcuts on dq against `full`: all of ours together (`shortcuts_*`) and each alone
-(`shortcut_effects`: the gate, the candidates, half as many candidates, float32), as the
-largest |ddq| and the shares of steps where it exceeds 1e-6 and 1e-4 rad. Pinned to one core
-with one BLAS thread. Prints one JSON object and writes results/bench_realtime.json.
+slsqp_paper p50 / ours p50 (`ratio_vs_slsqp_same_points` beside it), the same latencies and
+ratio over only the steps where the filter keeps points (`obstacle_near`: an obstacle in the
+arms' vicinity, so the env network and its rows run; on the others the step is IK, filter,
+d_self and the QP), and the effect of the shortcuts on dq against `full`: all of ours
+together (`shortcuts_*`) and each alone (`shortcut_effects`: the gate, the candidates, half as
+many candidates, float32), as the largest |ddq| and the shares of steps where it exceeds 1e-6
+and 1e-4 rad. Pinned to one core with one BLAS thread. Prints one JSON object and writes
+results/bench_realtime.json.
 """
 
 import os
@@ -83,24 +86,28 @@ def clouds_for(rt: Controller, states, n: int, seed: int) -> list[np.ndarray]:
 
 
 def replay(rt: Controller, states, clouds):
-    """Steps through the states; latency [us], dq per step, stage means [us]."""
+    """Steps through the states; latency [us], dq per step, stage means [us], and per step
+    whether the filter kept points (an obstacle in the arms' vicinity)."""
     rt.reset()
-    lat, dqs, stages = [], [], {}
+    lat, dqs, stages, near = [], [], {}, []
     for q, pose, cloud in zip(states["q"], states["poses"], clouds, strict=True):
         dq, info = rt.step(q, cloud, pose)
         lat.append(info.latency_s * 1e6)
         dqs.append(dq)
+        near.append(info.n_kept > 0)
         for name, v in info.stages_s.items():
             stages[name] = stages.get(name, 0.0) + v * 1e6 / len(clouds)
-    return np.asarray(lat), np.asarray(dqs), {k: round(v, 1) for k, v in stages.items()}
+    stages = {k: round(v, 1) for k, v in stages.items()}
+    return np.asarray(lat), np.asarray(dqs), stages, np.asarray(near)
 
 
 def rounds(controllers: dict[str, Controller], states, clouds, n: int):
     """`replay` of each controller in turn, n rounds: the latencies of all rounds, dq and
-    stage means of the first."""
+    stage means of the first, and the vicinity flags of all rounds."""
     runs = [{name: replay(rt, states, clouds) for name, rt in controllers.items()}
             for _ in range(n)]  # fmt: skip
-    return {name: (np.concatenate([r[name][0] for r in runs]), *runs[0][name][1:])
+    return {name: (np.concatenate([r[name][0] for r in runs]), *runs[0][name][1:3],
+                   np.concatenate([r[name][3] for r in runs]))
             for name in controllers}  # fmt: skip
 
 
@@ -181,19 +188,27 @@ def main():
         gc.collect()
         gc.freeze()  # as the real-time loop: the collector never scans JAX's objects mid-step
         runs = rounds({"ours": ours, **variants}, states, clouds, args.rounds)
-        lat, dq, stages = runs.pop("ours")
+        lat, dq, stages, near = runs.pop("ours")
         ref = runs["full"][1]
         together = dq_effect(dq, ref)
         effects = {
             name: dq_effect(replay(rt, states, clouds)[1], ref) for name, rt in alone.items()
         }
         p50 = {name: np.percentile(r[0], 50) for name, r in runs.items()}
+        paper_lat = runs["slsqp_paper"][0]
+        vicinity = {  # the steps where the filter keeps points (the same states for both)
+            "share_of_steps": float(near.mean()), "ours": stats(lat[near]),
+            "slsqp_paper": stats(paper_lat[near]),
+            "ratio_vs_slsqp": float(np.percentile(paper_lat[near], 50)
+                                    / np.percentile(lat[near], 50)),
+        } if near.any() else {"share_of_steps": 0.0}  # fmt: skip
         result["points"][str(n)] = {
             "ours": stats(lat), **{name: stats(r[0]) for name, r in runs.items()},
             "ratio_vs_slsqp": float(p50["slsqp_paper"] / np.percentile(lat, 50)),
             "ratio_vs_slsqp_same_points": float(p50["slsqp_same_points"]
                                                 / np.percentile(lat, 50)),
             "stages_mean_us": stages,
+            "obstacle_near": vicinity,
             "stages_mean_us_slsqp_paper": runs["slsqp_paper"][2],
             **{f"shortcuts_{k}": v for k, v in together.items()},
             "shortcut_effects": effects,
