@@ -290,8 +290,18 @@ def test_evaluation_metrics_on_known_numbers():
     a = np.array([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0], [0.0, 0.0]])
     b = np.array([[1.0, 0.0], [1.0, 0.0], [-1.0, -1.0], [1.0, 0.0]])  # cos 1, 0, -1, (none)
     crease = np.array([False, True, True, True])  # samples 2, 3 (and 4, no cosine) near one
+    switch = np.array([True, False, True, False])  # the network's nearest is another part
     c = _cosines(a, b, np.array([-0.1, 0.05, 0.1, 0.1]), np.array([2, 0, 2, 1]), n_links=3,
-                 crease=crease)  # fmt: skip
+                 crease=crease, switch=switch)  # fmt: skip
+    assert c["grad_cosine_band_switch"] == pytest.approx(0.0)  # samples 1 and 3: cos 1, -1
+    assert c["grad_switch_rate"] == pytest.approx(2.0 / 3.0)
+    assert c["grad_cosine_band_switch_share"] == pytest.approx(2.0 / 3.0)  # 0 + 2 of 3
+    bins = {(b["lo"], b["hi"]): b for b in c["grad_cosine_band_by_distance"]}
+    assert [b["samples"] for b in c["grad_cosine_band_by_distance"]] == [1, 0, 1, 1]
+    deep, below, above = bins[(-np.inf, -0.02)], bins[(0.0, 0.1)], bins[(0.1, 0.2)]
+    assert (deep["cosine"], deep["deficit_share"]) == (pytest.approx(1.0), pytest.approx(0.0))
+    assert (below["cosine"], below["deficit_share"]) == (pytest.approx(0.0), pytest.approx(1 / 3))
+    assert (above["cosine"], above["deficit_share"]) == (pytest.approx(-1.0), pytest.approx(2 / 3))
     assert c["grad_cosine_band_crease"] == pytest.approx(-0.5)
     assert c["grad_cosine_band_crease_share"] == pytest.approx(3.0 / 3.0)  # (1 + 2) of 0 + 1 + 2
     assert c["grad_cosine_band"] == pytest.approx(0.0)

@@ -15,7 +15,13 @@ distance, the minimum of the per-link outputs; for `self` the arm-arm minimum):
   overlapping capsules of a link), and (`env`) its mean near such a tie,
   `grad_cosine_band_crease`: samples whose nearest link has two capsules whose distances
   differ by less than CREASE (5 cm), with `grad_cosine_band_crease_share`, their part of the
-  total deficit sum(1 - cosine);
+  total deficit sum(1 - cosine); `grad_cosine_band_by_distance`: per true-distance bin of
+  COSINE_BINS (deep inside, just inside, below lambda, lambda to band: the QP's rows act in
+  the last two) the samples, mean cosine and share of the deficit; `grad_cosine_band_switch`:
+  the mean over the samples where the network's smallest output is not the exact nearest one
+  (env: another link; a pair-head self network: another capsule pair), the gradient then
+  following the wrong part, with `grad_switch_rate` (their share of the samples) and
+  `grad_cosine_band_switch_share` (of the deficit);
 - false_safe_rate: P(predicted d >= lambda | true d < lambda - 0.01 m): of the truly unsafe
   samples, the fraction the network calls safe (with `false_safe_count` and the denominator);
 - link_mae (env): the per-link outputs' MAE.
@@ -23,6 +29,7 @@ distance, the minimum of the per-link outputs; for `self` the arm-arm minimum):
 
 from __future__ import annotations
 
+import itertools
 import json
 from pathlib import Path
 from typing import cast
@@ -34,7 +41,7 @@ import numpy as np
 from gms_jax import constants as C
 from gms_jax.distance.data import link_labels, local_arm, self_distance
 from gms_jax.distance.nets import DistanceMLP, min_distance
-from gms_jax.geometry.oracle import arm_point_distances
+from gms_jax.geometry.oracle import arm_point_distances, self_distance_matrix
 from gms_jax.provenance import atomic_write_text
 from gms_jax.robot.model import DualArm
 
@@ -42,6 +49,7 @@ BAND = 0.2
 LAMBDA = 0.1
 UNSAFE_MARGIN = 0.01
 CREASE = 0.05  # [m] a two-capsule link's capsules within this of each other: near its crease
+COSINE_BINS = (-np.inf, -0.02, 0.0, LAMBDA, BAND)  # [m] edges of grad_cosine_band_by_distance
 
 
 def _summary(pred, true, lam, band) -> dict:
@@ -64,10 +72,11 @@ def _summary(pred, true, lam, band) -> dict:
     }
 
 
-def _cosines(a, b, true, link=None, n_links: int = 9, crease=None) -> dict:
+def _cosines(a, b, true, link=None, n_links: int = 9, crease=None, switch=None) -> dict:
     """grad_cosine_band and its breakdown (module docstring) of gradients a, b (S, n) at
-    samples of true distance `true` (S,), nearest link `link` (S,) and `crease` (S,) bool
-    (near a tie of the nearest link's two capsules) if given."""
+    samples of true distance `true` (S,), nearest link `link` (S,), `crease` (S,) bool (near
+    a tie of the nearest link's two capsules) and `switch` (S,) bool (the network's smallest
+    output is not the exact nearest) if given."""
     num = np.sum(a * b, -1)
     den = np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1)
     ok = den > 1e-12
@@ -76,6 +85,12 @@ def _cosines(a, b, true, link=None, n_links: int = 9, crease=None) -> dict:
 
     def mean(x):
         return float(np.mean(x)) if x.size else float("nan")
+
+    deficit = 1.0 - cos
+    total = max(float(np.sum(deficit)), 1e-30)
+
+    def share(m):
+        return float(np.sum(deficit[m]) / total)
 
     out = {"grad_cosine_band": mean(cos),
            "grad_cosine_band_median": float(np.median(cos)) if cos.size else float("nan"),
@@ -87,9 +102,19 @@ def _cosines(a, b, true, link=None, n_links: int = 9, crease=None) -> dict:
     if crease is not None:
         near = crease[ok]
         out["grad_cosine_band_crease"] = mean(cos[near])
-        out["grad_cosine_band_crease_share"] = float(
-            np.sum(1.0 - cos[near]) / max(np.sum(1.0 - cos), 1e-30)
-        )
+        out["grad_cosine_band_crease_share"] = share(near)
+    if switch is not None:
+        other = switch[ok]
+        out["grad_cosine_band_switch"] = mean(cos[other])
+        out["grad_switch_rate"] = float(np.mean(other)) if other.size else float("nan")
+        out["grad_cosine_band_switch_share"] = share(other)
+    d = true[ok]
+    out["grad_cosine_band_by_distance"] = [
+        {"lo": float(lo), "hi": float(hi), "samples": int(m.sum()), "cosine": mean(cos[m]),
+         "deficit_share": share(m)}
+        for lo, hi in itertools.pairwise(COSINE_BINS)
+        for m in [(d >= lo) & (d < hi)]
+    ]  # fmt: skip
     return out
 
 
@@ -129,8 +154,9 @@ def evaluate_env(
     rows = np.arange(pick.size)
     gap = np.abs(caps[rows, first[nearest]] - caps[rows, second[nearest]])
     crease = (first[nearest] != second[nearest]) & (gap < CREASE)
+    switch = pred_links[ci, pi].argmin(-1) != nearest
     out |= _cosines(np.asarray(g_net), np.asarray(g_true), true[pick], nearest, labels.shape[-1],
-                    crease)  # fmt: skip
+                    crease, switch)  # fmt: skip
     out["grad_samples"] = int(pick.size)
     return out, {"true": true, "pred": pred}
 
@@ -153,7 +179,12 @@ def evaluate_self(
     qs = jnp.asarray(q[pick]).astype(robot.dtype)
     g_net = jax.vmap(jax.grad(lambda x: d_self(params, x)))(qs)
     g_true = jax.vmap(jax.grad(lambda x: self_distance(robot, x)))(qs)
-    out |= _cosines(np.asarray(g_net), np.asarray(g_true), true[pick])
+    switch = None
+    if net.cfg.n_outputs > 1:  # pair heads: one output per capsule pair, as the labels' order
+        heads = np.asarray(jax.vmap(lambda x: net.apply(params, x))(qs)).reshape(pick.size, -1)
+        pairs = np.asarray(jax.vmap(lambda x: self_distance_matrix(robot, x).reshape(-1))(qs))
+        switch = heads.argmin(-1) != pairs.argmin(-1)
+    out |= _cosines(np.asarray(g_net), np.asarray(g_true), true[pick], switch=switch)
     out["grad_samples"] = int(pick.size)
     return out, {"true": true, "pred": pred}
 
@@ -220,6 +251,18 @@ def write_evaluation(out_dir: Path, kind: str, metrics: dict, figure: Path | Non
         rows.append((f"gradient cosine in band near a two-capsule link's crease (< {CREASE} m)",
                      f"{metrics['grad_cosine_band_crease']:.4f} (share of the deficit "
                      f"{100 * metrics['grad_cosine_band_crease_share']:.0f} %)"))  # fmt: skip
+    if "grad_cosine_band_switch" in metrics:
+        switch = (
+            f"{metrics['grad_cosine_band_switch']:.4f} "
+            f"({100 * metrics['grad_switch_rate']:.1f} % of samples, "
+            f"{100 * metrics['grad_cosine_band_switch_share']:.0f} % of the deficit)"
+        )
+        rows.append(("gradient cosine in band where the network's nearest part is another",
+                     switch))  # fmt: skip
+    for b in metrics.get("grad_cosine_band_by_distance", []):
+        rows.append((f"gradient cosine, true d in [{b['lo']:g}, {b['hi']:g}) m",
+                     f"{b['cosine']:.4f} ({b['samples']} samples, "
+                     f"{100 * b['deficit_share']:.0f} % of the deficit)"))  # fmt: skip
     lines = [f"# {kind} network evaluation", "", "| metric | value |", "|---|---|"]
     lines += [f"| {k} | {v} |" for k, v in rows]
     for k, v in (extra or {}).items():
