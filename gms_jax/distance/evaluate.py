@@ -177,13 +177,17 @@ def evaluate_self(
     pick = np.random.default_rng(0).choice(flat, size=min(max_grad_samples, flat.size),
                                            replace=False)  # fmt: skip
     qs = jnp.asarray(q[pick]).astype(robot.dtype)
-    g_net = jax.vmap(jax.grad(lambda x: d_self(params, x)))(qs)
+
+    def d_and_heads(x):
+        heads = cast(jax.Array, net.apply(params, x))
+        return min_distance(heads), heads
+
+    g_net, heads = jax.vmap(jax.grad(d_and_heads, has_aux=True))(qs)
     g_true = jax.vmap(jax.grad(lambda x: self_distance(robot, x)))(qs)
     switch = None
     if net.cfg.n_outputs > 1:  # pair heads: one output per capsule pair, as the labels' order
-        heads = np.asarray(jax.vmap(lambda x: net.apply(params, x))(qs)).reshape(pick.size, -1)
         pairs = np.asarray(jax.vmap(lambda x: self_distance_matrix(robot, x).reshape(-1))(qs))
-        switch = heads.argmin(-1) != pairs.argmin(-1)
+        switch = np.asarray(heads).reshape(pick.size, -1).argmin(-1) != pairs.argmin(-1)
     out |= _cosines(np.asarray(g_net), np.asarray(g_true), true[pick], switch=switch)
     out["grad_samples"] = int(pick.size)
     return out, {"true": true, "pred": pred}
