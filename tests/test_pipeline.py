@@ -54,6 +54,7 @@ def test_pipeline_runs_end_to_end(tmp_path, monkeypatch):
     results = run_pipeline(cfg, tmp_path)
     assert all(r.ok for r in results), [r.checks for r in results]
     summary = json.loads((tmp_path / "summary.json").read_text())
+    assert all(stage["wall_s"] > 0 for stage in summary["stages"].values())
     geometry = summary["stages"]["robot and exact geometry"]["metrics"]
     assert geometry["fk_parity_vs_mujoco_m"] < 1e-5
     assert geometry["start_d_self_m"] > 0.3  # the arms start ~0.4 m apart (link4 - link6)

@@ -42,9 +42,10 @@ def run_pipeline(cfg: PipelineConfig, out_dir: Path) -> list[StageResult]:
         t0 = time.perf_counter()
         with console.status(f"[{i}/{len(STAGES)}] {name} ..."):
             res = stage(cfg, out_dir)
+        res.wall_s = time.perf_counter() - t0
         results.append(res)
         mark = "[green]ok[/green]" if res.ok else "[red]FAILED[/red]"
-        console.print(f"[{i}/{len(STAGES)}] {res.name}: {mark} ({time.perf_counter() - t0:.1f} s)")
+        console.print(f"[{i}/{len(STAGES)}] {res.name}: {mark} ({res.wall_s:.1f} s)")
         for claim, ok in res.checks.items():
             if not ok:
                 console.print(f"    [red]x[/red] {claim}")
