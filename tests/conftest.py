@@ -3,8 +3,15 @@
 import os
 
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
+# The suite's main cost is XLA compiling on 2 cores: at backend optimisation level 0 it compiles
+# ~25 % faster (the whole suite 845 -> 627 s on this 2-core CPU) and computes the same numbers
+# to float rounding (the tests' tolerances hold at both levels). Users' runs keep XLA's default;
+# XLA_FLAGS naming another level takes precedence.
+OPT_LEVEL_FLAG = "--xla_backend_optimization_level=0"
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {OPT_LEVEL_FLAG}".strip()
 
-import jax
+import jax  # noqa: E402
 
 # The parity tests need float64; float32 paths are tested with explicit dtypes.
 jax.config.update("jax_enable_x64", True)

@@ -153,8 +153,8 @@ def test_two_fake_devices_give_the_same_rows(full, tmp_path):
     )
     import json
 
-    env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2",
-           "JAX_PLATFORMS": "cpu"}  # fmt: skip
+    flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2"
+    env = {**os.environ, "XLA_FLAGS": flags.strip(), "JAX_PLATFORMS": "cpu"}  # conftest's too
     subprocess.run([sys.executable, "-c", code, json.dumps(SPEC), str(tmp_path / "two")],
                    check=True, env=env, timeout=900)  # fmt: skip
     manifest = json.loads((tmp_path / "two" / "manifest.json").read_text())
