@@ -18,7 +18,7 @@ filter:
   recover_within: 10
 distance:
   hidden: [64, 64]
-  features: kinematic # forward-kinematics features (README); sincos: the paper's inputs
+  features: kinematic # forward-kinematics features (docs/results.md); sincos: the paper's inputs
   steps: 600
   env_batch: 4
   self_batch: 1024

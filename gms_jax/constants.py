@@ -93,6 +93,6 @@ R_CAP = 0.25  # [m] vicinity capsule radius of the paper's point filter (FACTS 5
 # capsule pairs. 4 env rows, not 3: with 3, two capsules tied for third swapped in and out of
 # the rows from one infeasible step to the next and the step chattered between escaping each,
 # so the arm stopped escaping (Table I scenario 758 of 1,000, 9 mm inside a sphere; 1,000 of
-# 1,000 collision-free with 4 rows; README, Table I).
+# 1,000 collision-free with 4 rows; docs/results.md, Table I).
 ENV_ROWS = 4
 SELF_ROWS = 4

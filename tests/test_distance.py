@@ -46,7 +46,7 @@ def trained(robot32, tmp_path_factory):
 
 def test_tiny_training_reduces_validation_error(trained):
     """300 steps of a 2 x 32 network. Measured: self 0.158 -> 0.094 m, env 0.319 -> 0.188 m
-    validation MAE (the full models need GPU-scale data; see README)."""
+    validation MAE (the full models need GPU-scale data; see docs/results.md)."""
     limits = {"self": 0.11, "env": 0.25}
     for kind, (_, record, _, _) in trained.items():
         initial, final = record["history"][0], record["final"]

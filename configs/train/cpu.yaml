@@ -1,5 +1,5 @@
 # @package _global_
-# CPU default: a small network in a few minutes (accuracy stated in README).
+# CPU default: a small network in a few minutes (accuracy stated in docs/results.md).
 net:
   hidden: [128, 128, 128]
 train:

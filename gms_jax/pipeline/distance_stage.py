@@ -43,5 +43,5 @@ def run(cfg: PipelineConfig, out_dir: Path) -> StageResult:
         checks[f"{kind} checkpoint reloads with a matching manifest and hashes"] = True
         figures.append(path / "error_vs_distance.png")
     rows.append(("note", "CPU-sized: `python experiments/train_distance.py train=gpu` trains the "
-                         "full 4 x 256 models (README)"))  # fmt: skip
+                         "full 4 x 256 models (docs/results.md)"))  # fmt: skip
     return StageResult("Learned distances (train + evaluate)", metrics, rows, figures, checks)
