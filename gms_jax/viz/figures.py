@@ -106,7 +106,9 @@ def distance_figure(path: Path, traces: dict, dt: float,
         ax.axhline(thr, color="k", ls="--", lw=1)
         ax.axhline(0.0, color="tab:red", lw=1)
         ax.set(
-            xlabel="time [s]", ylabel=f"min {name} [m] (exact)", title=f"{name}; shaded: < {thr} m"
+            xlabel="time [s]",
+            ylabel=f"min {name} [m] (exact)",
+            title=f"{name}; shaded: < {float(thr):.3g} m",
         )
     axes[0].legend(fontsize=8)
     fig.tight_layout()
