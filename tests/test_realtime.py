@@ -29,7 +29,7 @@ from gms_jax.realtime import (
     read_bundle,
 )
 from gms_jax.realtime.mlp import NumpyMLP
-from gms_jax.robot import geometry_hash, tcp_pose
+from gms_jax.robot import geometry_hash, jacobian, rotation_error, tcp_pose
 from gms_jax.robot.ik import ik_dls
 
 N_POINTS = 128
@@ -216,6 +216,35 @@ def _tampered(bundle, tmp_path, edit):
     return dst
 
 
+def test_numpy_kinematics_match_jax(bundle, robot):
+    """The real-time chain's TCP poses, Jacobians and rotation errors (angles up to pi, both
+    of its branches) against the JAX kinematics in float64."""
+    from scipy.spatial.transform import Rotation
+
+    from gms_jax.realtime.kinematics import rotation_error as np_rotation_error
+
+    chain = Controller.from_bundle(bundle).chain
+    rng = np.random.default_rng(5)
+    for _ in range(8):
+        q = rng.uniform(chain.q_min, chain.q_max)
+        S = chain.frames(q)
+        tcp = chain.tcp_pose(S)
+        pos, rot = tcp_pose(robot, jnp.asarray(q))
+        np.testing.assert_allclose(tcp[:, :3, 3], pos, atol=1e-12)
+        np.testing.assert_allclose(tcp[:, :3, :3], rot, atol=1e-12)
+        np.testing.assert_allclose(chain.tcp_jacobian(S, tcp), jacobian(robot, jnp.asarray(q)),
+                                   atol=1e-12)  # fmt: skip
+    axes = Rotation.random(64, random_state=1).as_rotvec()
+    axes /= np.linalg.norm(axes, axis=1, keepdims=True)
+    angles = np.concatenate([np.linspace(0.0, np.pi, 60), [1e-12, 0.5 * np.pi, np.pi, np.pi]])
+    r = Rotation.random(64, random_state=2).as_matrix()
+    target = Rotation.from_rotvec(axes * angles[:, None]).as_matrix() @ r
+    ours = np.concatenate([np_rotation_error(target[i : i + 2], r[i : i + 2])
+                           for i in range(0, 64, 2)])  # fmt: skip
+    np.testing.assert_allclose(ours, jax.vmap(rotation_error)(target, r), atol=1e-9)
+    np.testing.assert_allclose(np.linalg.norm(ours, axis=1), angles, atol=1e-7)
+
+
 def test_tampered_bundles_are_refused(bundle, tmp_path):
     def flip_weights(d):
         raw = bytearray((d / "env.safetensors").read_bytes())
@@ -339,6 +368,35 @@ def test_env_gate_skips_far_links(bundle, robot):
     assert resolve_env_gate(ExportConfig(env_gate=0.25), Unevaluated()) == 0.25
 
 
+def test_self_gate_drops_only_far_arm_arm_rows(bundle, robot):
+    """The auto self gate is the largest d_self at which a log row can bind in one step
+    (d ln(d / mu) = 28 m x 0.01 rad); rows at or above a gate come back as +inf without a
+    backward pass, the rest as without it, and dq is unchanged (the test networks' rows lie
+    near 0.3 m, so each state's gate is set between its rows)."""
+    gated = Controller.from_bundle(bundle, deadline_s=10.0)
+    full = Controller.from_bundle(bundle, self_gate=None, deadline_s=10.0)
+    d = gated.self_gate
+    assert d is not None and 0.25 < d < 0.3
+    np.testing.assert_allclose(d * np.log(d / 0.1), 28.0 * 0.01, rtol=1e-9)
+    rng = np.random.default_rng(11)
+    for _ in range(20):
+        q, tp, tr, pts = _state(robot, rng)
+        full.reset()
+        dq_full, info_full = full.step(q, pts, (tp, tr))
+        rows = info_full.d[8:]
+        gated.self_gate = float(np.median(rows))
+        far = rows >= gated.self_gate
+        assert far.any() and not far.all()
+        gated.reset()
+        dq, info = gated.step(q, pts, (tp, tr))
+        assert np.all(np.isinf(info.d[8:][far]))
+        np.testing.assert_array_equal(info.d[8:][~far], rows[~far])
+        np.testing.assert_allclose(dq, dq_full, rtol=0, atol=1e-9)
+    for bad in (-1.0, "never"):
+        with pytest.raises(ValueError, match="self_gate"):
+            Controller.from_bundle(bundle, self_gate=bad)
+
+
 @BUNDLES
 def test_parity_with_the_jax_controller(request, kind, robot):
     """1,000 random states, 4 env rows per arm and 4 arm-arm rows of a pair-head self network:
@@ -369,7 +427,7 @@ def test_parity_with_the_jax_controller(request, kind, robot):
     q, tp, tr, pts = states
     dq_jax, status_jax = (np.asarray(x) for x in jax.jit(jax.vmap(jstep))(q, pts, tp, tr))
     # A generous deadline: a loaded CI machine must not turn a slow step into a hold here.
-    exact = {"candidates": None, "env_gate": None, "deadline_s": 10.0}
+    exact = {"candidates": None, "env_gate": None, "self_gate": None, "deadline_s": 10.0}
     rt64 = Controller.from_bundle(bundle, net_dtype="float64", **exact)
     rt32 = Controller.from_bundle(bundle, net_dtype="float32", **exact)
     err64, err32, agree = [], [], []
@@ -393,7 +451,7 @@ def test_env_rows_match_the_jax_model(kin_bundle, kin_checkpoints, robot):
     rows9 = b.controller | {"env_rows": 9}
     b = dataclasses.replace(b, manifest={**b.manifest, "controller": rows9})
     model = LearnedDistance.from_checkpoints(robot, *kin_checkpoints)
-    rt = Controller(b, net_dtype="float64", candidates=None, env_gate=None)
+    rt = Controller(b, net_dtype="float64", candidates=None, env_gate=None, self_gate=None)
     assert rt.env_net.link_heads == C.LINK_CAPSULES
     rows = jax.jit(lambda q, p, m: model.env_rows(q, p, m, 9))
     rng = np.random.default_rng(5)

@@ -11,12 +11,13 @@ whole pipeline of `gms_jax.sim.rollout`'s control step for one robot:
     gradients from the networks (numpy forward and backward);
  5. the QP of paper Eq. 4-5 solved by the dual Newton method of `gms_jax.control.solver`.
 
-With `candidates=None, env_gate=None, net_dtype="float64"` these are the JAX controller's
-numbers (`gms_jax.control.Controller` with a `LearnedDistance`) to ~1e-9 rad
-(tests/test_realtime.py). The bundle's defaults are faster: the env network runs only for links
-within `env_gate` of the cloud (0.2 m + the network's held-out max error) and only on the
-`candidates` (8) points nearest each such link by the exact capsule distance, in float32
-(bench_realtime.py measures the effect on dq).
+With `candidates=None, env_gate=None, self_gate=None, net_dtype="float64"` these are the JAX
+controller's numbers (`gms_jax.control.Controller` with a `LearnedDistance`) to ~1e-9 rad
+(tests/test_realtime.py). The defaults are faster: the env network runs only for links within
+`env_gate` of the cloud (0.2 m + the network's held-out max error) and only on the
+`candidates` (8) points nearest each such link by the exact capsule distance, in float32; the
+arm-arm rows from `self_gate` up (0.28 m with the paper's parameters), which cannot bind in
+one step, skip their backward pass (bench_realtime.py measures the effect on dq).
 
 `step` never raises: invalid input (NaN, wrong shape), stale input, a missed deadline or an
 internal error return the hold command dq = 0 with a status (`STATUS_NAMES`).
@@ -24,6 +25,7 @@ internal error return the hold command dq = 0 with a status (`STATUS_NAMES`).
 
 from __future__ import annotations
 
+import functools
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -43,6 +45,7 @@ SOLVED, INFEASIBLE, MAX_ITER, INVALID_INPUT = (
     qp.INVALID_INPUT,
 )
 DEADLINE_MISSED, STALE_INPUT, INTERNAL_ERROR = 4, 5, 6
+SELF_GATE_GRAD_BOUND = 28.0  # [m] bound on |grad d_self|_1 for `Controller._self_gate`
 STATUS_NAMES = ("solved", "infeasible", "max_iter", "invalid_input", "deadline_missed",
                 "stale_input", "internal_error")  # fmt: skip
 HOLDS = (INVALID_INPUT, DEADLINE_MISSED, STALE_INPUT, INTERNAL_ERROR)
@@ -115,7 +118,7 @@ def _targets(targets) -> tuple[np.ndarray, np.ndarray]:
     if pos.shape != (2, 3) or rot.shape != (2, 3, 3):
         raise _Hold(INVALID_INPUT, f"targets must be (2, 3) and (2, 3, 3), got {pos.shape} "
                                    f"and {rot.shape}")  # fmt: skip
-    if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(rot))):
+    if not (np.isfinite(pos).all() and np.isfinite(rot).all()):
         raise _Hold(INVALID_INPUT, "targets are not finite")
     return pos, rot
 
@@ -133,6 +136,10 @@ class Controller:
             no env row and cost no network evaluation (`_link_points`); None: every link (with
             candidates=None, exactly the JAX controller); `bundle` (default): the bundle's
             `controller.env_gate` (None for bundles written before it).
+        self_gate: arm-arm rows whose network distance is at or above this [m] are dropped
+            before their backward pass (`_self_gate`: no such row can bind); `auto`
+            (default): the bound for the bundle's method and parameters; None: every row
+            (with the other shortcuts off, exactly the JAX controller).
         deadline_s: a step slower than this returns the hold command (default: the bundle's
             control period).
         max_age_s: an observation older than this (by its `stamp`) is stale.
@@ -148,7 +155,7 @@ class Controller:
     """
 
     def __init__(self, bundle: Bundle, *, candidates: int | str | None = "bundle",
-                 env_gate: float | str | None = "bundle",
+                 env_gate: float | str | None = "bundle", self_gate: float | str | None = "auto",
                  deadline_s: float | None = None, max_age_s: float | None = None,
                  params: dict | None = None, net_dtype: str = "bundle",
                  qp_solver: str = "dual_newton", slsqp_maxiter: int = 2):  # fmt: skip
@@ -187,6 +194,11 @@ class Controller:
         if env_gate is not None and not (isinstance(env_gate, int | float) and env_gate > 0):
             raise ValueError(f"env_gate must be None or > 0 [m], got {env_gate!r}")
         self.env_gate = None if env_gate is None else float(env_gate)
+        if self_gate == "auto":
+            self_gate = self._self_gate()
+        if self_gate is not None and not (isinstance(self_gate, int | float) and self_gate > 0):
+            raise ValueError(f"self_gate must be 'auto', None or > 0 [m], got {self_gate!r}")
+        self.self_gate = None if self_gate is None else float(self_gate)
         if qp_solver not in ("dual_newton", "slsqp"):
             raise ValueError(f"qp_solver must be dual_newton or slsqp, got {qp_solver!r}")
         self.qp_solver, self.slsqp_maxiter = qp_solver, int(slsqp_maxiter)
@@ -254,13 +266,13 @@ class Controller:
         if info.hold:
             self._y[:] = 0.0
         q_arr = np.asarray(q, np.float64) if np.shape(q) == (14,) else None
-        if q_arr is not None and np.all(np.isfinite(q_arr)):
+        if q_arr is not None and np.isfinite(q_arr).all():
             self._q_cmd = q_arr + dq
         return dq, info
 
     def _step(self, q, points, targets, stamp, info: StepInfo, t0: float) -> np.ndarray:
         q = _array(q, "q")
-        if q.shape != (14,) or not np.all(np.isfinite(q)):
+        if q.shape != (14,) or not np.isfinite(q).all():
             raise _Hold(INVALID_INPUT, f"q must be 14 finite joint angles, got shape {q.shape}")
         if stamp is not None and self.max_age_s is not None:
             age = time.monotonic() - stamp
@@ -295,7 +307,7 @@ class Controller:
         _, jac, err = pose_error(self.chain, S, target_pos, target_rot)
         p = self.p
         dq_task = damped_pinv_apply(jac, float(p["pinv_damping"]), p["task_gain"] * err)
-        dq_task = np.clip(dq_task.reshape(-1), -p["task_clip"], p["task_clip"])
+        dq_task = np.minimum(np.maximum(dq_task.reshape(-1), -p["task_clip"]), p["task_clip"])
         h = p["alpha"] + p["beta"] + 2.0 * p["q_diag"]
         g = -p["alpha"] * dq_task + p["beta"] * (q - q_de)
         lo = np.maximum(self.chain.q_min - q, p["dq_min"])
@@ -317,8 +329,8 @@ class Controller:
                                       y_init=sol.y)  # fmt: skip
                 iterations += sol.iterations
         stages["qp"] = clock() - t
-        if not (np.all(np.isfinite(grad)) and np.all(np.isfinite(dq_task))
-                and np.all(np.isfinite(q_de)) and not np.any(np.isnan(d))):  # fmt: skip
+        if not (np.isfinite(grad).all() and np.isfinite(dq_task).all()
+                and np.isfinite(q_de).all() and not np.isnan(d).any()):  # fmt: skip
             raise _Hold(INVALID_INPUT, "non-finite distance gradient or task term")
         info.status, info.iterations = sol.status, iterations
         info.kkt_residual, info.max_violation = sol.kkt_residual, sol.max_violation
@@ -389,7 +401,12 @@ class Controller:
             per_link[np.arange(rows.size), j] = np.inf
         picked = np.stack(picked, 1) if rows.size else np.zeros((0, 1), int)
         left = rows < 9
-        return [np.unique(picked[left]), np.unique(picked[~left])], links
+        index = []
+        for side in (left, ~left):  # the sorted union of the side's picks
+            mark = np.zeros(n, bool)
+            mark[picked[side]] = True
+            index.append(np.flatnonzero(mark))
+        return index, links
 
     def _distances(self, q, kept, selection, S=None):
         """Row distances (R,) and gradients (R, 14) in row order (env left, env right, self)
@@ -440,10 +457,10 @@ class Controller:
         if self.self_net.kinematic:
             x, x_cache = self.features.self_(*self._capsules(S))
             d[2 * k :], grad[2 * k :] = self.self_net.smallest(
-                q, ks, x, lambda g_x: self.features.self_grad(S, x_cache, g_x)
+                q, ks, x, lambda g_x: self.features.self_grad(S, x_cache, g_x), self.self_gate
             )
         else:
-            d[2 * k :], grad[2 * k :] = self.self_net.smallest(q, ks)
+            d[2 * k :], grad[2 * k :] = self.self_net.smallest(q, ks, gate=self.self_gate)
         return d, grad
 
     def _slsqp(self, h, g, A, b, lo, hi, on, q, kept, selection) -> qp.QPResult:
@@ -453,7 +470,7 @@ class Controller:
         from scipy.optimize import minimize
 
         if self.method == "log_barrier_qp":
-            threshold = self._thresholds()[on]
+            threshold = self._thresholds[on]
             cache: dict[bytes, tuple[np.ndarray, np.ndarray]] = {}
 
             def rows(x):
@@ -479,8 +496,42 @@ class Controller:
         status = SOLVED if res.success else MAX_ITER
         return qp.QPResult(x, np.zeros_like(b), status, int(res.nit), np.nan, viol)
 
+    def _self_gate(self) -> float | None:
+        """The distance [m] from which no arm-arm row can bind in one step.
+
+        A row's change over the step is grad d . dq, at most G |dq|_inf with G = |grad d|_1:
+        each of the 14 joints moves the witness points by at most its lever arm (< 1 m on
+        the FR3), so G < 14 m for the exact distance; taken twice that for the network's
+        gradient error (SELF_GATE_GRAD_BOUND). A log row (ln(d / mu) + grad d . dq / d >= 0)
+        can bind only while d ln(d / mu) <= G |dq|_inf, the paper's form (ln(d / mu) +
+        grad d . dq >= 0) while ln(d / mu) <= G |dq|_inf, a CBF row (grad d . dq >=
+        -k (d - mu)) while k (d - mu) <= G |dq|_inf: the gate is the largest such d (0.276 m
+        with the paper's mu = 0.1 m and 0.01 rad per step, log rows). None when a row is
+        switched off by an activation distance below the gate anyway (nothing to save)."""
+        p = self.p
+        step = float(np.max(np.maximum(np.abs(p["dq_min"]), np.abs(p["dq_max"]))))
+        mu, reach = float(p["mu_self"]), SELF_GATE_GRAD_BOUND * step
+        if self.method == "cbf_qp":
+            gate = mu + reach / float(p["cbf_k"])
+        elif self.barrier == "paper":
+            gate = mu * np.exp(reach)
+        else:  # d ln(d / mu) = reach, increasing in d >= mu: bisection
+            lo, hi = mu, mu + reach + 1.0
+            for _ in range(60):
+                mid = 0.5 * (lo + hi)
+                lo, hi = (mid, hi) if mid * np.log(mid / mu) < reach else (lo, mid)
+            gate = hi
+        return None if gate >= float(p["activation_self"]) else float(gate)
+
+    @functools.cached_property
     def _thresholds(self) -> np.ndarray:
+        """(R,) lambda on the env rows, mu on the arm-arm rows."""
         return self._per_row(self.p["lambda_env"], self.p["mu_self"])
+
+    @functools.cached_property
+    def _activations(self) -> np.ndarray:
+        """(R,) the distances below which a row is switched on."""
+        return self._per_row(self.p["activation_env"], self.p["activation_self"])
 
     def _per_row(self, env, self_) -> np.ndarray:
         """(R,) row-order vector: `env` on the env rows, `self_` on the arm-arm rows."""
@@ -489,8 +540,7 @@ class Controller:
     def _rows(self, d, grad):
         """Rows (A, b, on) of the method, as `control.problem.barrier_rows` / `cbf_rows`."""
         p = self.p
-        threshold = self._thresholds()
-        activation = self._per_row(p["activation_env"], p["activation_self"])
+        threshold, activation = self._thresholds, self._activations
         finite = np.isfinite(d)
         on = finite & (d < activation)
         if self.method == "cbf_qp":

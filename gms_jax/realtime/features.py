@@ -30,8 +30,8 @@ class KinematicFeatures:
     def __init__(self, frame_in_joint: np.ndarray, cap_frame: np.ndarray):
         self.frame_in_joint = frame_in_joint
         frames = np.concatenate([cap_frame, cap_frame])  # keypoints: a of all, then b
-        # Joint j moves keypoint l iff l's frame comes after it: (24, 7, 1).
-        self.keypoint_moves = (frames[:, None] > np.arange(N_ARM)[None])[..., None]
+        # Joint j moves keypoint l iff l's frame comes after it: (7, 24).
+        self.moved_by = (frames[None, :] > np.arange(N_ARM)[:, None]).astype(np.float64)
 
     @staticmethod
     def _hinges(S: np.ndarray, arm) -> tuple[np.ndarray, np.ndarray]:
@@ -75,15 +75,29 @@ class KinematicFeatures:
         return dist.reshape(-1), (kp, dist)
 
     def self_grad(self, S: np.ndarray, cache, g: np.ndarray) -> np.ndarray:
-        """(k, 14): gradients (k, 576) w.r.t. the keypoint distances -> w.r.t. q."""
+        """(k, 14): gradients (k, 576) w.r.t. the keypoint distances -> w.r.t. q.
+
+        With f_l the force on keypoint l (over the other arm's keypoints r, the sum of
+        w_lr (k_l - k_r), w = g / distance), joint j's gradient is the sum over the keypoints
+        it moves of f_l . (z_j x (k_l - a_j)) = <f_l [k_l, 1]^T, [[z_j]_x, -z_j x a_j]>: the
+        3 x 4 outer products summed per joint by one (7, 24) product, then one contraction
+        with each joint's 3 x 4 hinge matrix (no 24 x 7 keypoint Jacobians)."""
         kp, dist = cache
+        kph = np.concatenate([kp, np.ones((2, kp.shape[1], 1))], axis=-1)  # (2, 24, 4)
         w = g.reshape(-1, *dist.shape) / dist  # (k, 24 left, 24 right)
-        # Force on each keypoint: sum over the other arm's of w (k_l - k_r), as matrix products.
-        force = (w.sum(2)[..., None] * kp[0] - w @ kp[1],
-                 w.sum(1)[..., None] * kp[1] - w.transpose(0, 2, 1) @ kp[0])  # fmt: skip
-        # Keypoint Jacobians d k_l / d q_j = z_j x (k_l - a_j) (2, 24, 7, 3), both arms at once.
-        z, a = self._hinges(S, slice(None))
-        jac = cross(z[:, None], kp[:, :, None] - a[:, None]) * self.keypoint_moves
-        k = g.shape[0]
-        return np.concatenate([force[arm].reshape(k, -1) @ jac[arm].transpose(0, 2, 1).reshape(
-            -1, N_ARM) for arm in (0, 1)], axis=1)  # fmt: skip
+        # [sum_r w_lr k_r, sum_r w_lr] by one product per arm
+        sums = np.stack([w @ kph[1], w.transpose(0, 2, 1) @ kph[0]])  # (2, k, 24, 4)
+        force = sums[..., 3:] * kp[:, None] - sums[..., :3]  # (2, k, 24, 3)
+        outer = force[..., :, None] * kph[:, None, :, None, :]  # (2, k, 24, 3, 4)
+        per_joint = self.moved_by @ outer.reshape(*force.shape[:3], 12)  # (2, k, 7, 12)
+        z, a = self._hinges(S, slice(None))  # (2, 7, 3)
+        skew = (z @ _SKEW).reshape(2, N_ARM, 3, 3)  # [z]_x: [z]_x v = z x v
+        hinge = np.concatenate([skew, -(skew @ a[..., None])], axis=-1)  # (2, 7, 3, 4)
+        grad = (per_joint * hinge.reshape(2, 1, N_ARM, 12)).sum(-1)  # (2, k, 7)
+        return grad.transpose(1, 0, 2).reshape(g.shape[0], 2 * N_ARM)
+
+
+# z @ _SKEW = [z]_x flattened (row-major): [z]_x[x, y] = sum_i eps_{x i y} z_i
+_SKEW = np.zeros((3, 9))
+for _x, _i, _y in ((0, 1, 2), (1, 2, 0), (2, 0, 1)):
+    _SKEW[_i, 3 * _x + _y], _SKEW[_i, 3 * _y + _x] = 1.0, -1.0

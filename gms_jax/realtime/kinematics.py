@@ -14,9 +14,12 @@ coordinates. Frame 0 is link0 and frame 8 the hand (no joint: U = I, no anchor).
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
+
+from gms_jax.realtime.linalg import solve
 
 N_ARM = 7
 N_FRAMES = 9
@@ -24,11 +27,17 @@ HAND = 8
 
 
 def cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """a x b over the last axis (3), broadcast: np.cross without its axis bookkeeping (~5x
-    faster on the small arrays of a step)."""
-    ax, ay, az = a[..., 0], a[..., 1], a[..., 2]
-    bx, by, bz = b[..., 0], b[..., 1], b[..., 2]
-    return np.stack([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx], axis=-1)
+    """a x b over the last axis (3), broadcast: four gathers of the cyclic components and
+    three products (np.cross's axis bookkeeping costs ~3x more on the small arrays of a
+    step)."""
+    return a[..., _NEXT] * b[..., _PREV] - a[..., _PREV] * b[..., _NEXT]
+
+
+_NEXT, _PREV = np.array([1, 2, 0]), np.array([2, 0, 1])
+# (a b^T).reshape(9) @ _LEVI_CIVITA = a x b: one product for the TCP Jacobian's 7 columns
+_LEVI_CIVITA = np.zeros((9, 3))
+for _i in range(3):
+    _LEVI_CIVITA[3 * _NEXT[_i] + _PREV[_i], _i], _LEVI_CIVITA[3 * _PREV[_i] + _NEXT[_i], _i] = 1, -1
 
 
 def _homogeneous(rot: np.ndarray, pos: np.ndarray) -> np.ndarray:
@@ -73,6 +82,26 @@ class ArmChain:
     tcp: np.ndarray
     q_min: np.ndarray
     q_max: np.ndarray
+    # What `frames` fills in: [base, base C_1, C_2 .. C_8] (2, 9, 4, 4) (S_0 folded into the
+    # first factor), and columns 0, 1 of C_i and of C_i Rz(pi / 2) (2, 7, 4, 2), so that
+    # C_i Rz(t)[:, :2] = cols cos t + cols_turned sin t.
+    _template: np.ndarray = dataclasses.field(init=False, repr=False, compare=False)
+    _cols: np.ndarray = dataclasses.field(init=False, repr=False, compare=False)
+    _cols_turned: np.ndarray = dataclasses.field(init=False, repr=False, compare=False)
+    _q_ref: np.ndarray = dataclasses.field(init=False, repr=False, compare=False)
+
+    def __post_init__(self):
+        first = self.base[:, None] @ self.links[:, :1]
+        template = np.concatenate([self.base[:, None], first, self.links[:, 1:]], axis=1)
+        cols = template[:, 1 : N_ARM + 1, :, :2]
+        turned = np.stack([cols[..., 1], -cols[..., 0]], axis=-1)
+        for name, value in (
+            ("_template", template),
+            ("_cols", np.ascontiguousarray(cols)),
+            ("_cols_turned", turned),
+            ("_q_ref", self.q_ref.reshape(-1)),
+        ):
+            object.__setattr__(self, name, value)
 
     @classmethod
     def from_arrays(cls, r: dict[str, np.ndarray]) -> ArmChain:
@@ -96,19 +125,17 @@ class ArmChain:
         """Joint frames S (2, 9, 4, 4) world <- joint frame i at q (14,) [rad].
 
         The chain S_i = S_0 M_1 ... M_i (M_i = C_i Rz(q_i), M_8 = C_8) as a prefix product
-        in 4 batched steps (Hillis-Steele: P_i <- P_{i-d} P_i for d = 1, 2, 4, 8), not 8
-        sequential ones."""
-        theta = q.reshape(2, N_ARM) - self.q_ref
-        c, s = np.cos(theta)[..., None], np.sin(theta)[..., None]
-        C = self.links
-        P = np.empty((2, N_FRAMES, 4, 4))
-        P[:, 0] = self.base
-        P[:, 1:] = C
+        of [S_0 M_1, M_2, .., M_8] in 3 batched steps (Hillis-Steele: P_i <- P_{i-d} P_i for
+        d = 1, 2, 4), not 7 sequential ones."""
+        theta = q - self._q_ref
+        c = np.cos(theta).reshape(2, N_ARM, 1, 1)
+        s = np.sin(theta).reshape(2, N_ARM, 1, 1)
+        P = self._template.copy()
         # C_i Rz(theta): only columns 0 and 1 change.
-        P[:, 1 : N_ARM + 1, :, 0] = C[:, :N_ARM, :, 0] * c + C[:, :N_ARM, :, 1] * s
-        P[:, 1 : N_ARM + 1, :, 1] = C[:, :N_ARM, :, 1] * c - C[:, :N_ARM, :, 0] * s
-        for d in (1, 2, 4, 8):
-            P[:, d:] = P[:, :-d] @ P[:, d:]
+        P[:, 1 : N_ARM + 1, :, :2] = self._cols * c + self._cols_turned * s
+        R = P[:, 1:]
+        for d in (1, 2, 4):
+            R[:, d:] = R[:, :-d] @ R[:, d:]
         return P
 
     def tcp_pose(self, S: np.ndarray) -> np.ndarray:
@@ -116,13 +143,15 @@ class ArmChain:
         return S[:, HAND] @ self.tcp
 
     def tcp_jacobian(self, S: np.ndarray, tcp: np.ndarray) -> np.ndarray:
-        """Geometric TCP Jacobians (2, 6, 7): rows [linear; angular], as `arm_jacobian`."""
-        axes = S[:, 1 : N_ARM + 1, :3, 2]  # (2, 7, 3)
-        r = tcp[:, None, :3, 3] - S[:, 1 : N_ARM + 1, :3, 3]
-        jac = np.empty((2, 6, N_ARM))
-        jac[:, :3] = cross(axes, r).transpose(0, 2, 1)
-        jac[:, 3:] = axes.transpose(0, 2, 1)
-        return jac
+        """Geometric TCP Jacobians (2, 6, 7): rows [linear; angular], as `arm_jacobian`
+        (a transposed view of (2, 7, 6) rows [z_j x (p - a_j), z_j])."""
+        hinge = S[:, 1 : N_ARM + 1, :3, 2:]  # (2, 7, 3, 2): axis z_j, anchor a_j
+        z = hinge[..., 0]
+        outer = z[..., :, None] * (tcp[:, None, :3, 3] - hinge[..., 1])[..., None, :]
+        jac = np.empty((2, N_ARM, 6))
+        jac[..., :3] = outer.reshape(2, N_ARM, 9) @ _LEVI_CIVITA
+        jac[..., 3:] = z
+        return jac.transpose(0, 2, 1)
 
     def vicinity_segments(self, S: np.ndarray, tcp: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Segments between adjacent joint centres (base, 7 anchors, TCP): a, b (2, 8, 3)."""
@@ -131,31 +160,38 @@ class ArmChain:
 
 
 def rotation_error(r_target: np.ndarray, r: np.ndarray) -> np.ndarray:
-    """Axis-angle vectors (2, 3) of r_target r^T, per arm (as `robot.spatial.rotation_error`)."""
+    """Axis-angle vectors (2, 3) of r_target r^T, per arm (as `robot.spatial.rotation_error`:
+    the skew part's axis, or past pi/2 the symmetric part's)."""
     e = r_target @ r.transpose(0, 2, 1)
-    vee = 0.5 * (e[:, _VEE_A, _VEE_B] - e[:, _VEE_B, _VEE_A])
-    s = np.sqrt(np.einsum("ax,ax->a", vee, vee))
-    c = np.minimum(np.maximum(0.5 * (np.einsum("aii->a", e) - 1.0), -1.0), 1.0)
+    vt = e.reshape(2, 9) @ _VEE_TRACE  # [vee(E - E^T) / 2, trace E]
+    vee = vt[:, :3]
+    s = np.sqrt((vee * vee).sum(axis=1))
+    c = np.minimum(np.maximum(0.5 * (vt[:, 3] - 1.0), -1.0), 1.0)
     angle = np.arctan2(s, c)
-    small = s > 1e-9
-    out = vee * np.where(small, angle / np.where(small, s, 1.0), 1.0)[:, None]
-    if (c < 0).any():  # past pi/2: the axis from the symmetric part
-        for a in np.flatnonzero(c < 0):
+    # angle / s -> 1 as s -> 0 (for s = 0, vee = 0 and the product is 0 either way).
+    out = vee * (angle / np.maximum(s, _TINY))[:, None]
+    for a in (0, 1):
+        if c[a] < 0:  # past pi/2: the axis from the symmetric part
             outer = 0.5 * (e[a] + e[a].T) - c[a] * np.eye(3)
             i = int(np.argmax(np.diag(outer)))
-            col = outer[:, i] / np.sqrt(max(outer[i, i] * (1.0 - c[a]), np.finfo(float).tiny))
+            col = outer[:, i] / np.sqrt(max(outer[i, i] * (1.0 - c[a]), _TINY))
             out[a] = angle[a] * (-col if col @ vee[a] < 0 else col)
     return out
 
 
-_VEE_A, _VEE_B = np.array([2, 0, 1]), np.array([1, 2, 0])  # vee(E - E^T) / 2 index pairs
+# e.reshape(9) @ _VEE_TRACE = [(e21 - e12) / 2, (e02 - e20) / 2, (e10 - e01) / 2, trace e]
+_VEE_TRACE = np.zeros((9, 4))
+for _col, (_plus, _minus) in enumerate(((7, 5), (2, 6), (3, 1))):
+    _VEE_TRACE[_plus, _col], _VEE_TRACE[_minus, _col] = 0.5, -0.5
+_VEE_TRACE[[0, 4, 8], 3] = 1.0
+_TINY = np.finfo(float).tiny
 
 
 def damped_pinv_apply(jac: np.ndarray, damping: float, v: np.ndarray) -> np.ndarray:
     """J^T (J J^T + damping^2 I)^-1 v for stacked (2, 6, 7) J and (2, 6) v -> (2, 7)."""
     gram = jac @ jac.transpose(0, 2, 1)
     gram += damping**2 * _EYE6
-    return (np.linalg.solve(gram, v[..., None]).transpose(0, 2, 1) @ jac)[:, 0]
+    return (solve(gram, v[..., None]).transpose(0, 2, 1) @ jac)[:, 0]
 
 
 _EYE6 = np.eye(6)
@@ -176,12 +212,14 @@ def ik_dls(chain: ArmChain, q_init, target_pos, target_rot, *, iters, damping, s
     """Damped-least-squares IK of both TCPs, as `gms_jax.robot.ik.ik_dls`; returns q (14,)."""
     lo, hi = chain.q_min, chain.q_max
     q = np.minimum(np.maximum(q_init, lo), hi)
+    weighted = rot_weight != 1.0
     w = np.array([1.0, 1.0, 1.0, rot_weight, rot_weight, rot_weight])
-    wj = w[:, None]
-    tiny = np.finfo(float).tiny
     for _ in range(iters):
         _, jac, err = pose_error(chain, chain.frames(q), target_pos, target_rot)
-        dq = damped_pinv_apply(wj * jac, damping, w * err)
-        dq *= np.minimum(1.0, step_clip / np.maximum(np.abs(dq).max(-1, keepdims=True), tiny))
+        if weighted:
+            jac, err = w[:, None] * jac, w * err
+        dq = damped_pinv_apply(jac, damping, err)
+        # dq * min(1, step_clip / max|dq|) per arm (1 for dq = 0)
+        dq *= step_clip / np.maximum(np.abs(dq).max(axis=1, keepdims=True), step_clip)
         q = np.minimum(np.maximum(q + dq.reshape(-1), lo), hi)
     return q

@@ -19,6 +19,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -26,45 +27,60 @@ _SQRT_2_OVER_PI = np.sqrt(2.0 / np.pi)
 
 
 def _sigmoid(x):
-    return 0.5 * (1.0 + np.tanh(0.5 * x))
+    """1 / (1 + exp(-x)) in x's dtype, in place on one buffer: ~30 % faster than the tanh form
+    in float32, whose tanh is ~1.5x exp here; exp's argument is capped at 80 (no overflow
+    warning in float32, and sigmoid(-80) ~ 2e-35 is 0 to float32's resolution of the output)."""
+    s = np.negative(x)
+    np.minimum(s, 80.0, out=s)
+    np.exp(s, out=s)
+    s += 1.0
+    return np.reciprocal(s, out=s)
 
 
-def _act(name: str, x: np.ndarray) -> np.ndarray:
-    """Activation (flax.linen's definitions)."""
+def _act(name: str, x: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    """Activation (flax.linen's definitions) at x, and the transcendental part that
+    `_act_grad` reuses (silu, softplus: the sigmoid; tanh, gelu: the tanh; else None), so the
+    backward pass evaluates no transcendental function (~2-3 ns per float32 element here)."""
     if name == "silu":
-        return x * _sigmoid(x)
+        s = _sigmoid(x)
+        return x * s, s
     if name == "relu":
-        return np.maximum(x, 0.0)
+        return np.maximum(x, 0.0), None
     if name == "leaky_relu":
-        return np.where(x >= 0, x, 0.01 * x)
+        return np.where(x >= 0, x, 0.01 * x), None
     if name == "tanh":
-        return np.tanh(x)
+        t = np.tanh(x)
+        return t, t
     if name == "softplus":
-        return np.logaddexp(x, 0.0)
+        return np.logaddexp(x, 0.0), _sigmoid(x)
     if name == "gelu":  # the tanh approximation (flax's default)
-        return 0.5 * x * (1.0 + np.tanh(_SQRT_2_OVER_PI * (x + 0.044715 * x**3)))
+        t = np.tanh(_SQRT_2_OVER_PI * (x + 0.044715 * x**3))
+        return 0.5 * x * (1.0 + t), t
     raise ValueError(f"unknown activation {name!r}")
 
 
-def _act_grad(name: str, x: np.ndarray) -> np.ndarray:
-    """Derivative of `_act` at x."""
+def _act_grad(name: str, x: np.ndarray, aux: Any) -> np.ndarray:
+    """Derivative of `_act` at x, from its `aux` there."""
     if name == "silu":
-        s = _sigmoid(x)
-        return s * (1.0 + x * (1.0 - s))
+        return aux * (1.0 + x * (1.0 - aux))
     if name == "relu":
         return (x > 0).astype(x.dtype)
     if name == "leaky_relu":
         return np.where(x >= 0, 1.0, 0.01)
     if name == "tanh":
-        t = np.tanh(x)
-        return 1.0 - t * t
+        return 1.0 - aux * aux
     if name == "softplus":
-        return _sigmoid(x)
+        return aux
     if name == "gelu":
-        t = np.tanh(_SQRT_2_OVER_PI * (x + 0.044715 * x**3))
         du = _SQRT_2_OVER_PI * (1.0 + 3 * 0.044715 * x * x)
-        return 0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * du
+        return 0.5 * (1.0 + aux) + 0.5 * x * (1.0 - aux * aux) * du
     raise ValueError(f"unknown activation {name!r}")
+
+
+@functools.cache
+def _padded(k: int) -> np.ndarray:
+    """Indices 0 .. k - 1, then k - 1 repeated up to the next multiple of 8."""
+    return np.minimum(np.arange(-(-k // 8) * 8), k - 1)
 
 
 @dataclass(frozen=True, eq=False)
@@ -127,20 +143,6 @@ class NumpyMLP:
         cast = lambda xs: tuple(np.asarray(x, dtype) for x in xs)  # noqa: E731
         return dataclasses.replace(self, kernels=cast(self.kernels), biases=cast(self.biases))
 
-    @functools.cached_property
-    def _backward_kernels(self) -> tuple[np.ndarray, ...]:
-        """Transposed views of the kernels (the first one cut to the joint-feature rows unless
-        the extra inputs depend on q, `kinematic`): the backward pass reads the forward pass's
-        arrays (BLAS transposes them), so a step keeps one copy of the weights in cache, not
-        two (a transposed copy cost ~2x per step). A kinematic network's first kernel is the
-        exception, a contiguous transposed copy: OpenBLAS's transposed path is slow for its
-        wide (576 + 42)-row kernel (60 vs 10 us at 4 rows x 128)."""
-        if self.kinematic:
-            first = np.ascontiguousarray(self.kernels[0].T)
-        else:
-            first = self.kernels[0][: self.n_features].T
-        return (first, *(k.T for k in self.kernels[1:]))
-
     @property
     def dtype(self):
         return self.kernels[0].dtype
@@ -164,14 +166,15 @@ class NumpyMLP:
         pre = f @ w0[:nf] + b0
         if extra is not None:
             pre = (pre if owner is None else pre[owner]) + extra.astype(self.dtype) @ w0[nf:]
-        pres = [pre]
-        h = _act(self.activation, pre)
+        h, aux = _act(self.activation, pre)
+        pres, auxes = [pre], [aux]
         for w, b in zip(self.kernels[1:-1], self.biases[1:-1], strict=True):
             pre = h @ w + b
+            h, aux = _act(self.activation, pre)
             pres.append(pre)
-            h = _act(self.activation, pre)
+            auxes.append(aux)
         q_rows = q if owner is None else q[owner]
-        return h @ self.kernels[-1] + self.biases[-1], (q_rows, pres)
+        return h @ self.kernels[-1] + self.biases[-1], (q_rows, pres, auxes)
 
     @functools.cached_property
     def _link_heads(self) -> tuple[np.ndarray, np.ndarray] | None:
@@ -193,16 +196,29 @@ class NumpyMLP:
     def input_grad(self, cache, rows: np.ndarray, outputs: np.ndarray):
         """For each j, d output[rows[j], outputs[j]] w.r.t. the row's own joints through the
         joint features (k, n), and (`kinematic` only, else None) w.r.t. the extra inputs
-        (k, n_extra)."""
-        q_rows, pres = cache
-        back = self._backward_kernels
-        g = back[-1][outputs]  # (k, H)
-        for i in range(len(pres) - 1, -1, -1):
-            g = g * _act_grad(self.activation, pres[i][rows])
-            g = g @ back[i]
-        g = g.astype(np.float64)
+        (k, n_extra).
+
+        The backward pass multiplies each (in, out) kernel as stored by the (out, k)
+        cotangents, W @ G, k padded to a multiple of 8 with copies of the last row: OpenBLAS's
+        small-matrix kernels take 8 columns faster than 3 to 6, and W @ G reads the forward
+        pass's weights in their own layout (one copy in cache; G^T @ W^T costs ~1.7x)."""
+        q_rows, pres, auxes = cache
+        k = rows.shape[0]
+        if k % 8:
+            padded = _padded(k)
+            rows, outputs = rows[padded], outputs[padded]
         nf = self.n_features
-        dq = self._feature_grad(q_rows[rows], g[:, :nf])
+        first = self.kernels[0] if self.kinematic else self.kernels[0][:nf]
+        g = self.kernels[-1][:, outputs].T  # (k, H)
+        one = pres[0].shape[0] == 1  # a single input (d_self): its derivatives broadcast
+        for i in range(len(pres) - 1, -1, -1):
+            pre, aux = pres[i], auxes[i]
+            if not one:
+                pre, aux = pre[rows], None if aux is None else aux[rows]
+            g = g * _act_grad(self.activation, pre, aux)
+            g = ((first if i == 0 else self.kernels[i]) @ g.T).T
+        g = g[:k].astype(np.float64)
+        dq = self._feature_grad(q_rows[rows[:k]], g[:, :nf])
         return dq, (g[:, nf:] if self.kinematic else None)
 
     def grad_q(self, cache, rows: np.ndarray, outputs: np.ndarray) -> np.ndarray:
@@ -212,18 +228,25 @@ class NumpyMLP:
             raise ValueError("a kinematic network's q-gradient needs the chain: input_grad")
         return self.input_grad(cache, rows, outputs)[0]
 
-    def smallest(self, q: np.ndarray, k: int = 1, extra=None, extra_grad=None):
+    def smallest(self, q: np.ndarray, k: int = 1, extra=None, extra_grad=None, gate=None):
         """The k smallest outputs (k,) ascending (ties: the lower index first, as
         `jax.lax.top_k`) and their gradients (k, n_joints) at q (n_joints,): d_self rows, the
         k nearest capsule pairs of a pair-head network (as `LearnedDistance.self_rows`).
         A kinematic network takes its `extra` (n_extra,) at q and `extra_grad`, the map of
-        extra-input gradients (k, n_extra) to joint gradients (k, n_joints)."""
+        extra-input gradients (k, n_extra) to joint gradients (k, n_joints). Outputs at or
+        above `gate` come back as +inf with zero gradients, and cost no backward pass."""
         out, cache = self.forward(q[None], None if extra is None else extra[None])
         j = np.argsort(out[0], kind="stable")[:k]
-        dq, dx = self.input_grad(cache, np.zeros(j.size, int), j)
-        if dx is not None:
-            dq = dq + extra_grad(dx)
-        return out[0, j].astype(np.float64), dq
+        d = out[0, j].astype(np.float64)
+        if gate is not None:
+            near = d < gate
+            d[~near] = np.inf
+            j = j[near]
+        dq = np.zeros((d.shape[0], self.n_joints))
+        if j.size:
+            g, dx = self.input_grad(cache, np.zeros(j.size, int), j)
+            dq[: j.size] = g if dx is None else g + extra_grad(dx)
+        return d, dq
 
     def value_and_grad(self, q: np.ndarray) -> tuple[float, np.ndarray]:
         """The smallest output (d_self: the single output, or the nearest capsule pair of a

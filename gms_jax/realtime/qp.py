@@ -14,6 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from gms_jax.realtime.linalg import solve
+
 SOLVED, INFEASIBLE, MAX_ITER, INVALID_INPUT = 0, 1, 2, 3
 DEFAULT_PENALTY = 1e6  # float64, as `solver.DEFAULT_PENALTY`
 _EPS = np.finfo(np.float64).eps
@@ -43,7 +45,7 @@ class _Dual:
         self.y = y
         u = (y @ A - g) / h
         self.u = u
-        x = np.clip(u, lo, hi)
+        x = np.minimum(np.maximum(u, lo), hi)
         free = (u > lo) & (u < hi)
         self.free = free
         cancel = np.where(free, (y @ absA + np.abs(g)) / h, 0.0)
@@ -54,8 +56,8 @@ class _Dual:
         scale = 1.0 + np.abs(b) + absA @ (box_abs + cancel)
         binding = ((y <= 0) & (r <= 0)) | ((y >= rho) & (r >= 0))
         self.binding = binding
-        self.pg = np.max(np.abs(np.where(binding, 0.0, r)) / scale)
-        self.viol = np.max(np.maximum(r, 0.0) / scale)
+        self.pg = (np.abs(np.where(binding, 0.0, r)) / scale).max()
+        self.viol = (np.maximum(r, 0.0) / scale).max()
 
 
 def _small_solve(M, r, act, tau):
@@ -64,7 +66,7 @@ def _small_solve(M, r, act, tau):
     diag = np.diagonal(M)
     sub = M * (act[:, None] & act[None, :])
     np.fill_diagonal(sub, np.where(act, diag + 10 * _EPS * diag + tau, 1.0))
-    return np.linalg.solve(sub, np.where(act, r, 0.0))
+    return solve(sub, np.where(act, r, 0.0))
 
 
 def _direction(s: _Dual, rho, tau):
@@ -124,23 +126,23 @@ def solve_box_qp(h, g, A, b, lo, hi, mask=None, *, max_iter=20, tol=DEFAULT_TOL,
     y_full = np.zeros(m)
     A, b = A[mask], b[mask]
     flat = np.concatenate([h, g, A.ravel(), b, lo, hi])
-    if not (np.all(np.isfinite(flat)) and np.all(h > 0) and np.all(lo <= hi)):
+    if not (np.isfinite(flat).all() and (h > 0).all() and (lo <= hi).all()):
         box_ok = np.isfinite(lo) & np.isfinite(hi) & (lo <= hi)
         x_hold = np.where(
             box_ok, np.clip(0.0, np.where(box_ok, lo, 0), np.where(box_ok, hi, 0)), 0.0
         )
         return QPResult(x_hold, y_full, INVALID_INPUT, 0, np.inf, np.inf)
     if b.shape[0] == 0:  # the box alone: exact in closed form
-        x = np.clip(-g / h, lo, hi)
+        x = np.minimum(np.maximum(-g / h, lo), hi)
         return QPResult(x, y_full, SOLVED, 0, 0.0, 0.0)
     rho = float(penalty)
     y0 = np.zeros(b.shape[0])
     if y_init is not None:
         y0 = np.asarray(y_init, np.float64)[mask]
-        y0 = np.where(np.isfinite(y0), np.clip(y0, 0.0, rho), 0.0)
+        y0 = np.where(np.isfinite(y0), np.minimum(np.maximum(y0, 0.0), rho), 0.0)
     absA = np.abs(A)
     box_abs = np.maximum(np.abs(lo), np.abs(hi))
-    tau = 10 * _EPS * (np.sum(A * A / h) + _TINY)
+    tau = 10 * _EPS * ((A * A / h).sum() + _TINY)
     s = _Dual(y0, h, g, A, absA, b, lo, hi, rho, box_abs)
     k = 0
     while k < max_iter and s.pg > tol:
@@ -148,12 +150,12 @@ def solve_box_qp(h, g, A, b, lo, hi, mask=None, *, max_iter=20, tol=DEFAULT_TOL,
         y = _line_search(s, d, h, A, b, lo, hi, rho)
         s = _Dual(y, h, g, A, absA, b, lo, hi, rho, box_abs)
         k += 1
-    x = np.clip(s.u, lo, hi)
+    x = np.minimum(np.maximum(s.u, lo), hi)
     stat = np.where(s.free, np.abs(h * x + g - s.y @ A), 0.0)
     compl = np.where(s.y >= rho, -s.r, np.where(s.y > 0, np.abs(s.r), s.r))
-    kkt = max(float(np.max(np.concatenate([stat, compl]))), 0.0)
-    viol = float(np.max(np.maximum(s.r, 0.0)))
-    capped = bool(np.any((s.y >= rho) & (s.r > 0)))
+    kkt = max(float(stat.max()), float(compl.max()), 0.0)
+    viol = float(np.maximum(s.r, 0.0).max())
+    capped = bool(((s.y >= rho) & (s.r > 0)).any())
     if s.pg <= tol:
         status = INFEASIBLE if (s.viol > tol or capped) else SOLVED
     else:
