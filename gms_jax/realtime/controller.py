@@ -500,9 +500,10 @@ class Controller:
         """The distance [m] from which no arm-arm row can bind in one step.
 
         A row's change over the step is grad d . dq, at most G |dq|_inf with G = |grad d|_1:
-        each of the 14 joints moves the witness points by at most its lever arm (< 1 m on
-        the FR3), so G < 14 m for the exact distance; taken twice that for the network's
-        gradient error (SELF_GATE_GRAD_BOUND). A log row (ln(d / mu) + grad d . dq / d >= 0)
+        each of the 14 joints moves the witness points by at most its lever arm (on the FR3
+        under 1 m each and 3.6 m summed over an arm's seven, the largest over 3,000 random
+        configurations), so G < 7.3 m for the exact distance; SELF_GATE_GRAD_BOUND = 28 m
+        leaves the network's gradient ~4x that. A log row (ln(d / mu) + grad d . dq / d >= 0)
         can bind only while d ln(d / mu) <= G |dq|_inf, the paper's form (ln(d / mu) +
         grad d . dq >= 0) while ln(d / mu) <= G |dq|_inf, a CBF row (grad d . dq >=
         -k (d - mu)) while k (d - mu) <= G |dq|_inf: the gate is the largest such d (0.276 m
