@@ -395,6 +395,21 @@ def test_self_gate_drops_only_far_arm_arm_rows(bundle, robot):
     for bad in (-1.0, "never"):
         with pytest.raises(ValueError, match="self_gate"):
             Controller.from_bundle(bundle, self_gate=bad)
+    # The bound behind the gate: |grad d|_1 <= the joints' lever arms (distance of a capsule's
+    # surface from the axis) summed, under 3.7 m per arm, well below SELF_GATE_GRAD_BOUND / 2.
+    from gms_jax.realtime.controller import SELF_GATE_GRAD_BOUND
+    from gms_jax.realtime.kinematics import cross
+
+    radius = np.tile(gated.cap_r_flat.reshape(2, 12), 2)  # (2, 24): a of all, then b
+    lever_sums = []
+    for _ in range(500):
+        S = gated.chain.frames(rng.uniform(gated.chain.q_min, gated.chain.q_max))
+        kp = np.concatenate(gated._capsules(S), axis=1)  # (2, 24, 3)
+        z, anchor = S[:, 1:8, :3, 2], S[:, 1:8, :3, 3]
+        lever = np.linalg.norm(cross(z[:, :, None], kp[:, None] - anchor[:, :, None]), axis=-1)
+        lever = (lever + radius[:, None]) * gated.features.moved_by  # (2, 7, 24)
+        lever_sums.append(lever.max(-1).sum(-1))
+    assert np.max(lever_sums) < 3.7 < SELF_GATE_GRAD_BOUND / 4
 
 
 @BUNDLES
