@@ -245,6 +245,26 @@ def test_numpy_kinematics_match_jax(bundle, robot):
     np.testing.assert_allclose(np.linalg.norm(ours, axis=1), angles, atol=1e-7)
 
 
+def test_linalg_solve_matches_numpy(monkeypatch):
+    """The LAPACK ufunc path of `realtime.linalg.solve` (batched and single right-hand sides)
+    equals np.linalg.solve, and so does its fallback."""
+    from gms_jax.realtime import linalg
+
+    rng = np.random.default_rng(4)
+    a = rng.normal(size=(2, 6, 6))
+    a = a @ a.transpose(0, 2, 1) + 0.01 * np.eye(6)
+    b, b1 = rng.normal(size=(2, 6, 1)), rng.normal(size=6)
+
+    def check():
+        np.testing.assert_allclose(linalg.solve(a, b), np.linalg.solve(a, b), rtol=1e-12)
+        np.testing.assert_allclose(linalg.solve(a[0], b1), np.linalg.solve(a[0], b1), rtol=1e-12)
+
+    assert linalg._gesv is not None  # the pinned numpy has the ufunc
+    check()
+    monkeypatch.setattr(linalg, "_gesv", None)
+    check()
+
+
 def test_tampered_bundles_are_refused(bundle, tmp_path):
     def flip_weights(d):
         raw = bytearray((d / "env.safetensors").read_bytes())
