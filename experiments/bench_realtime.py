@@ -23,7 +23,8 @@ d_self and the QP), and the effect of the shortcuts on dq against `full`: all of
 together (`shortcuts_*`) and each alone (`shortcut_effects`: the env gate, the self gate, the
 candidates, half as many candidates, float32), as the largest |ddq| and the shares of steps
 where it exceeds 1e-6 and 1e-4 rad. Pinned to one core with one BLAS thread. Prints one JSON
-object and writes results/bench_realtime.json.
+object and writes results/bench_realtime.json, and beside it bench_realtime.png (the latency
+distributions of ours, the exact step and the paper's step per N).
 """
 
 import os
@@ -186,6 +187,7 @@ def main():
         "cloud": "1/4 obstacle surfaces, 1/4 robot surface, 1/2 room",
         "points": {},
     }  # fmt: skip
+    panels = {}
     for n in args.points:
         clouds = clouds_for(ours, states, n, args.seed)
         gc.collect()
@@ -197,6 +199,8 @@ def main():
         effects = {
             name: dq_effect(replay(rt, states, clouds)[1], ref) for name, rt in alone.items()
         }
+        panels[f"{n:,} points"] = {"ours": lat, "exact step": runs["full"][0],
+                                   "paper's step (SLSQP)": runs["slsqp_paper"][0]}  # fmt: skip
         p50 = {name: np.percentile(r[0], 50) for name, r in runs.items()}
         paper_lat = runs["slsqp_paper"][0]
         vicinity = {  # the steps where the filter keeps points (the same states for both)
@@ -218,6 +222,10 @@ def main():
         }  # fmt: skip
     result["goals"] = {"p99_us_at_2000": 1000.0, "ratio_vs_slsqp": 20.0}
     atomic_write_text(args.out, json.dumps(result, indent=2))
+    from gms_jax.viz import latency_figure
+
+    title = f"real-time step latency, one core ({result['cpu']}, {result['git_revision']})"
+    latency_figure(args.out.with_suffix(".png"), panels, 1000.0, title)
     print(json.dumps(result, indent=2))
 
 

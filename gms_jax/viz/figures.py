@@ -91,6 +91,29 @@ def histogram_figure(path: Path, series: dict[str, np.ndarray], xlabel: str, tit
     return path
 
 
+def latency_figure(path: Path, panels: dict[str, dict[str, np.ndarray]], goal_us: float,
+                   title: str) -> Path:  # fmt: skip
+    """Step-latency distributions: one panel per entry of `panels` (title -> {series name ->
+    latencies [us]}), each series as its empirical CDF on a log axis, the goal as a dashed
+    line."""
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.6), sharey=True)
+    for ax, (name, series) in zip(np.atleast_1d(axes), panels.items(), strict=True):
+        for label, lat in series.items():
+            x = np.sort(np.asarray(lat))
+            ax.step(x, np.arange(1, x.size + 1) / x.size, where="post", label=label)
+        ax.axvline(goal_us, color="k", ls="--", lw=1)
+        ax.text(goal_us, 0.02, f" goal {goal_us:,.0f} us", fontsize=8)
+        ax.set(xscale="log", xlabel="step latency [us]", title=name)
+        ax.grid(alpha=0.3)
+    np.atleast_1d(axes)[0].set_ylabel("share of steps")
+    np.atleast_1d(axes)[0].legend(fontsize=8, loc="lower right")
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def distance_figure(path: Path, traces: dict, dt: float,
                     lam: float, mu: float) -> Path:  # fmt: skip
     """Minimum robot-obstacle and arm-arm distance over time per method, the band below the
