@@ -523,3 +523,16 @@ print('ok')
         cwd=Path(__file__).resolve().parent.parent,
     )
     assert out.returncode == 0 and "ok" in out.stdout, out.stderr
+
+
+def test_latency_figure_draws_each_panel(tmp_path):
+    """bench_realtime's figure: one panel per cloud size, a PNG."""
+    from gms_jax.viz import latency_figure
+
+    rng = np.random.default_rng(0)
+    panels = {f"{n} points": {"ours": rng.lognormal(7.5, 0.3, 50), "exact": rng.lognormal(8, 1, 50)}
+              for n in (500, 2000)}  # fmt: skip
+    path = latency_figure(tmp_path / "lat.png", panels, 1000.0, "test")
+    assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with pytest.raises(ValueError, match="at least one panel"):
+        latency_figure(tmp_path / "x.png", {}, 1000.0, "empty")

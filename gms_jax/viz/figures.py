@@ -96,6 +96,8 @@ def latency_figure(path: Path, panels: dict[str, dict[str, np.ndarray]], goal_us
     """Step-latency distributions: one panel per entry of `panels` (title -> {series name ->
     latencies [us]}), each series as its empirical CDF on a log axis, the goal as a dashed
     line."""
+    if not panels:
+        raise ValueError("latency_figure needs at least one panel")
     fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.6), sharey=True)
     for ax, (name, series) in zip(np.atleast_1d(axes), panels.items(), strict=True):
         for label, lat in series.items():
