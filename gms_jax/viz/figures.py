@@ -98,8 +98,10 @@ def latency_figure(path: Path, panels: dict[str, dict[str, np.ndarray]], goal_us
     line."""
     if not panels:
         raise ValueError("latency_figure needs at least one panel")
-    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.6), sharey=True)
-    for ax, (name, series) in zip(np.atleast_1d(axes), panels.items(), strict=True):
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.2 * len(panels), 3.6), sharey=True,
+                             squeeze=False)  # fmt: skip
+    axes = axes[0]
+    for ax, (name, series) in zip(axes, panels.items(), strict=True):
         for label, lat in series.items():
             x = np.sort(np.asarray(lat))
             ax.step(x, np.arange(1, x.size + 1) / x.size, where="post", label=label)
@@ -107,8 +109,8 @@ def latency_figure(path: Path, panels: dict[str, dict[str, np.ndarray]], goal_us
         ax.text(goal_us, 0.02, f" goal {goal_us:,.0f} us", fontsize=8)
         ax.set(xscale="log", xlabel="step latency [us]", title=name)
         ax.grid(alpha=0.3)
-    np.atleast_1d(axes)[0].set_ylabel("share of steps")
-    np.atleast_1d(axes)[0].legend(fontsize=8, loc="lower right")
+    axes[0].set_ylabel("share of steps")
+    axes[0].legend(fontsize=8, loc="lower right")
     fig.suptitle(title)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
