@@ -235,6 +235,10 @@ class CompareConfig:
             None: all at once on an accelerator (the fastest), CHUNK_CPU on a CPU.
         randomized: keyword overrides of `gms_jax.sim.randomized_scenario` for the randomised
             scenarios, e.g. {obstacles: targets} or {orbit_speed_range: [0.3, 1.0]}.
+        settle_s: the `paper` table also gives the mean position error over the steps at
+            t >= settle_s [s] (`mean_pos_error_settled`; the arms start at the home pose, about
+            0.3 m from their ellipses, and the approach weighs heavily in the whole run's
+            mean). Only the table reads it: a stopped run resumes with another value.
     """
 
     methods: list[str] = field(
@@ -266,6 +270,7 @@ class CompareConfig:
     rerun: bool = True
     chunk: int | None = None
     randomized: dict[str, Any] = field(default_factory=dict)
+    settle_s: float = 2.0
 
     def __post_init__(self):
         from gms_jax.control import BARRIERS, METHODS
@@ -284,6 +289,9 @@ class CompareConfig:
             raise ValueError("compare.env_rows and compare.self_rows must be >= 1")
         if self.chunk is not None and self.chunk < 1:
             raise ValueError(f"compare.chunk must be null or >= 1, got {self.chunk}")
+        if not 0.0 <= self.settle_s < self.duration_s:
+            raise ValueError(f"compare.settle_s must be in [0, duration_s = {self.duration_s}) s, "
+                             f"got {self.settle_s}")  # fmt: skip
         if self.distance not in DISTANCES:
             raise ValueError(f"compare.distance must be one of {DISTANCES}, got {self.distance!r}")
         if self.distance != "exact" and not (self.env_checkpoint and self.self_checkpoint):

@@ -76,6 +76,12 @@ def test_pipeline_runs_end_to_end(tmp_path, monkeypatch):
     monkeypatch.setattr(compare, "evaluate", no_recompute)
     compare.run_compare(cfg.compare, tmp_path / "compare")
     assert (tmp_path / "compare" / "summary.json").read_text() == saved
+    # settle_s only changes the table: from t = 0 the settled error is the whole run's mean.
+    compare.run_compare(dataclasses.replace(cfg.compare, settle_s=0.0), tmp_path / "compare")
+    for row in json.loads((tmp_path / "compare" / "summary.json").read_text())["paper"]:
+        assert row["mean_pos_error_settled"] == pytest.approx(row["mean_pos_error"], rel=1e-5)
+    for row in json.loads(saved)["paper"]:  # the approach from the home pose left out
+        assert 0.0 < row["mean_pos_error_settled"] < row["mean_pos_error"]
     # ... and refuses the results of another configuration.
     with pytest.raises(ValueError, match=r"another comparison .*n_random"):
         other = dataclasses.replace(cfg.compare, n_random=2)
@@ -95,6 +101,8 @@ def test_config_validation_names_the_field():
         CompareConfig(distance="learned")
     with pytest.raises(ValueError, match=r"compare\.distance"):
         CompareConfig(distance="fcl")
+    with pytest.raises(ValueError, match=r"compare\.settle_s"):
+        CompareConfig(settle_s=18.0)
     with pytest.raises(ValueError, match=r"sweep\.axes\.alpha"):
         SweepStageConfig(spec={"axes": [{"name": "alpha", "values": [0.0]}]})
     with pytest.raises(ValueError, match=r"robot\.right_base"):

@@ -16,7 +16,8 @@ def run(cfg: PipelineConfig, out_dir: Path) -> StageResult:
             r["method"],
             f"collision-free: {'yes' if r['collision_free'] else 'NO'}, min d_env "
             f"{r['min_d_env']:.3f} m, min d_self {r['min_d_self']:.3f} m, mean pos error "
-            f"{r['mean_pos_error']:.3f} m, max accel {r['max_accel']:.1f} m/s^2",
+            f"{r['mean_pos_error']:.3f} m ({r['mean_pos_error_settled']:.3f} m at t >= "
+            f"{cfg.compare.settle_s:g} s), max accel {r['max_accel']:.1f} m/s^2",
         )
         for r in result["paper"]
     ]

@@ -2,6 +2,9 @@
 scenarios, from the same run, with 95 % intervals; figures and rerun recordings. Each method's
 results are kept under `methods/` as it finishes, and the randomised rollouts of the method
 under way chunk by chunk (`CompareConfig.chunk`); a rerun into the same directory resumes.
+Beside the paper's metric (`mean_pos_error`, every step) the `paper` table gives the same mean
+over the steps at t >= `CompareConfig.settle_s` (`mean_pos_error_settled`): the run starts at
+the home pose, about 0.3 m from the ellipses, and that approach weighs heavily in the mean.
 
 "Forced contact" (randomised scenarios): a scenario whose TCP targets alone put a hand into an
 obstacle (a target within the obstacle radius + FORCED_MARGIN of its centre at some time) or the
@@ -135,6 +138,14 @@ def _paper_row(method: str, m, wall: dict) -> dict:
     }  # fmt: skip
 
 
+def settled_error(tcp, targets, times, settle_s: float) -> float:
+    """Mean over the steps at t >= settle_s of the summed TCP position error [m]: the
+    `mean_pos_error` of `gms_jax.sim.metrics` (tcp, targets (T, 2, 3) at `times` (T,)) with the
+    approach left out."""
+    err = np.linalg.norm(np.asarray(tcp) - np.asarray(targets), axis=-1).sum(axis=-1)
+    return float(err[np.asarray(times) >= settle_s].mean())
+
+
 def _record(path: Path, robot, rec, paper, method: str, cfg: CompareConfig) -> None:
     try:
         from gms_jax.viz.recording import record_rollout
@@ -152,7 +163,7 @@ class _MethodCache:
     def __init__(self, root: Path, cfg: CompareConfig):
         self.root = root
         conf = {k: v for k, v in dataclasses.asdict(cfg).items()
-                if k not in ("methods", "rerun", "chunk")}  # fmt: skip
+                if k not in ("methods", "rerun", "chunk", "settle_s")}  # fmt: skip
         if not conf.get("opposed_rows"):
             conf.pop("opposed_rows", None)  # off: directories written before the option resume
         digest = hashlib.sha256(json.dumps(conf, sort_keys=True, default=str).encode()).hexdigest()
@@ -316,6 +327,7 @@ def run_compare(cfg: CompareConfig, out_dir: Path) -> dict:
     robot = scene.robot
     models = distance_models(cfg, robot)
     times = np.arange(n_steps) * cfg.control_dt
+    targets = target_tracks(paper, times)
     forced = forced_contact(randomized, jnp.asarray(times, robot.dtype))
 
     paper_rows, random_rows, random_free_rows, traces, tcps = [], [], [], {}, {}
@@ -346,7 +358,8 @@ def run_compare(cfg: CompareConfig, out_dir: Path) -> dict:
         rrd = out_dir / f"paper_{method}.rrd"
         if rrd.exists():
             recordings.append(str(rrd))
-        paper_rows.append(res["paper"])
+        paper_rows.append(res["paper"] | {"mean_pos_error_settled": settled_error(
+            res["tcp"], targets, times, cfg.settle_s)})  # fmt: skip
         traces[method] = {"d_env": res["d_env"], "d_self": res["d_self"]}
         tcps[method] = res["tcp"]
         randoms[method] = res["random"]
@@ -364,7 +377,7 @@ def run_compare(cfg: CompareConfig, out_dir: Path) -> dict:
         trajectory_figure(
             out_dir / "paper_trajectories.png",
             tcps,
-            target_tracks(paper, times),
+            targets,
             obstacle_tracks(paper, times),
             np.asarray(paper.obstacle_valid),
         ),
@@ -397,13 +410,15 @@ def run_compare(cfg: CompareConfig, out_dir: Path) -> dict:
         "## `paper` scenario (exact distances; metrics as in `gms_jax/sim/metrics.py`)",
         "",
         "| method | collision-free | min d_env [m] | min d_self [m] | mean pos error [m] | "
-        "max accel [m/s^2] | time < lambda [s] | step p50 / p99 [us] |",
-        "|---|---|---|---|---|---|---|---|",
+        f"mean pos error, t >= {cfg.settle_s:g} s [m] | max accel [m/s^2] | time < lambda [s] | "
+        "step p50 / p99 [us] |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in paper_rows:
         lines.append(
             f"| {r['method']} | {'yes' if r['collision_free'] else 'NO'} | {r['min_d_env']:.4f} | "
-            f"{r['min_d_self']:.4f} | {r['mean_pos_error']:.4f} | {r['max_accel']:.2f} | "
+            f"{r['min_d_self']:.4f} | {r['mean_pos_error']:.4f} | "
+            f"{r['mean_pos_error_settled']:.4f} | {r['max_accel']:.2f} | "
             f"{r['under_lambda_s']:.2f} | {r['step_p50_us']:.0f} / {r['step_p99_us']:.0f} |"
         )
     for title, rows in (
