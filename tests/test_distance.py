@@ -285,7 +285,17 @@ def test_time_budget_only_shortens_the_plan():
 
 
 def test_evaluation_metrics_on_known_numbers():
-    from gms_jax.distance.evaluate import _cosines, _summary
+    from gms_jax.distance.evaluate import _cosines, _summary, _switches
+
+    # Pair heads: sample 0 picks pair 1 (exact 0.015 m, nearest 0.010 m: 5 mm farther); in
+    # sample 1 the heads pick the nearest, whose two nearest pairs are 1 mm apart (a tie).
+    pairs = np.array([[0.010, 0.015, 0.300], [0.050, 0.051, 0.200]])
+    heads = np.array([[0.014, 0.012, 0.300], [0.047, 0.052, 0.200]])
+    switch, why = _switches(heads, pairs)
+    np.testing.assert_array_equal(switch, [True, False])
+    assert why["switch_gap_median"] == pytest.approx(0.005)
+    assert why["near_tie_rate"] == pytest.approx(0.5)
+    assert why["nearest_pair_head_mae"] == pytest.approx((0.004 + 0.003) / 2)
 
     a = np.array([[1.0, 0.0], [0.0, 1.0], [1.0, 1.0], [0.0, 0.0]])
     b = np.array([[1.0, 0.0], [1.0, 0.0], [-1.0, -1.0], [1.0, 0.0]])  # cos 1, 0, -1, (none)

@@ -21,7 +21,11 @@ distance, the minimum of the per-link outputs; for `self` the arm-arm minimum):
   the mean over the samples where the network's smallest output is not the exact nearest one
   (env: another link; a pair-head self network: another capsule pair), the gradient then
   following the wrong part, with `grad_switch_rate` (their share of the samples) and
-  `grad_cosine_band_switch_share` (of the deficit);
+  `grad_cosine_band_switch_share` (of the deficit); for a pair-head self network, why it
+  switches: `switch_gap_median`, the median over those samples of how much farther (exact)
+  the pair it picks is than the nearest, beside `near_tie_rate`, the share of the gradient
+  samples whose two nearest pairs are within TIE (2 mm) of each other, and
+  `nearest_pair_head_mae`, the error of the nearest pair's own head;
 - false_safe_rate: P(predicted d >= lambda | true d < lambda - 0.01 m): of the truly unsafe
   samples, the fraction the network calls safe (with `false_safe_count` and the denominator);
 - link_mae (env): the per-link outputs' MAE.
@@ -48,6 +52,7 @@ from gms_jax.robot.model import DualArm
 BAND = 0.2
 LAMBDA = 0.1
 UNSAFE_MARGIN = 0.01
+TIE = 0.002  # [m] two capsule pairs this close count as a tie (near_tie_rate)
 CREASE = 0.05  # [m] a two-capsule link's capsules within this of each other: near its crease
 COSINE_BINS = (-np.inf, -0.02, 0.0, LAMBDA, BAND)  # [m] edges of grad_cosine_band_by_distance
 
@@ -161,6 +166,22 @@ def evaluate_env(
     return out, {"true": true, "pred": pred}
 
 
+def _switches(heads: np.ndarray, pairs: np.ndarray) -> tuple[np.ndarray, dict]:
+    """Per sample, whether the smallest of the pair heads (S, n) is not the exact nearest of
+    the pair distances (S, n), and why it switches (module docstring)."""
+    rows, chosen, nearest = np.arange(heads.shape[0]), heads.argmin(-1), pairs.argmin(-1)
+    switch = chosen != nearest
+    gap = pairs[rows, chosen] - pairs[rows, nearest]
+    two = np.sort(pairs, axis=-1)[:, :2]
+    return switch, {
+        "switch_gap_median": float(np.median(gap[switch])) if switch.any() else 0.0,
+        "near_tie_rate": float(np.mean(two[:, 1] - two[:, 0] < TIE)),
+        "nearest_pair_head_mae": float(
+            np.mean(np.abs(heads[rows, nearest] - pairs[rows, nearest]))
+        ),
+    }
+
+
 def evaluate_self(
     net: DistanceMLP, params, robot: DualArm, test: dict, lam=LAMBDA, band=BAND,
     max_grad_samples: int = 4096,
@@ -184,11 +205,11 @@ def evaluate_self(
 
     g_net, heads = jax.vmap(jax.grad(d_and_heads, has_aux=True))(qs)
     g_true = jax.vmap(jax.grad(lambda x: self_distance(robot, x)))(qs)
-    switch = None
+    switch, why = None, {}
     if net.cfg.n_outputs > 1:  # pair heads: one output per capsule pair, as the labels' order
         pairs = np.asarray(jax.vmap(lambda x: self_distance_matrix(robot, x).reshape(-1))(qs))
-        switch = np.asarray(heads).reshape(pick.size, -1).argmin(-1) != pairs.argmin(-1)
-    out |= _cosines(np.asarray(g_net), np.asarray(g_true), true[pick], switch=switch)
+        switch, why = _switches(np.asarray(heads).reshape(pick.size, -1), pairs)
+    out |= _cosines(np.asarray(g_net), np.asarray(g_true), true[pick], switch=switch) | why
     out["grad_samples"] = int(pick.size)
     return out, {"true": true, "pred": pred}
 
@@ -263,6 +284,12 @@ def write_evaluation(out_dir: Path, kind: str, metrics: dict, figure: Path | Non
         )
         rows.append(("gradient cosine in band where the network's nearest part is another",
                      switch))  # fmt: skip
+    if "switch_gap_median" in metrics:
+        rows.append(("why the pair switches: the picked pair's exact excess (median) / near "
+                     f"ties (< {TIE} m) / the nearest pair's head MAE",
+                     f"{metrics['switch_gap_median']:.4f} m / "
+                     f"{100 * metrics['near_tie_rate']:.1f} % / "
+                     f"{metrics['nearest_pair_head_mae']:.4f} m"))  # fmt: skip
     for b in metrics.get("grad_cosine_band_by_distance", []):
         rows.append((f"gradient cosine, true d in [{b['lo']:g}, {b['hi']:g}) m",
                      f"{b['cosine']:.4f} ({b['samples']} samples, "
