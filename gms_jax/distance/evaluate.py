@@ -205,7 +205,8 @@ def evaluate_self(
 
     g_net, heads = jax.vmap(jax.grad(d_and_heads, has_aux=True))(qs)
     g_true = jax.vmap(jax.grad(lambda x: self_distance(robot, x)))(qs)
-    switch, why = None, {}
+    switch: np.ndarray | None = None
+    why: dict[str, float] = {}
     if net.cfg.n_outputs > 1:  # pair heads: one output per capsule pair, as the labels' order
         pairs = np.asarray(jax.vmap(lambda x: self_distance_matrix(robot, x).reshape(-1))(qs))
         switch, why = _switches(np.asarray(heads).reshape(pick.size, -1), pairs)
