@@ -238,7 +238,8 @@ class CompareConfig:
         settle_s: the `paper` table also gives the mean position error over the steps at
             t >= settle_s [s] (`mean_pos_error_settled`; the arms start at the home pose, about
             0.3 m from their ellipses, and the approach weighs heavily in the whole run's
-            mean). Only the table reads it: a stopped run resumes with another value.
+            mean; None for a run no longer than settle_s). Only the table reads it: a stopped
+            run resumes with another value.
     """
 
     methods: list[str] = field(
@@ -289,9 +290,8 @@ class CompareConfig:
             raise ValueError("compare.env_rows and compare.self_rows must be >= 1")
         if self.chunk is not None and self.chunk < 1:
             raise ValueError(f"compare.chunk must be null or >= 1, got {self.chunk}")
-        if not 0.0 <= self.settle_s < self.duration_s:
-            raise ValueError(f"compare.settle_s must be in [0, duration_s = {self.duration_s}) s, "
-                             f"got {self.settle_s}")  # fmt: skip
+        if not self.settle_s >= 0.0:
+            raise ValueError(f"compare.settle_s must be >= 0 s, got {self.settle_s}")
         if self.distance not in DISTANCES:
             raise ValueError(f"compare.distance must be one of {DISTANCES}, got {self.distance!r}")
         if self.distance != "exact" and not (self.env_checkpoint and self.self_checkpoint):

@@ -102,7 +102,7 @@ def test_config_validation_names_the_field():
     with pytest.raises(ValueError, match=r"compare\.distance"):
         CompareConfig(distance="fcl")
     with pytest.raises(ValueError, match=r"compare\.settle_s"):
-        CompareConfig(settle_s=18.0)
+        CompareConfig(settle_s=-1.0)
     with pytest.raises(ValueError, match=r"sweep\.axes\.alpha"):
         SweepStageConfig(spec={"axes": [{"name": "alpha", "values": [0.0]}]})
     with pytest.raises(ValueError, match=r"robot\.right_base"):

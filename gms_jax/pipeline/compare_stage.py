@@ -9,6 +9,11 @@ from gms_jax.pipeline.stage import StageResult
 from gms_jax.sim.compare import PAPER_METHOD, run_compare
 
 
+def _settled(row: dict, settle_s: float) -> str:
+    x = row["mean_pos_error_settled"]
+    return f"{x:.3f} m at t >= {settle_s:g} s" if x is not None else f"none after {settle_s:g} s"
+
+
 def run(cfg: PipelineConfig, out_dir: Path) -> StageResult:
     result = run_compare(cfg.compare, out_dir / "compare")
     rows = [
@@ -16,8 +21,8 @@ def run(cfg: PipelineConfig, out_dir: Path) -> StageResult:
             r["method"],
             f"collision-free: {'yes' if r['collision_free'] else 'NO'}, min d_env "
             f"{r['min_d_env']:.3f} m, min d_self {r['min_d_self']:.3f} m, mean pos error "
-            f"{r['mean_pos_error']:.3f} m ({r['mean_pos_error_settled']:.3f} m at t >= "
-            f"{cfg.compare.settle_s:g} s), max accel {r['max_accel']:.1f} m/s^2",
+            f"{r['mean_pos_error']:.3f} m ({_settled(r, cfg.compare.settle_s)}), max accel "
+            f"{r['max_accel']:.1f} m/s^2",
         )
         for r in result["paper"]
     ]

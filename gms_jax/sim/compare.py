@@ -138,12 +138,17 @@ def _paper_row(method: str, m, wall: dict) -> dict:
     }  # fmt: skip
 
 
-def settled_error(tcp, targets, times, settle_s: float) -> float:
+def _fmt_opt(x: float | None) -> str:
+    return "-" if x is None else f"{x:.4f}"
+
+
+def settled_error(tcp, targets, times, settle_s: float) -> float | None:
     """Mean over the steps at t >= settle_s of the summed TCP position error [m]: the
     `mean_pos_error` of `gms_jax.sim.metrics` (tcp, targets (T, 2, 3) at `times` (T,)) with the
-    approach left out."""
+    approach left out (None if no step is that late)."""
     err = np.linalg.norm(np.asarray(tcp) - np.asarray(targets), axis=-1).sum(axis=-1)
-    return float(err[np.asarray(times) >= settle_s].mean())
+    late = err[np.asarray(times) >= settle_s]
+    return float(late.mean()) if late.size else None
 
 
 def _record(path: Path, robot, rec, paper, method: str, cfg: CompareConfig) -> None:
@@ -418,7 +423,7 @@ def run_compare(cfg: CompareConfig, out_dir: Path) -> dict:
         lines.append(
             f"| {r['method']} | {'yes' if r['collision_free'] else 'NO'} | {r['min_d_env']:.4f} | "
             f"{r['min_d_self']:.4f} | {r['mean_pos_error']:.4f} | "
-            f"{r['mean_pos_error_settled']:.4f} | {r['max_accel']:.2f} | "
+            f"{_fmt_opt(r['mean_pos_error_settled'])} | {r['max_accel']:.2f} | "
             f"{r['under_lambda_s']:.2f} | {r['step_p50_us']:.0f} / {r['step_p99_us']:.0f} |"
         )
     for title, rows in (
