@@ -1,5 +1,6 @@
 """Learned distances: data, training, checkpoints, the LearnedDistance model in the QP."""
 
+import dataclasses
 import json
 
 import jax
@@ -87,9 +88,12 @@ def test_checkpoint_round_trip_is_bit_identical_and_tampering_is_refused(
         load_checkpoint(tmp_path / "nothing_here")
 
 
-def test_resumed_training_equals_an_uninterrupted_run(robot32, tmp_path):
+@pytest.mark.parametrize("reuse", [1, 2])
+def test_resumed_training_equals_an_uninterrupted_run(robot32, tmp_path, reuse):
+    # reuse 2: a pool of 8 batches every 16 steps; the stop at 13 falls inside the first pool.
     net = NetConfig(kind="self", hidden=(16,))
-    full = TrainConfig(steps=40, batch=64, eval_every=20, checkpoint_every=20, val_size=64)
+    full = TrainConfig(steps=40, batch=64, eval_every=20, checkpoint_every=20, val_size=64,
+                       data_reuse=reuse)  # fmt: skip
     train(net, full, robot32, tmp_path / "a", progress=False)
     assert TrainConfig(**full.to_dict()) == full
     train(net, full, robot32, tmp_path / "b", progress=False, stop_after=13)  # interrupted
@@ -98,6 +102,12 @@ def test_resumed_training_equals_an_uninterrupted_run(robot32, tmp_path):
     a, b = load_checkpoint(tmp_path / "a"), load_checkpoint(tmp_path / "b")
     for x, y in zip(jax.tree.leaves(a.params), jax.tree.leaves(b.params), strict=True):
         np.testing.assert_allclose(np.asarray(x), np.asarray(y), rtol=0, atol=1e-6)
+    if reuse > 1:  # the pool's batches are not the fresh ones
+        fresh = train(net, dataclasses.replace(full, data_reuse=1, steps=2), robot32,
+                      tmp_path / "c", progress=False)  # fmt: skip
+        pooled = train(net, dataclasses.replace(full, steps=2), robot32, tmp_path / "d",
+                       progress=False)  # fmt: skip
+        assert fresh["final"]["loss"] != pooled["final"]["loss"]
 
 
 def test_data_is_deterministic_and_labels_are_exact(robot32, tmp_path):

@@ -7,14 +7,16 @@ minimum), weighted by
 error of the directional derivative along a random joint direction v (one JVP of the network
 and one of the exact geometry per sample: gradient matching at the cost of a forward pass).
 Schedule: linear warm-up then cosine decay from lr to lr_end (Adam), over `steps` or over what
-fits `time_budget_s`. The random stream of step
-k is fold_in(seed, k), so a resumed run draws exactly the batches of an uninterrupted one.
+fits `time_budget_s`. The random stream of step k is fold_in(seed, k) (with `data_reuse` > 1,
+its pick from the pool of fold_in(fold_in(seed, POOL_STREAM), k // refresh)), so a resumed run
+draws exactly the batches of an uninterrupted one.
 Checkpoints every `checkpoint_every` steps and at the end (`checkpoint.py`); `resume=True`
 continues from the directory's checkpoint.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -33,6 +35,8 @@ from gms_jax.robot import geometry_hash
 from gms_jax.robot.model import DualArm
 
 CALIBRATION_STEPS = 200  # steps timed (after compilation) to size a time-budgeted run
+POOL_BATCHES = 8  # batches per generated pool with data_reuse > 1
+POOL_STREAM = 0x5EED  # fold_in(seed, POOL_STREAM): the pools' random stream
 
 
 @dataclass(frozen=True)
@@ -52,6 +56,11 @@ class TrainConfig:
             fits the budget (at most `steps`) and shortened at every evaluation where the rate
             since the last one says it no longer fits (e.g. another job took part of the card);
             the schedule decays to lr_end at its end (`fit_total`).
+        data_reuse: 1 draws every step's batch afresh; r > 1 generates a pool of POOL_BATCHES
+            batches every POOL_BATCHES * r steps and draws each step's batch from it (a
+            random subset), so every labelled sample serves r steps on average and the label
+            cost per step falls by r (the self network's importance-resampled labels cost
+            ~80 % of its step on this CPU).
     """
 
     steps: int = 2000
@@ -67,6 +76,7 @@ class TrainConfig:
     val_size: int = 16
     seed: int = 0
     time_budget_s: float | None = None
+    data_reuse: int = 1
     env_sampling: D.EnvSampling = field(default_factory=D.EnvSampling)
     self_sampling: D.SelfSampling = field(default_factory=D.SelfSampling)
 
@@ -75,7 +85,8 @@ class TrainConfig:
             value = getattr(self, name)
             if isinstance(value, dict):  # from a config file or `to_dict`
                 object.__setattr__(self, name, cls(**value))
-        for name in ("steps", "batch", "eval_every", "checkpoint_every", "val_size"):
+        for name in ("steps", "batch", "eval_every", "checkpoint_every", "val_size",
+                     "data_reuse"):  # fmt: skip
             if getattr(self, name) < 1:
                 raise ValueError(f"train.{name} must be >= 1, got {getattr(self, name)}")
         if not 0 < self.lr_end <= self.lr:
@@ -230,13 +241,21 @@ def train(
         manifest_total = ckpt.manifest["config"].get("total_steps")
     batch_fn = make_batch_fn(kind, robot, cfg)
     loss_fn = make_loss(net, kind, robot, cfg)
+    pool_size, refresh = POOL_BATCHES * cfg.batch, POOL_BATCHES * cfg.data_reuse
+    pool_fn = jax.jit(make_batch_fn(kind, robot, dataclasses.replace(cfg, batch=pool_size)))
+    pool_root = jax.random.fold_in(root, POOL_STREAM)
 
     @jax.jit
-    def step(params, opt_state, k, lr):
+    def step(params, opt_state, k, lr, pool):
         opt_state.hyperparams["learning_rate"] = lr
         key = jax.random.fold_in(root, k)
         kb, kl = jax.random.split(key)
-        value, grads = jax.value_and_grad(loss_fn)(params, batch_fn(kb), kl)
+        if pool is None:
+            batch = batch_fn(kb)
+        else:  # a random subset of the pool
+            pick = jax.random.permutation(kb, pool_size)[: cfg.batch]
+            batch = jax.tree.map(lambda x: x[pick], pool)
+        value, grads = jax.value_and_grad(loss_fn)(params, batch, kl)
         updates, opt_state = tx.update(grads, opt_state, params)
         return optax.apply_updates(params, updates), opt_state, value
 
@@ -270,12 +289,16 @@ def train(
     end = total if stop_after is None else min(total, start + stop_after)
     done = start
     mark_step, mark_t = start, t0
+    pool = None
     try:
         k = start - 1
         while k + 1 < end:
             k += 1
             lr = learning_rate(cfg, k, total)
-            params, opt_state, value = step(params, opt_state, jnp.int32(k), jnp.float32(lr))
+            if cfg.data_reuse > 1 and (pool is None or k % refresh == 0):
+                pool = pool_fn(jax.random.fold_in(pool_root, k // refresh))  # resumes alike
+            params, opt_state, value = step(params, opt_state, jnp.int32(k), jnp.float32(lr),
+                                            pool)  # fmt: skip
             done = k + 1
             timed = done - start
             if cfg.time_budget_s is not None and (
