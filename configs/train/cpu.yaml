@@ -4,7 +4,9 @@ net:
   hidden: [128, 128, 128]
 train:
   env: {steps: 3000, batch: 8, lr: 3.0e-3, eval_every: 250, checkpoint_every: 1000, val_size: 16,
-        grad_weight: 0.0}
+        grad_weight: 0.0, data_reuse: 1}
+  # data_reuse 4: each label serves 4 steps (labels are ~80 % of a self step here): the same
+  # accuracy in 122 s instead of 323 s (results/data_reuse_cpu.json)
   self: {steps: 3000, batch: 1024, lr: 3.0e-3, eval_every: 250, checkpoint_every: 1000, val_size: 2048,
-         grad_weight: 0.0}
+         grad_weight: 0.0, data_reuse: 4}
 eval_size: {env: 48, self: 20000}

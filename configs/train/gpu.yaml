@@ -9,8 +9,10 @@ net:
 train:
   env: {steps: 1000000, batch: 64, lr: 1.0e-3, warmup: 500, eval_every: 2000,
         checkpoint_every: 10000, val_size: 64, time_budget_s: 520,
-        grad_weight: 0.0}
+        grad_weight: 0.0, data_reuse: 1}
+  # data_reuse: 4 beat fresh batches on the CPU (results/data_reuse_cpu.json); 1 until the GPU
+  # A/B (docs/results.md)
   self: {steps: 1000000, batch: 8192, lr: 1.0e-3, warmup: 500, eval_every: 2000,
          checkpoint_every: 10000, val_size: 20000, time_budget_s: 520,
-         grad_weight: 0.0}
+         grad_weight: 0.0, data_reuse: 1}
 eval_size: {env: 256, self: 100000}
