@@ -24,6 +24,7 @@ distance:
   self_batch: 1024
   eval_env: 16
   eval_self: 5000
+  self_data_reuse: 4  # each self label serves 4 steps (results/data_reuse_cpu.json)
 sweep:
   held_out: 4
   spec:

@@ -154,6 +154,8 @@ class DistanceStageConfig:
         env_batch: configurations per env step (each with 1,320 points).
         self_batch: configurations per self step.
         eval_env, eval_self: held-out set sizes (configurations / samples).
+        self_data_reuse: the self network's `TrainConfig.data_reuse` (its labels are most of
+            its step on a CPU; the env network draws fresh batches).
     """
 
     hidden: list[int] = field(default_factory=lambda: [64, 64])
@@ -163,9 +165,11 @@ class DistanceStageConfig:
     self_batch: int = 1024
     eval_env: int = 16
     eval_self: int = 5000
+    self_data_reuse: int = 4
 
     def __post_init__(self):
-        for name in ("steps", "env_batch", "self_batch", "eval_env", "eval_self"):
+        for name in ("steps", "env_batch", "self_batch", "eval_env", "eval_self",
+                     "self_data_reuse"):  # fmt: skip
             if getattr(self, name) < 1:
                 raise ValueError(f"distance.{name} must be >= 1, got {getattr(self, name)}")
         if not self.hidden or min(self.hidden) < 1:

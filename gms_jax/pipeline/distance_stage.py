@@ -23,7 +23,8 @@ def run(cfg: PipelineConfig, out_dir: Path) -> StageResult:
         path = out_dir / "distance" / kind
         train_cfg = TrainConfig(steps=d.steps, batch=batch, lr=3e-3, warmup=50,
                                 eval_every=max(d.steps // 4, 1), checkpoint_every=d.steps,
-                                val_size=16 if kind == "env" else 2048, seed=cfg.seed)  # fmt: skip
+                                val_size=16 if kind == "env" else 2048, seed=cfg.seed,
+                                data_reuse=d.self_data_reuse if kind == "self" else 1)  # fmt: skip
         net = NetConfig(kind=kind, hidden=tuple(d.hidden), features=d.features)
         record = train(net, train_cfg, robot, path, progress=False)
         ev = evaluate_checkpoint(path, robot, size, seed=1000 + cfg.seed)["metrics"]
