@@ -242,8 +242,14 @@ def train(
     batch_fn = make_batch_fn(kind, robot, cfg)
     loss_fn = make_loss(net, kind, robot, cfg)
     pool_size, refresh = POOL_BATCHES * cfg.batch, POOL_BATCHES * cfg.data_reuse
-    pool_fn = jax.jit(make_batch_fn(kind, robot, dataclasses.replace(cfg, batch=pool_size)))
-    pool_root = jax.random.fold_in(root, POOL_STREAM)
+    pool_fn = None
+    if cfg.data_reuse > 1:
+        pool_batch = jax.jit(make_batch_fn(kind, robot, dataclasses.replace(cfg, batch=pool_size)))
+        pool_root = jax.random.fold_in(root, POOL_STREAM)
+
+        def pool_fn(k: int):
+            """The pool step k draws from (the same for every k of its refresh period)."""
+            return pool_batch(jax.random.fold_in(pool_root, k // refresh))
 
     @jax.jit
     def step(params, opt_state, k, lr, pool):
@@ -295,8 +301,8 @@ def train(
         while k + 1 < end:
             k += 1
             lr = learning_rate(cfg, k, total)
-            if cfg.data_reuse > 1 and (pool is None or k % refresh == 0):
-                pool = pool_fn(jax.random.fold_in(pool_root, k // refresh))  # resumes alike
+            if pool_fn is not None and (pool is None or k % refresh == 0):
+                pool = pool_fn(k)  # a resumed run rebuilds its period's pool
             params, opt_state, value = step(params, opt_state, jnp.int32(k), jnp.float32(lr),
                                             pool)  # fmt: skip
             done = k + 1
