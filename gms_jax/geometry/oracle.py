@@ -286,7 +286,9 @@ def d_env_rows(
     return d, grad
 
 
-def _pair_matrix(caps: Capsules) -> jax.Array:
+def capsule_pair_distances(caps: Capsules) -> jax.Array:
+    """Signed distances (12, 12) [m] between every left capsule (rows) and right capsule of
+    world capsules `caps` (leading axis 2 = left, right)."""
     row = jax.vmap(capsule_capsule_distance, in_axes=(None, None, None, 0, 0, 0))
     return jax.vmap(row, in_axes=(0, 0, 0, None, None, None))(
         caps.a[0], caps.b[0], caps.radius[0], caps.a[1], caps.b[1], caps.radius[1]
@@ -295,7 +297,7 @@ def _pair_matrix(caps: Capsules) -> jax.Array:
 
 def self_distance_matrix(robot: DualArm, q: jax.Array) -> jax.Array:
     """Signed distances (12, 12) [m] between every left capsule (rows) and right capsule."""
-    return _pair_matrix(capsules_world(robot, q))
+    return capsule_pair_distances(capsules_world(robot, q))
 
 
 def _self_pair(robot: DualArm, frames, caps: Capsules, i, j):
@@ -319,7 +321,7 @@ def _self_geometry(robot: DualArm, q: jax.Array):
     q = check_q(q).astype(robot.dtype)
     frames = jax.vmap(arm_fk)(robot.arms, q.reshape(2, -1))
     caps = jax.vmap(arm_capsules)(robot.arms, frames)
-    return frames, caps, _pair_matrix(caps)
+    return frames, caps, capsule_pair_distances(caps)
 
 
 def d_self(robot: DualArm, q: jax.Array) -> SelfDistance:

@@ -34,6 +34,21 @@ def _as_float(*xs):
     return dtype, tuple(jnp.asarray(x, dtype) for x in xs)
 
 
+def _dot(u, v):
+    """u . v over the last axis (3): three products, not a dot_general. Under vmap XLA then
+    vectorises the batch instead of reducing an innermost axis of 3 (the capsule pair matrix
+    of a batch of configurations: ~2.7x faster on a CPU), and no matmul precision applies."""
+    return u[..., 0] * v[..., 0] + u[..., 1] * v[..., 1] + u[..., 2] * v[..., 2]
+
+
+def _cross(u, v):
+    """u x v over the last axis (3), component-wise as `_dot`."""
+    x = u[..., 1] * v[..., 2] - u[..., 2] * v[..., 1]
+    y = u[..., 2] * v[..., 0] - u[..., 0] * v[..., 2]
+    z = u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
+    return jnp.stack([x, y, z], axis=-1)
+
+
 def _floor(dtype):
     # Smallest denominator a taken branch divides by; keeps derivatives (~1 / den) finite.
     return jnp.sqrt(jnp.finfo(dtype).tiny)
@@ -88,8 +103,8 @@ def closest_point_on_segment(p, a, b):
     """
     dtype, (p, a, b) = _as_float(p, a, b)
     d = b - a
-    dd = jnp.dot(d, d)
-    t = _unit_ratio(jnp.dot(p - a, d), dd, dd > _floor(dtype))
+    dd = _dot(d, d)
+    t = _unit_ratio(_dot(p - a, d), dd, dd > _floor(dtype))
     return t, a + t * d
 
 
@@ -121,21 +136,21 @@ def segment_segment_closest(a0, a1, b0, b1):
     eps2 = jnp.finfo(dtype).eps ** 2
     floor = _floor(dtype)
     d1, d2, r = a1 - a0, b1 - b0, a0 - b0
-    a, e = jnp.dot(d1, d1), jnp.dot(d2, d2)
-    b, c, f = jnp.dot(d1, d2), jnp.dot(d1, r), jnp.dot(d2, r)
+    a, e = _dot(d1, d1), _dot(d2, d2)
+    b, c, f = _dot(d1, d2), _dot(d1, r), _dot(d2, r)
     # A segment shorter than eps times the problem scale is a point to working precision, so
     # treating it as one costs at most one rounding error (eps alone, not eps**2, would cost
     # sqrt(eps) relative: 3e-4 in float32).
-    scale2 = a + e + jnp.dot(r, r)
+    scale2 = a + e + _dot(r, r)
     ok1 = a > jnp.maximum(eps2 * scale2, floor)
     ok2 = e > jnp.maximum(eps2 * scale2, floor)
     # |d1 x d2|^2 instead of a*e - b^2: the latter cancels catastrophically near parallel and
     # only resolves sin(angle) down to sqrt(eps); the cross product resolves it down to eps.
-    n = jnp.cross(d1, d2)
-    nn = jnp.dot(n, n)
+    n = _cross(d1, d2)
+    nn = _dot(n, n)
     skew = ok1 & ok2 & (nn > jnp.maximum(eps2 * a * e, floor))
     # Line-line parameter; for (near-)parallel lines any start works, so take s = 0.
-    s = _unit_ratio(jnp.dot(jnp.cross(d2, r), n), nn, skew)
+    s = _unit_ratio(_dot(_cross(d2, r), n), nn, skew)
     t = _unit_ratio(b * s + f, e, ok2)
     s = _unit_ratio(b * t - c, a, ok1)
     return s, t, a0 + s * d1, b0 + t * d2

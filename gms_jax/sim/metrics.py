@@ -27,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from gms_jax.geometry import capsule_capsule_distance, sphere_capsule_distance
+from gms_jax.geometry import capsule_pair_distances, sphere_capsule_distance
 from gms_jax.robot import Capsules
 
 
@@ -95,14 +95,6 @@ def _env_capsule_distances(caps: Capsules, centres, radii, valid) -> jax.Array:
     return jnp.where(valid[None, None], d, jnp.inf).min(axis=2)
 
 
-def _self_capsule_distances(caps: Capsules) -> jax.Array:
-    """(K, K) signed distances [m] between left capsule i and right capsule j."""
-    row = jax.vmap(capsule_capsule_distance, in_axes=(None, None, None, 0, 0, 0))
-    return jax.vmap(row, in_axes=(0, 0, 0, None, None, None))(
-        caps.a[0], caps.b[0], caps.radius[0], caps.a[1], caps.b[1], caps.radius[1]
-    )
-
-
 def true_env_distance(caps: Capsules, centres, radii, valid) -> jax.Array:
     """(2,) per-arm minimum signed distance [m] from capsules (2, K) to spheres (S,); +inf if
     no sphere is valid."""
@@ -111,14 +103,14 @@ def true_env_distance(caps: Capsules, centres, radii, valid) -> jax.Array:
 
 def true_self_distance(caps: Capsules) -> jax.Array:
     """() minimum signed distance [m] between the two arms' capsules."""
-    return _self_capsule_distances(caps).min()
+    return capsule_pair_distances(caps).min()
 
 
 def exact_distances(caps: Capsules, capsule_frame, centres, radii, valid):
     """(d_env (2,), d_self (), nearest part): the two metrics' distances and the
     `first_contact` code of the part nearer to contact (module docstring)."""
     env = _env_capsule_distances(caps, centres, radii, valid)  # (2, K)
-    d_env, d_self = env.min(axis=1), _self_capsule_distances(caps).min()
+    d_env, d_self = env.min(axis=1), capsule_pair_distances(caps).min()
     flat = jnp.argmin(env.reshape(-1))
     arm, cap = flat // env.shape[1], flat % env.shape[1]
     link = jnp.asarray(capsule_frame, jnp.int32)[cap]
