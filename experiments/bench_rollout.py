@@ -10,7 +10,9 @@ compilation, with Table I's constraint rows (`constants.ENV_ROWS` per arm, `SELF
 The split times each part of one control step alone, vmapped over the same batch:
 perception (cloud sampling + filters), IK (q_de), distances (d_env + d_self with gradients),
 QP (assembly + solve), physics (the MJX substeps). `bound_ctrl_steps_per_s` is
-the rate that distances + physics alone allow at the split batch.
+the rate that distances + physics alone allow at the split batch (4,096 on a GPU, else the
+largest of --batches: on this 2-core CPU the MJX physics call at batch 512 or 1,024 often never
+returns, all of XLA's threads parked, with or without --xla_cpu_multi_thread_eigen=false).
 """
 
 from __future__ import annotations
@@ -38,7 +40,9 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--out", type=Path, default=Path("results/bench_rollout.json"))
     parser.add_argument("--batches", type=int, nargs="+", default=[1024, 4096, 16384])
-    parser.add_argument("--split-batch", type=int, default=4096)
+    parser.add_argument("--split-batch", type=int, default=None,
+                        help="batch of the time split (default: 4,096 on a GPU, else the "
+                             "largest of --batches)")  # fmt: skip
     parser.add_argument("--steps", type=int, default=100)
     parser.add_argument("--reps", type=int, default=3)
     parser.add_argument("--env-rows", type=int, default=ENV_ROWS, help="rows per arm (Table I's)")
@@ -72,7 +76,7 @@ def main():
     out["ctrl_steps_per_s"] = rates
 
     # Split at one batch size: each component alone, vmapped.
-    b = args.split_batch
+    b = args.split_batch or (4096 if out["platform"] == "gpu" else max(args.batches))
     keys = jax.random.split(jax.random.PRNGKey(1), b)
     q = jnp.broadcast_to(scn.q0.astype(robot.dtype), (b, 14))
     t0 = jnp.zeros(b, robot.dtype)
