@@ -287,8 +287,8 @@ def d_env_rows(
 
 
 def capsule_pair_distances(caps: Capsules) -> jax.Array:
-    """Signed distances (12, 12) [m] between every left capsule (rows) and right capsule of
-    world capsules `caps` (leading axis 2 = left, right)."""
+    """Signed distances (K, K) [m] between every left capsule (rows) and right capsule of
+    world capsules `caps` (leading axis 2 = left, right; K = 12 for the FR3)."""
     row = jax.vmap(capsule_capsule_distance, in_axes=(None, None, None, 0, 0, 0))
     return jax.vmap(row, in_axes=(0, 0, 0, None, None, None))(
         caps.a[0], caps.b[0], caps.radius[0], caps.a[1], caps.b[1], caps.radius[1]
