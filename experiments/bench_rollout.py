@@ -11,8 +11,9 @@ The split times each part of one control step alone, vmapped over the same batch
 perception (cloud sampling + filters), IK (q_de), distances (d_env + d_self with gradients),
 QP (assembly + solve), physics (the MJX substeps). `bound_ctrl_steps_per_s` is
 the rate that distances + physics alone allow at the split batch (4,096 on a GPU, else the
-largest of --batches: on this 2-core CPU the MJX physics call at batch 512 or 1,024 often never
-returns, all of XLA's threads parked, with or without --xla_cpu_multi_thread_eigen=false).
+largest of --batches). On a CPU the rollouts and the physics part run in blocks of 64
+(`gms_jax.sim.rollout.vmap_rollouts`: larger batched MJX calls can deadlock jaxlib 0.10's
+LAPACK kernels there).
 """
 
 from __future__ import annotations
@@ -31,7 +32,13 @@ from gms_jax.control.problem import assemble, barrier_rows, task_increment
 from gms_jax.geometry import ExactCapsuleDistance
 from gms_jax.perception import observe
 from gms_jax.robot import ik_dls
-from gms_jax.sim.rollout import RolloutConfig, initial_data, physics_step, rollout
+from gms_jax.sim.rollout import (
+    RolloutConfig,
+    initial_data,
+    physics_step,
+    rollout,
+    vmap_rollouts,
+)
 from gms_jax.sim.scenario import obstacles_at, paper_scenario, targets_at
 from gms_jax.sim.scene import SimConfig, make_scene
 
@@ -63,7 +70,7 @@ def main():
 
     def batched_rollout(keys):
         one = lambda k: rollout(scene, ctrl, params, scn, k, args.steps, cfg)[1]  # noqa: E731
-        return jax.vmap(one)(keys)
+        return vmap_rollouts(one, scene)(keys)
 
     run = jax.jit(batched_rollout)
     rates = {}
@@ -110,7 +117,7 @@ def main():
         "ik": time_fn(jax.jit(jax.vmap(ik)), q, t0, reps=args.reps * 3),
         "distances": time_fn(jax.jit(jax.vmap(dist)), q, points, mask, reps=args.reps * 3),
         "qp": time_fn(jax.jit(jax.vmap(qp)), q, d, t0, reps=args.reps * 3),
-        "physics": time_fn(jax.jit(jax.vmap(physics)), data, q, reps=args.reps * 3),
+        "physics": time_fn(jax.jit(vmap_rollouts(physics, scene)), data, q, reps=args.reps * 3),
     }
     out["split_batch"] = b
     out["split_ms"] = {k: v["median_s"] * 1e3 for k, v in split.items()}

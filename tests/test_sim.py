@@ -10,7 +10,14 @@ import pytest
 from gms_jax.control import METHODS, Controller, QPParams
 from gms_jax.geometry import ExactCapsuleDistance
 from gms_jax.sim.metrics import summary
-from gms_jax.sim.rollout import RolloutConfig, init_carry, make_step, rollout
+from gms_jax.sim.rollout import (
+    CPU_PHYSICS_BLOCK,
+    RolloutConfig,
+    init_carry,
+    make_step,
+    rollout,
+    vmap_rollouts,
+)
 from gms_jax.sim.scenario import paper_scenario
 from gms_jax.sim.scene import SimConfig, make_scene
 
@@ -78,6 +85,32 @@ def test_physics_tracks_kinematic_on_a_slow_trajectory(kinematic):
     gap = np.linalg.norm(tcp["physics"] - tcp["kinematic"], axis=-1).max()
     assert travelled > 0.05  # both TCPs really move ...
     assert gap < 0.004, gap  # ... and physics stays within 4 mm of it (measured: 2.4 mm)
+
+
+def test_vmap_rollouts_blocks_physics_batches_on_the_cpu(kinematic):
+    """Blocked (lax.map over vmapped blocks, the remainder included) == one vmap, and by
+    default only a physics scene on the CPU is blocked (see CPU_PHYSICS_BLOCK)."""
+    scene_k, _ = kinematic
+    scene_p = dataclasses.replace(scene_k, cfg=SimConfig(mode="physics"))
+
+    def fn(x, tree):  # a batched LAPACK call, as MJX's, and a pytree argument
+        chol = jnp.linalg.cholesky(x @ x.T + 3.0 * jnp.eye(3))
+        return chol @ tree["v"], tree["s"] * 2.0
+
+    n = 2 * CPU_PHYSICS_BLOCK + 3
+    rng = np.random.default_rng(0)
+    xs = jnp.asarray(rng.normal(size=(n, 3, 3)), jnp.float32)
+    tree = {"v": jnp.asarray(rng.normal(size=(n, 3)), jnp.float32), "s": jnp.arange(n) * 1.0}
+    ref = jax.vmap(fn)(xs, tree)
+    for scene in (scene_p, scene_k):
+        out = jax.jit(vmap_rollouts(fn, scene, block=5))(xs, tree)
+        for a, b in zip(out, ref, strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-6, atol=1e-6)
+    blocked = jax.default_backend() == "cpu"
+    assert ("scan" in str(jax.make_jaxpr(vmap_rollouts(fn, scene_p))(xs, tree))) == blocked
+    assert "scan" not in str(jax.make_jaxpr(vmap_rollouts(fn, scene_k))(xs, tree))
+    with pytest.raises(ValueError, match="block"):
+        vmap_rollouts(fn, scene_p, block=0)
 
 
 def test_bad_sim_config_names_the_field():

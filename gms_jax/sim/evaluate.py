@@ -16,7 +16,13 @@ from scipy import stats
 
 from gms_jax.control import Controller, Observation, QPParams
 from gms_jax.sim.metrics import summary
-from gms_jax.sim.rollout import DEFAULT_ROLLOUT, RolloutConfig, StepRecord, rollout
+from gms_jax.sim.rollout import (
+    DEFAULT_ROLLOUT,
+    RolloutConfig,
+    StepRecord,
+    rollout,
+    vmap_rollouts,
+)
 from gms_jax.sim.scenario import Scenario, obstacles_at, targets_at
 from gms_jax.sim.scene import Scene
 
@@ -43,9 +49,9 @@ def evaluate(
         on_chunk: called with the metrics of every rollout so far after each chunk (progress
             bars, partial saves).
     """
-    run = jax.jit(
-        jax.vmap(lambda s, k: summary(rollout(scene, controller, params, s, k, n_steps, cfg)[1]))
-    )
+    run = jax.jit(vmap_rollouts(
+        lambda s, k: summary(rollout(scene, controller, params, s, k, n_steps, cfg)[1]), scene
+    ))  # fmt: skip
     n = keys.shape[0]
     size = n if chunk is None else min(int(chunk), n)
     if size < 1:

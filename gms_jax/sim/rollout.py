@@ -6,11 +6,13 @@ of the targets, warm-started at the last command, gives q_de (as the paper); the
 returns dq; the command q_c + dq goes to the position servos for `n_substeps` MJX steps (physics
 mode, as `SimConfig.tracking` describes) or becomes the next q (kinematic mode). Metrics
 accumulate in the carry from exact geometry (`metrics`). Batching over scenarios and parameters
-is `vmap` by the caller.
+is `vmap` by the caller, through `vmap_rollouts` for a physics scene (it keeps the CPU from
+deadlocking on large batches).
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import jax
@@ -219,6 +221,36 @@ def rollout(
     carry = init_carry(scene, controller, scenario, key)
     carry, records = jax.lax.scan(step, carry, jnp.arange(n_steps))
     return records, carry.metrics
+
+
+# jaxlib 0.10's LAPACK kernels (jaxlib/cpu/lapack_kernels.cc) split a batched call whose
+# cost reaches 200,000 (a Cholesky: batch x n^3 / 3) into tasks on XLA's intra-op thread pool
+# and block the pool worker that called them until the tasks are done. MJX's constraint
+# solver and its implicit integrator each factor a matrix and neither waits for the other, so
+# two such calls can run at once, one on each worker of a 2-core machine's pool, each waiting
+# for tasks only a free worker would run: the step never returns (seen at 512-1,024 rollouts;
+# a native stack shows both workers in ParallelBatchMap under lapack_spotrf_ffi). Below the
+# cost nothing is split: 64 rollouts of the dual arm (nv = 18) cost 64 x 1,944 = 124,416.
+CPU_PHYSICS_BLOCK = 64
+
+
+def vmap_rollouts(fn: Callable, scene: Scene, block: int | None = None) -> Callable:
+    """`jax.vmap(fn)` over the leading axis of every argument, except for a physics scene on
+    the CPU: there `lax.map` over blocks of `block` rollouts (default CPU_PHYSICS_BLOCK),
+    each block vmapped, so no batched LAPACK call inside MJX is large enough to be split
+    across the thread pool (see CPU_PHYSICS_BLOCK). Same function and results, one compile;
+    `block` forces the blocked form on any backend (tests)."""
+    if block is None:
+        if scene.cfg.mode != "physics" or jax.default_backend() != "cpu":
+            return jax.vmap(fn)
+        block = CPU_PHYSICS_BLOCK
+    if block < 1:
+        raise ValueError(f"block must be >= 1, got {block}")
+
+    def blocked(*args):
+        return jax.lax.map(lambda a: fn(*a), args, batch_size=block)
+
+    return blocked
 
 
 def n_steps_for(scenario: Scenario, scene: Scene) -> int:

@@ -38,7 +38,7 @@ from gms_jax.geometry import ExactCapsuleDistance
 from gms_jax.provenance import atomic_write_text, git_revision
 from gms_jax.sim.evaluate import mean_ci, rate_ci
 from gms_jax.sim.metrics import summary
-from gms_jax.sim.rollout import RolloutConfig, rollout
+from gms_jax.sim.rollout import RolloutConfig, rollout, vmap_rollouts
 from gms_jax.sim.scenario import paper_scenario, randomized_scenario
 from gms_jax.sim.scene import Scene, SimConfig, make_scene
 from gms_jax.sweep.spec import SweepSpec
@@ -130,7 +130,7 @@ def _build_runner(p: SweepPlan):
         m = summary(rollout(scene, p.controller, params, scn, key, p.n_steps, rcfg)[1])
         return {k: m[k] for k in METRICS}
 
-    return jax.jit(jax.vmap(one))
+    return jax.jit(vmap_rollouts(one, scene))
 
 
 def _shard(tree, n_dev: int):
