@@ -91,7 +91,9 @@ def test_env_labels_agree_with_d_env(robot, random_q):
 
 
 def _fd(f, q, h=1e-6):
-    return np.stack([(f(q + e * h) - f(q - e * h)) / (2 * h) for e in np.eye(q.shape[0])], -1)
+    """Central differences of f at q; +inf values (rows switched off) give nan, not a warning."""
+    with np.errstate(invalid="ignore"):
+        return np.stack([(f(q + e * h) - f(q - e * h)) / (2 * h) for e in np.eye(q.shape[0])], -1)
 
 
 def test_gradients_match_finite_differences(robot, random_q):
