@@ -15,6 +15,7 @@ coordinates. Frame 0 is link0 and frame 8 the hand (no joint: U = I, no anchor).
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -161,21 +162,23 @@ class ArmChain:
 
 def rotation_error(r_target: np.ndarray, r: np.ndarray) -> np.ndarray:
     """Axis-angle vectors (2, 3) of r_target r^T, per arm (as `robot.spatial.rotation_error`:
-    the skew part's axis, or past pi/2 the symmetric part's)."""
+    the skew part's axis, or past pi/2 the symmetric part's). The per-arm scalars are Python
+    floats (`math`): half the time of numpy calls on length-2 arrays, the same numbers."""
     e = r_target @ r.transpose(0, 2, 1)
-    vt = e.reshape(2, 9) @ _VEE_TRACE  # [vee(E - E^T) / 2, trace E]
-    vee = vt[:, :3]
-    s = np.sqrt((vee * vee).sum(axis=1))
-    c = np.minimum(np.maximum(0.5 * (vt[:, 3] - 1.0), -1.0), 1.0)
-    angle = np.arctan2(s, c)
-    # angle / s -> 1 as s -> 0 (for s = 0, vee = 0 and the product is 0 either way).
-    out = vee * (angle / np.maximum(s, _TINY))[:, None]
-    for a in (0, 1):
-        if c[a] < 0:  # past pi/2: the axis from the symmetric part
-            outer = 0.5 * (e[a] + e[a].T) - c[a] * np.eye(3)
+    out = np.empty((2, 3))
+    for a, (x, y, z, trace) in enumerate((e.reshape(2, 9) @ _VEE_TRACE).tolist()):
+        # [x, y, z] = vee(E - E^T) / 2 = sin(angle) axis, trace = 1 + 2 cos(angle)
+        s = math.sqrt(x * x + y * y + z * z)
+        c = min(max(0.5 * (trace - 1.0), -1.0), 1.0)
+        angle = math.atan2(s, c)
+        if c < 0:  # past pi/2: the axis from the symmetric part
+            outer = 0.5 * (e[a] + e[a].T) - c * np.eye(3)
             i = int(np.argmax(np.diag(outer)))
-            col = outer[:, i] / np.sqrt(max(outer[i, i] * (1.0 - c[a]), _TINY))
-            out[a] = angle[a] * (-col if col @ vee[a] < 0 else col)
+            col = outer[:, i] / math.sqrt(max(outer[i, i] * (1.0 - c), _TINY))
+            out[a] = angle * (-col if col[0] * x + col[1] * y + col[2] * z < 0 else col)
+        else:  # angle / s -> 1 as s -> 0 (for s = 0 the vector is 0 either way)
+            f = angle / max(s, _TINY)
+            out[a] = (x * f, y * f, z * f)
     return out
 
 
@@ -190,11 +193,8 @@ _TINY = np.finfo(float).tiny
 def damped_pinv_apply(jac: np.ndarray, damping: float, v: np.ndarray) -> np.ndarray:
     """J^T (J J^T + damping^2 I)^-1 v for stacked (2, 6, 7) J and (2, 6) v -> (2, 7)."""
     gram = jac @ jac.transpose(0, 2, 1)
-    gram += damping**2 * _EYE6
+    gram.reshape(2, 36)[:, ::7] += damping**2  # the diagonals
     return (solve(gram, v[..., None]).transpose(0, 2, 1) @ jac)[:, 0]
-
-
-_EYE6 = np.eye(6)
 
 
 def pose_error(chain: ArmChain, S, target_pos, target_rot):
@@ -219,7 +219,8 @@ def ik_dls(chain: ArmChain, q_init, target_pos, target_rot, *, iters, damping, s
         if weighted:
             jac, err = w[:, None] * jac, w * err
         dq = damped_pinv_apply(jac, damping, err)
-        # dq * min(1, step_clip / max|dq|) per arm (1 for dq = 0)
-        dq *= step_clip / np.maximum(np.abs(dq).max(axis=1, keepdims=True), step_clip)
+        for a, largest in enumerate(np.abs(dq).max(axis=1).tolist()):  # |dq|_inf <= step_clip
+            if largest > step_clip:
+                dq[a] *= step_clip / largest
         q = np.minimum(np.maximum(q + dq.reshape(-1), lo), hi)
     return q
