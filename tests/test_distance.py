@@ -338,3 +338,48 @@ def test_evaluation_metrics_on_known_numbers():
     assert s["false_safe_rate"] == pytest.approx(0.5)
     assert s["band_mae"] == pytest.approx((0.07 + 0.01 + 0.105) / 3)
     assert s["max_abs_error"] == pytest.approx(0.105)
+
+
+def _train_ab():
+    import importlib.util
+
+    path = C.PROJECT_ROOT / "experiments" / "train_ab.py"
+    spec = importlib.util.spec_from_file_location("train_ab", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_train_ab_tabulates_finished_arms_reruns_none_and_reports_a_failed_one(tmp_path, capsys):
+    ab = _train_ab()
+    with pytest.raises(Exception, match="NAME="):
+        ab.parse_arm("net=self")  # the name left out
+    arm = ab.parse_arm("a=net=self 'net.hidden=[8, 8]'")
+    assert arm == ("a", ["net=self", "net.hidden=[8, 8]"])
+    for i, name in enumerate(("r1", "r4")):  # finished before: eval.json present, not rerun
+        run = tmp_path / name
+        run.mkdir()
+        (run / "train.json").write_text(json.dumps({"kind": "self", "steps": 100 * (i + 1),
+                                                    "train_time_s": 10.0}))  # fmt: skip
+        metrics = {"mae": 0.004 + 0.001 * i, "band_mae": 0.005, "grad_cosine_band": 0.9,
+                   "false_safe_rate": 1e-4}  # fmt: skip
+        (run / "eval.json").write_text(json.dumps({"device": "cpu", "metrics": metrics,
+                                                   "test_set": {"sha256": "abc"}}))  # fmt: skip
+        (run / "opt_state.safetensors").write_bytes(b"x")
+    arms = ["--arm", "r1=net=self train.self.data_reuse=1",
+            "--arm", "r4=net=self train.self.data_reuse=4"]  # fmt: skip
+    assert ab.main([*arms, "--out", str(tmp_path)]) == 0
+    out = json.loads((tmp_path / "ab.json").read_text())
+    assert [r["steps"] for r in out["arms"]] == [100, 200]
+    assert out["arms"][1]["mae"] == pytest.approx(0.005)
+    assert not (tmp_path / "r1" / "opt_state.safetensors").exists()
+    table = (tmp_path / "ab.md").read_text()
+    assert "| r4 |" in table and "| 200 |" in table and "5.00 / 5.00" in table
+    with pytest.raises(SystemExit):  # two arms of one name
+        ab.main(["--arm", "a=net=env", "--arm", "a=net=self", "--out", str(tmp_path)])
+    broken = ["--arm", "r1=net=self", "--arm", "broken=net=no_such_net"]
+    assert ab.main([*broken, "--out", str(tmp_path)]) == 1  # hydra refused its config
+    row = json.loads((tmp_path / "ab.json").read_text())["arms"][1]
+    assert row["arm"] == "broken" and row["returncode"] != 0 and "mae" not in row
+    assert "no_such_net" in (tmp_path / "broken.log").read_text()
+    capsys.readouterr()

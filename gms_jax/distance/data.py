@@ -21,6 +21,7 @@ SHA-256 of their arrays; a stored set is reloaded only if its hash and shapes st
 from __future__ import annotations
 
 import hashlib
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -234,7 +235,7 @@ def held_out_set(kind: str, robot: DualArm, seed: int, size: int, cache_dir: Pat
     digest = array_hash(arrays)
     if path is not None:
         path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_suffix(".tmp.npz")
+        tmp = path.with_name(f".{path.stem}.tmp{os.getpid()}.npz")  # runs side by side
         np.savez(tmp, sha256=np.asarray(digest), **arrays)
         tmp.replace(path)
     return arrays, digest
