@@ -350,7 +350,7 @@ def _train_ab():
     return module
 
 
-def test_train_ab_tabulates_finished_arms_reruns_none_and_reports_a_failed_one(tmp_path, capsys):
+def test_train_ab_tabulates_finished_arms_reruns_none_and_reports_a_failed_one(tmp_path):
     ab = _train_ab()
     with pytest.raises(Exception, match="NAME="):
         ab.parse_arm("net=self")  # the name left out
@@ -382,4 +382,3 @@ def test_train_ab_tabulates_finished_arms_reruns_none_and_reports_a_failed_one(t
     row = json.loads((tmp_path / "ab.json").read_text())["arms"][1]
     assert row["arm"] == "broken" and row["returncode"] != 0 and "mae" not in row
     assert "no_such_net" in (tmp_path / "broken.log").read_text()
-    capsys.readouterr()
