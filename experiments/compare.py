@@ -18,6 +18,7 @@ import jax
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import OmegaConf
 
+from gms_jax import xla_cache
 from gms_jax.config import CompareConfig, from_hydra, register_configs
 from gms_jax.sim.compare import run_compare
 
@@ -26,6 +27,7 @@ register_configs()
 
 @hydra.main(config_path="../configs", config_name="compare", version_base="1.3")
 def main(cfg) -> None:
+    xla_cache.enable()
     config = from_hydra(CompareConfig, cfg)
     out_dir = Path(HydraConfig.get().runtime.output_dir)
     (out_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg))

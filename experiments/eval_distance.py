@@ -9,12 +9,14 @@ import argparse
 import json
 from pathlib import Path
 
+from gms_jax import xla_cache
 from gms_jax.distance.checkpoint import read_manifest
 from gms_jax.distance.evaluate import evaluate_checkpoint
 from gms_jax.robot import load_dual_arm
 
 
 def main():
+    xla_cache.enable()
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("checkpoint", type=Path)
     parser.add_argument(

@@ -13,12 +13,14 @@ from pathlib import Path
 import hydra
 from omegaconf import OmegaConf
 
+from gms_jax import xla_cache
 from gms_jax.export import ExportConfig, export_bundle, load_params
 from gms_jax.realtime import Controller
 
 
 @hydra.main(config_path="../configs", config_name="export", version_base="1.3")
 def main(cfg) -> None:
+    xla_cache.enable()
     params = load_params(Path(cfg.params) if cfg.params else None)
     export_cfg = ExportConfig(**OmegaConf.to_container(cfg.export))
     source = {"checkpoint_env": str(cfg.checkpoint_env),

@@ -11,6 +11,7 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import OmegaConf
 
+from gms_jax import xla_cache
 from gms_jax.config import PipelineConfig, from_hydra, register_configs
 from gms_jax.pipeline import run_pipeline
 
@@ -19,6 +20,7 @@ register_configs()
 
 @hydra.main(config_path="../configs", config_name="pipeline", version_base="1.3")
 def main(cfg) -> None:
+    xla_cache.enable()
     config = from_hydra(PipelineConfig, cfg)
     out_dir = Path(HydraConfig.get().runtime.output_dir)
     (out_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg))

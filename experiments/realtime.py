@@ -15,11 +15,13 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import OmegaConf
 
+from gms_jax import xla_cache
 from gms_jax.sim.realtime_loop import run_rates
 
 
 @hydra.main(config_path="../configs", config_name="realtime", version_base="1.3")
 def main(cfg) -> None:
+    xla_cache.enable()
     out_dir = Path(HydraConfig.get().runtime.output_dir)
     (out_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg))
     summary = run_rates(Path(cfg.bundle), list(cfg.rates), float(cfg.duration_s), cfg.candidates,

@@ -19,6 +19,7 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import OmegaConf
 
+from gms_jax import xla_cache
 from gms_jax.sweep import SweepSpec, run_sweep
 from gms_jax.sweep.analysis import analyze
 from gms_jax.sweep.run import parse_shard
@@ -26,6 +27,7 @@ from gms_jax.sweep.run import parse_shard
 
 @hydra.main(config_path="../configs", config_name="sweep", version_base="1.3")
 def main(cfg) -> None:
+    xla_cache.enable()
     data = OmegaConf.to_container(cfg.sweep, resolve=True)
     try:
         spec = SweepSpec(**data)

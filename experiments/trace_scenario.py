@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 from hydra import compose, initialize_config_dir
 
+from gms_jax import xla_cache
 from gms_jax.config import CompareConfig, from_hydra, register_configs
 from gms_jax.constants import PROJECT_ROOT
 from gms_jax.control import QPParams
@@ -28,6 +29,7 @@ from gms_jax.viz import replay_figure
 
 
 def main():
+    xla_cache.enable()
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("index", type=int, help="the randomised scenario's index in Table I")
     parser.add_argument("overrides", nargs="*", help="compare.py overrides of that run")

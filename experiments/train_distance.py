@@ -17,6 +17,7 @@ import hydra
 from hydra.core.hydra_config import HydraConfig
 from omegaconf import OmegaConf
 
+from gms_jax import xla_cache
 from gms_jax.distance.evaluate import evaluate_checkpoint
 from gms_jax.distance.nets import NetConfig
 from gms_jax.distance.train import TrainConfig, train
@@ -37,6 +38,7 @@ def build(cfg):
 
 @hydra.main(config_path="../configs", config_name="train_distance", version_base="1.3")
 def main(cfg) -> None:
+    xla_cache.enable()
     net, train_cfg, eval_size = build(cfg)
     out_dir = Path(cfg.resume) if cfg.resume else Path(HydraConfig.get().runtime.output_dir)
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -14,6 +14,7 @@ import json
 import time
 from pathlib import Path
 
+from gms_jax import xla_cache
 from gms_jax.sweep import Axis, SweepSpec, run_sweep
 from gms_jax.sweep.analysis import load_aggregate
 from gms_jax.sweep.tune import TuneConfig, tune
@@ -32,6 +33,7 @@ def held_out(values: dict, cfg: TuneConfig, n: int, out: Path) -> dict:
 
 
 def main():
+    xla_cache.enable()
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--steps", type=int, default=20)
     parser.add_argument("--scenarios", type=int, default=4)

@@ -9,6 +9,7 @@ import jax
 from rich.console import Console
 
 import gms_jax
+from gms_jax import xla_cache
 from gms_jax.config import PipelineConfig
 from gms_jax.pipeline import (
     compare_stage,
@@ -37,6 +38,10 @@ def run_pipeline(cfg: PipelineConfig, out_dir: Path) -> list[StageResult]:
     console = Console()
     if cfg.robot.dtype == "float64":
         jax.config.update("jax_enable_x64", True)
+    cache = xla_cache.directory()
+    if cache:
+        console.print(f"XLA compilation cache: {cache} "
+                      "(GMS_JAX_XLA_CACHE=off compiles afresh)", soft_wrap=True)  # fmt: skip
     results = []
     for i, (name, stage) in enumerate(STAGES.items(), 1):
         t0 = time.perf_counter()
@@ -55,6 +60,7 @@ def run_pipeline(cfg: PipelineConfig, out_dir: Path) -> list[StageResult]:
         "jax": jax.__version__,
         "device": jax.devices()[0].device_kind,
         "profile": cfg.profile,
+        "xla_cache": str(cache) if cache else None,  # the stages' times depend on its state
     }
     report = write_report(out_dir, results, header)
     console.print(f"report: {report}")
