@@ -1,8 +1,8 @@
 """XLA's persistent compilation cache for the experiments' entry points.
 
 A job run again with the same shapes loads its compiled programs from disk instead of compiling
-them anew: the CPU default pipeline's stages took 245 s on a cold cache and 80 s on the next run
-(2-core CPU, `tests/test_pipeline.py`'s sizes). The hydra jobs (`experiments/pipeline.py`,
+them anew: `python experiments/pipeline.py` (the CPU default) took 531 s on a cold cache and
+204 s on the next run (2-core CPU). The hydra jobs (`experiments/pipeline.py`,
 `compare.py`, `sweep.py`, `train_distance.py`, ...) call `enable()` first; the benchmarks do not,
 since they report compile times.
 

@@ -14,13 +14,16 @@ OPT_LEVEL_FLAG = "--xla_backend_optimization_level=0"
 if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
     os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {OPT_LEVEL_FLAG}".strip()
 
-# Several tests, and both pytest-xdist workers, compile the same programs: one persistent
-# compilation cache for the run (a temporary directory that the workers inherit through the
-# environment, removed at the end; never the users' cache of gms_jax.xla_cache) compiles each of
-# them once (the suite 866 -> 698 s on this 2-core CPU, from a cold cache as in CI). A
-# JAX_COMPILATION_CACHE_DIR set by the caller is used as is.
+# One persistent compilation cache for the run: a temporary directory that the workers and the
+# tests' subprocesses (experiments that call gms_jax.xla_cache.enable()) inherit through the
+# environment, removed at the end, so that no test writes to the users' cache. Tests that
+# compile one program twice gain (test_chunked_table_equals_one_batch_and_resumes_after_a_stop
+# 62 -> 47 s); the whole suite's time is within this VM's spread either way (761 s without,
+# 775 s with, back to back on 2 cores). A JAX_COMPILATION_CACHE_DIR set by the caller is used as
+# is; GMS_JAX_XLA_CACHE=off: no cache.
 CACHE_ENV = "JAX_COMPILATION_CACHE_DIR"
-if CACHE_ENV not in os.environ:  # the process that makes it (controller or only one) removes it
+if not os.environ.get(CACHE_ENV) and os.environ.get("GMS_JAX_XLA_CACHE", "").lower() != "off":
+    # the process that makes it (the xdist controller, or the only one) removes it
     os.environ[CACHE_ENV] = tempfile.mkdtemp(prefix="gms_jax_test_xla_")
     atexit.register(shutil.rmtree, os.environ[CACHE_ENV], ignore_errors=True)
 
