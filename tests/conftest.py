@@ -21,16 +21,15 @@ if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
 # 62 -> 47 s); the whole suite's time is within this VM's spread either way (761 s without,
 # 775 s with, back to back on 2 cores). A JAX_COMPILATION_CACHE_DIR set by the caller is used as
 # is; GMS_JAX_XLA_CACHE=off: no cache.
-CACHE_ENV = "JAX_COMPILATION_CACHE_DIR"
-if not os.environ.get(CACHE_ENV) and os.environ.get("GMS_JAX_XLA_CACHE", "").lower() != "off":
-    # the process that makes it (the xdist controller, or the only one) removes it
-    os.environ[CACHE_ENV] = tempfile.mkdtemp(prefix="gms_jax_test_xla_")
-    atexit.register(shutil.rmtree, os.environ[CACHE_ENV], ignore_errors=True)
-
 import jax  # noqa: E402
 
 from gms_jax import xla_cache  # noqa: E402
 
+CACHE_ENV = "JAX_COMPILATION_CACHE_DIR"
+if not os.environ.get(CACHE_ENV) and os.environ.get(xla_cache.ENV, "").lower() != "off":
+    # the process that makes it (the xdist controller, or the only one) removes it
+    os.environ[CACHE_ENV] = tempfile.mkdtemp(prefix="gms_jax_test_xla_")
+    atexit.register(shutil.rmtree, os.environ[CACHE_ENV], ignore_errors=True)
 xla_cache.enable()  # size-bounded and file-locked, exported to the workers and subprocesses
 
 # The parity tests need float64; float32 paths are tested with explicit dtypes.

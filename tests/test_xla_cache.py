@@ -13,12 +13,11 @@ import pytest
 from gms_jax import xla_cache
 
 SCRIPT = """
-import json, jax, jax.numpy as jnp
+import json, os, jax, jax.numpy as jnp
 from gms_jax import xla_cache
 xla_cache.MIN_COMPILE_S = 0.0  # write even this small program
 path = xla_cache.enable()
 jax.jit(lambda x: jnp.sin(x) @ x)(jnp.ones((3, 3))).block_until_ready()
-import os
 print(json.dumps({"returned": None if path is None else str(path),
                   "jax_dir": jax.config.jax_compilation_cache_dir,
                   "exported": [os.environ.get(k) for k in ("JAX_COMPILATION_CACHE_DIR",
