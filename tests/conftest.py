@@ -41,7 +41,11 @@ import pytest  # noqa: E402
 from gms_jax import robot as R  # noqa: E402
 
 # The longest files first, so that with pytest-xdist (`-n`, `--dist loadfile`) the end-to-end
-# pipeline test does not start last and run alone.
+# pipeline test does not start last and run alone. pyproject's addopts pass
+# `--no-loadscope-reorder`: xdist's default re-sorts the files by their number of tests, which
+# undid this order and started the two-test pipeline file last. On 2 cores the suite's length
+# is its work over two workers either way (805 s with the pipeline last, 812 s with it first);
+# with more workers than the pipeline's share of the work the order decides the length.
 LONGEST_FIRST = ("test_pipeline.py", "test_distance.py", "test_sweep.py", "test_sim.py",
                  "test_controllers.py")  # fmt: skip
 
