@@ -6,13 +6,18 @@ import shutil
 import tempfile
 
 os.environ.setdefault("XLA_PYTHON_CLIENT_PREALLOCATE", "false")
-# The suite's main cost is XLA compiling on 2 cores: at backend optimisation level 0 it compiles
-# ~25 % faster (the whole suite 845 -> 627 s on this 2-core CPU) and computes the same numbers
-# to float rounding (the tests' tolerances hold at both levels). Users' runs keep XLA's default;
-# XLA_FLAGS naming another level takes precedence.
-OPT_LEVEL_FLAG = "--xla_backend_optimization_level=0"
-if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} {OPT_LEVEL_FLAG}".strip()
+# The suite's main cost is XLA compiling on 2 cores, so it compiles for compile time: at backend
+# optimisation level 0 (~25 % less compile time: the whole suite 845 -> 627 s on this 2-core CPU)
+# and with XLA's CPU loop emitters instead of its newer fusion emitters
+# (--xla_cpu_use_fusion_emitters=false: the suite 505 s against 805-864 s in four runs the same
+# day without it, every test passing either way; at the pipeline test's sizes 166 -> 97 s of
+# backend compilation). Both compute the same numbers to float rounding (the tests' tolerances
+# hold with and without them). Users' runs keep XLA's defaults; XLA_FLAGS naming either flag
+# takes precedence.
+TEST_XLA_FLAGS = {"xla_backend_optimization_level": "0", "xla_cpu_use_fusion_emitters": "false"}
+for _name, _value in TEST_XLA_FLAGS.items():
+    if _name not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = f"{os.environ.get('XLA_FLAGS', '')} --{_name}={_value}".strip()
 
 # One persistent compilation cache for the run: a temporary directory that the workers and the
 # tests' subprocesses (experiments that call gms_jax.xla_cache.enable()) inherit through the
