@@ -10,9 +10,10 @@ train:
   env: {steps: 1000000, batch: 64, lr: 1.0e-3, warmup: 500, eval_every: 2000,
         checkpoint_every: 10000, val_size: 64, time_budget_s: 520,
         grad_weight: 0.0, data_reuse: 1}
-  # data_reuse: 4 beat fresh batches on the CPU (results/data_reuse_cpu.json); 1 until the GPU
-  # A/B (docs/results.md)
+  # data_reuse 4: each label serves 4 steps; beside fresh batches on one NVIDIA H200 (200 s
+  # each, the card shared): 115,512 vs 79,443 steps, MAE 5.87 vs 6.37 mm, band cosine 0.858 vs
+  # 0.849, false-safe 0.028 vs 0.048 % (results/train_distance_gpu.json, ab_self_data_reuse)
   self: {steps: 1000000, batch: 8192, lr: 1.0e-3, warmup: 500, eval_every: 2000,
          checkpoint_every: 10000, val_size: 20000, time_budget_s: 520,
-         grad_weight: 0.0, data_reuse: 1}
+         grad_weight: 0.0, data_reuse: 4}
 eval_size: {env: 256, self: 100000}
