@@ -10,6 +10,7 @@ import jax
 import numpy as np
 import pytest
 
+from gms_jax.control import QPParams
 from gms_jax.sim.metrics import summary
 from gms_jax.sim.rollout import RolloutConfig, rollout
 from gms_jax.sim.scenario import paper_scenario
@@ -199,6 +200,20 @@ def test_bad_specs_give_clear_errors():
                   design="points")  # fmt: skip
     with pytest.raises(ValueError, match="one length"):
         SweepSpec(axes=[{"name": "alpha", "low": 1, "high": 2}], design="points")
+
+
+def test_configs_validate_without_starting_a_jax_backend():
+    # A job's `--help` and its config checks must not start JAX (on a GPU machine: CUDA and
+    # its memory preallocation), and XLA_FLAGS set in a job's main() must still take effect.
+    code = (
+        "from jax._src import xla_bridge; from gms_jax.config import PipelineConfig, "
+        "register_configs; from gms_jax.sweep.tune import TuneConfig; register_configs(); "
+        "PipelineConfig(); TuneConfig(); assert not xla_bridge.backends_are_initialized()"
+    )
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=300)
+    with pytest.raises(ValueError, match=r"QPParams\.cbf_k must be in \(0, 1\]"):
+        QPParams.values(cbf_k=1.5)
+    np.testing.assert_array_equal(QPParams.values(q_diag=2.0)["q_diag"], np.full(14, 2.0))
 
 
 @pytest.mark.slow  # the gradient through a whole rollout compiles for ~3 min on 2 cores

@@ -71,84 +71,95 @@ class QPParams:
     penalty_lr: jax.Array
 
     @classmethod
-    def create(cls, dtype=None, **overrides) -> QPParams:
-        """The paper's text setting (lambda = mu = 0.1 m, alpha = 5, beta = 1, Q = I), with
-        the reference code's per-step clamps (0.01 rad), then `overrides`; validated."""
-        defaults = {
-            "alpha": 5.0,
-            "beta": 1.0,
-            "q_diag": np.ones(_N),
-            "task_gain": 1.0,
-            "task_clip": 0.01,
-            "pinv_damping": 0.01,
-            "dq_min": -0.01 * np.ones(_N),
-            "dq_max": 0.01 * np.ones(_N),
-            "lambda_env": 0.1,
-            "mu_self": 0.1,
-            "activation_env": np.inf,
-            "activation_self": np.inf,
-            "d_floor": 1e-4,
-            "cbf_k": 0.9,
-            "dawn_weight": 100.0,
-            "dawn_eps": 0.1,
-            "groove_c": 2.5,
-            "groove_r": 0.01,
-            "groove_eps": 0.1,
-            "groove_weight": 1.0,
-            "penalty_lr": 0.5,
-        }
-        unknown = set(overrides) - set(defaults)
+    def values(cls, **overrides) -> dict[str, np.ndarray]:
+        """The fields of `create(**overrides)` as validated float64 numpy arrays, without
+        JAX: a config checks its parameters at import without starting a backend."""
+        unknown = set(overrides) - set(_DEFAULTS)
         if unknown:
             raise ValueError(f"unknown QPParams field(s): {sorted(unknown)}")
-        values = defaults | overrides
-        dtype = dtype or jnp.asarray(0.0).dtype
         arrays = {}
-        for name, value in values.items():
+        for name, value in (_DEFAULTS | overrides).items():
             arr = np.asarray(value, dtype=np.float64)
-            want = (_N,) if name in ("q_diag", "dq_min", "dq_max") else ()
+            want = (_N,) if name in _PER_JOINT else ()
             if arr.shape != want:
-                if name in ("q_diag", "dq_min", "dq_max") and arr.shape == ():
+                if name in _PER_JOINT and arr.shape == ():
                     arr = np.full(_N, float(arr))
                 else:
                     raise ValueError(f"QPParams.{name} must have shape {want}, got {arr.shape}")
             arrays[name] = arr
-        params = cls(**{k: jnp.asarray(v, dtype) for k, v in arrays.items()})
-        params.validate()
-        return params
+        _check(arrays)
+        return arrays
+
+    @classmethod
+    def create(cls, dtype=None, **overrides) -> QPParams:
+        """The paper's text setting (lambda = mu = 0.1 m, alpha = 5, beta = 1, Q = I), with
+        the reference code's per-step clamps (0.01 rad), then `overrides`; validated."""
+        arrays = cls.values(**overrides)
+        dtype = dtype or jnp.asarray(0.0).dtype
+        return cls(**{k: jnp.asarray(v, dtype) for k, v in arrays.items()})
 
     def validate(self) -> QPParams:
         """Raises ValueError naming the first invalid field (concrete values only)."""
         leaves = {f.name: getattr(self, f.name) for f in dataclasses.fields(self)}
-        if any(isinstance(v, jax.core.Tracer) for v in leaves.values()):
-            return self
-        v = {k: np.asarray(x, np.float64) for k, x in leaves.items()}
-        for name, arr in v.items():
-            if np.any(np.isnan(arr)):
-                raise ValueError(f"QPParams.{name} is NaN")
-        rules = [
-            ("alpha", v["alpha"] > 0, "> 0"),
-            ("beta", v["beta"] >= 0, ">= 0"),
-            ("q_diag", np.all(v["q_diag"] >= 0), ">= 0"),
-            ("task_gain", v["task_gain"] >= 0, ">= 0"),
-            ("task_clip", v["task_clip"] > 0, "> 0"),
-            ("pinv_damping", v["pinv_damping"] >= 0, ">= 0"),
-            ("dq_min", np.all(v["dq_min"] < 0), "< 0 (hold must be feasible)"),
-            ("dq_max", np.all(v["dq_max"] > 0), "> 0 (hold must be feasible)"),
-            ("lambda_env", v["lambda_env"] > 0, "> 0"),
-            ("mu_self", v["mu_self"] > 0, "> 0"),
-            ("activation_env", v["activation_env"] > 0, "> 0"),
-            ("activation_self", v["activation_self"] > 0, "> 0"),
-            ("d_floor", v["d_floor"] > 0, "> 0"),
-            ("cbf_k", (v["cbf_k"] > 0) & (v["cbf_k"] <= 1), "in (0, 1]"),
-            ("dawn_weight", v["dawn_weight"] >= 0, ">= 0"),
-            ("dawn_eps", v["dawn_eps"] > 0, "> 0"),
-            ("groove_c", v["groove_c"] > 0, "> 0"),
-            ("groove_r", v["groove_r"] >= 0, ">= 0"),
-            ("groove_eps", v["groove_eps"] > 0, "> 0"),
-            ("groove_weight", v["groove_weight"] >= 0, ">= 0"),
-            ("penalty_lr", v["penalty_lr"] > 0, "> 0"),
-        ]
-        for name, ok, rule in rules:
-            if not np.all(np.asarray(ok)):
-                raise ValueError(f"QPParams.{name} must be {rule}, got {v[name]}")
+        if not any(isinstance(v, jax.core.Tracer) for v in leaves.values()):
+            _check({k: np.asarray(x, np.float64) for k, x in leaves.items()})
         return self
+
+
+_PER_JOINT = ("q_diag", "dq_min", "dq_max")
+_DEFAULTS = {
+    "alpha": 5.0,
+    "beta": 1.0,
+    "q_diag": np.ones(_N),
+    "task_gain": 1.0,
+    "task_clip": 0.01,
+    "pinv_damping": 0.01,
+    "dq_min": -0.01 * np.ones(_N),
+    "dq_max": 0.01 * np.ones(_N),
+    "lambda_env": 0.1,
+    "mu_self": 0.1,
+    "activation_env": np.inf,
+    "activation_self": np.inf,
+    "d_floor": 1e-4,
+    "cbf_k": 0.9,
+    "dawn_weight": 100.0,
+    "dawn_eps": 0.1,
+    "groove_c": 2.5,
+    "groove_r": 0.01,
+    "groove_eps": 0.1,
+    "groove_weight": 1.0,
+    "penalty_lr": 0.5,
+}
+
+
+def _check(v: dict[str, np.ndarray]) -> None:
+    """Raises ValueError naming the first field of `v` (float64 arrays) out of its range."""
+    for name, arr in v.items():
+        if np.any(np.isnan(arr)):
+            raise ValueError(f"QPParams.{name} is NaN")
+    rules = [
+        ("alpha", v["alpha"] > 0, "> 0"),
+        ("beta", v["beta"] >= 0, ">= 0"),
+        ("q_diag", np.all(v["q_diag"] >= 0), ">= 0"),
+        ("task_gain", v["task_gain"] >= 0, ">= 0"),
+        ("task_clip", v["task_clip"] > 0, "> 0"),
+        ("pinv_damping", v["pinv_damping"] >= 0, ">= 0"),
+        ("dq_min", np.all(v["dq_min"] < 0), "< 0 (hold must be feasible)"),
+        ("dq_max", np.all(v["dq_max"] > 0), "> 0 (hold must be feasible)"),
+        ("lambda_env", v["lambda_env"] > 0, "> 0"),
+        ("mu_self", v["mu_self"] > 0, "> 0"),
+        ("activation_env", v["activation_env"] > 0, "> 0"),
+        ("activation_self", v["activation_self"] > 0, "> 0"),
+        ("d_floor", v["d_floor"] > 0, "> 0"),
+        ("cbf_k", (v["cbf_k"] > 0) & (v["cbf_k"] <= 1), "in (0, 1]"),
+        ("dawn_weight", v["dawn_weight"] >= 0, ">= 0"),
+        ("dawn_eps", v["dawn_eps"] > 0, "> 0"),
+        ("groove_c", v["groove_c"] > 0, "> 0"),
+        ("groove_r", v["groove_r"] >= 0, ">= 0"),
+        ("groove_eps", v["groove_eps"] > 0, "> 0"),
+        ("groove_weight", v["groove_weight"] >= 0, ">= 0"),
+        ("penalty_lr", v["penalty_lr"] > 0, "> 0"),
+    ]
+    for name, ok, rule in rules:
+        if not np.all(np.asarray(ok)):
+            raise ValueError(f"QPParams.{name} must be {rule}, got {v[name]}")

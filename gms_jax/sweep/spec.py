@@ -10,7 +10,7 @@ seeds. Designs:
 - `random`, `sobol`, `lhs`: `n_samples` points in the box [low, high] (log-uniform with
   `log: true`), uniform random, scrambled Sobol or Latin hypercube (scipy.stats.qmc), seeded.
 Everything is validated before anything compiles: unknown fields, empty axes, non-positive
-bounds on log axes, and values that `QPParams.create` refuses (named with the axis and value).
+bounds on log axes, and values that `QPParams.values` refuses (named with the axis and value).
 """
 
 from __future__ import annotations
@@ -166,7 +166,7 @@ class SweepSpec:
         for name, vals in sets.items():
             for v in np.unique(vals):
                 try:
-                    QPParams.create(**{**self.fixed, name: float(v)})
+                    QPParams.values(**{**self.fixed, name: float(v)})
                 except ValueError as e:
                     raise ValueError(f"sweep.axes.{name} = {v}: {e}") from e
         return sets

@@ -51,7 +51,7 @@ class TuneConfig:
     ik_iters: int = 3
 
     def __post_init__(self):
-        QPParams.create(**self.init)
+        QPParams.values(**self.init)
         for name in self.leaves:
             if name not in QPParams.__dataclass_fields__:
                 raise ValueError(f"tune.leaves: {name!r} is not a QPParams field")
