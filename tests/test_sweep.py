@@ -1,6 +1,7 @@
 """Sweeps: equal to one-by-one rollouts, resumable without loss, sharding-invariant, validated."""
 
 import csv
+import json
 import os
 import subprocess
 import sys
@@ -115,6 +116,30 @@ def test_another_sweep_of_the_same_program_reuses_the_compiled_runner(spec, full
     assert len(got) == 2 and all(got[k] == want[k] for k in got)
 
 
+def test_held_out_rerun_reuses_the_sweeps_executable(spec, full, tmp_path):
+    """With reuse_chunk (an accelerator's default) the held-out rerun of the best set runs in
+    padded chunks of the sweep's size: no compile; its rows are the rollouts of fresh seeds."""
+    import shutil
+
+    from gms_jax.sweep import run
+    from gms_jax.sweep.analysis import analyze
+
+    out = tmp_path / "sweep"
+    shutil.copytree(full, out)
+    runner = run.make_runner(plan(spec))
+    compiled = lambda: (runner._cache_size(), len(run._COMPILED))  # noqa: E731  jit, sizing
+    before = compiled()
+    analyze(out, held_out=2, reuse_chunk=True)
+    assert compiled() == before
+    held = json.loads((out / "held_out" / "manifest.json").read_text())
+    assert held["chunk_size"] == 3 and held["seeds"] == 2
+    rows = _rows(out / "held_out" / "results.csv")[1:]
+    assert len(rows) == 2 * held["n_sets"] and {r[2] for r in rows} == {
+        str(spec.seed0 + 1_000_000), str(spec.seed0 + 1_000_001)}  # fmt: skip
+    analyze(out, held_out=2)  # a rerun without reuse resumes the held-out sweep on disk
+    assert _rows(out / "held_out" / "results.csv")[1:] == rows
+
+
 @pytest.mark.slow  # two submitit jobs each compile the rollout (~2 min on 2 cores)
 def test_submitit_local_launcher_runs_the_shards(spec, full, tmp_path):
     pytest.importorskip("hydra_plugins.hydra_submitit_launcher")
@@ -152,8 +177,6 @@ def test_two_fake_devices_give_the_same_rows(full, tmp_path):
         "r = run_sweep(SweepSpec(**json.loads(sys.argv[1])), sys.argv[2], progress=False); "
         "assert r['complete']"
     )
-    import json
-
     flags = f"{os.environ.get('XLA_FLAGS', '')} --xla_force_host_platform_device_count=2"
     env = {**os.environ, "XLA_FLAGS": flags.strip(), "JAX_PLATFORMS": "cpu"}  # conftest's too
     subprocess.run([sys.executable, "-c", code, json.dumps(SPEC), str(tmp_path / "two")],

@@ -9,7 +9,11 @@ The Pareto front is the non-dominated set over all five. `best` minimises
 among the sets that were collision-free in every rollout (all sets if none was); it is then
 rerun on `held_out` fresh seeds, beside the paper's setting (lambda = mu = 0.1, alpha = 5,
 beta = 1, or the swept set nearest to it) on the same seeds, and their 95 % intervals there are
-reported.
+reported. On an accelerator the rerun takes the sweep's chunk size (padded), so it runs the
+sweep's executable (or its persistent-cache entry) instead of compiling one of its own: there a
+chunk's rollouts run in parallel, and a padded chunk costs seconds where a compile costs a
+minute (H100, results/bench_sweep.json: a chunk of 10,000 rollouts in 6 s, the first with its
+compile in 58 s). On a CPU the cost grows with the rollouts, so the rerun sizes its own chunk.
 """
 
 from __future__ import annotations
@@ -122,9 +126,15 @@ def _paper_label(exact: bool) -> str:
 
 
 def analyze(out_dir: Path, held_out: int = 16, accel_weight: float = 0.01,
-            under_weight: float = 0.05, progress: bool = False) -> Path:  # fmt: skip
-    """Writes pareto.png, heatmaps.png, best_params.json and report.md; returns the report."""
-    from gms_jax.sweep.run import run_sweep
+            under_weight: float = 0.05, progress: bool = False,
+            reuse_chunk: bool | None = None) -> Path:  # fmt: skip
+    """Writes pareto.png, heatmaps.png, best_params.json and report.md; returns the report.
+
+    reuse_chunk: run the held-out rollouts in chunks of the sweep's size (module docstring);
+        None: on an accelerator, not on a CPU."""
+    import jax
+
+    from gms_jax.sweep.run import MANIFEST, run_sweep
     from gms_jax.sweep.spec import Axis, SweepSpec
 
     out_dir = Path(out_dir)
@@ -142,9 +152,15 @@ def analyze(out_dir: Path, held_out: int = 16, accel_weight: float = 0.01,
     # Re-evaluate the best set, and the paper's beside it, on held-out seeds (never swept).
     picks = [best] if paper is None or paper == best else [best, paper]
     sets = [Axis(name=k, values=tuple(float(a[k][i]) for i in picks)) for k in axes]
+    if reuse_chunk is None:
+        reuse_chunk = jax.devices()[0].platform != "cpu"
+    chunk = manifest["chunk_size"] if reuse_chunk else None
+    held_dir = out_dir / "held_out"
+    if (held_dir / MANIFEST).exists():  # an earlier rerun: resume it as it was chunked
+        chunk = json.loads((held_dir / MANIFEST).read_text())["spec"]["chunk_size"]
     spec = SweepSpec(**{**spec_d, "axes": sets, "design": "points", "seeds": held_out,
-                        "seed0": spec_d["seed0"] + 1_000_000, "chunk_size": None})  # fmt: skip
-    held = run_sweep(spec, out_dir / "held_out", progress=progress)
+                        "seed0": spec_d["seed0"] + 1_000_000, "chunk_size": chunk})  # fmt: skip
+    held = run_sweep(spec, held_dir, progress=progress)
     h = load_aggregate(Path(held["aggregate"]))
     params = QPParams.create(**{**spec_d.get("fixed", {}), **best_values})
     best_file = out_dir / "best_params.json"
