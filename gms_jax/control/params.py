@@ -3,6 +3,8 @@
 One flat dataclass serves the paper's filter and its baselines; each method reads its fields
 (listed per group below). Build with `QPParams.create(...)`, which validates concrete values
 and names the offending field; traced values (inside jit/vmap) are not re-checked.
+`QPParams.values(...)` gives the same fields, checked, as numpy arrays without touching JAX
+(for config validation).
 """
 
 from __future__ import annotations
