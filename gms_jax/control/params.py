@@ -98,7 +98,8 @@ class QPParams:
         the reference code's per-step clamps (0.01 rad), then `overrides`; validated."""
         arrays = cls.values(**overrides)
         dtype = dtype or jnp.asarray(0.0).dtype
-        return cls(**{k: jnp.asarray(v, dtype) for k, v in arrays.items()})
+        # checked again in `dtype` (a value valid in float64 may round to an invalid one)
+        return cls(**{k: jnp.asarray(v, dtype) for k, v in arrays.items()}).validate()
 
     def validate(self) -> QPParams:
         """Raises ValueError naming the first invalid field (concrete values only)."""
