@@ -152,12 +152,13 @@ def analyze(out_dir: Path, held_out: int = 16, accel_weight: float = 0.01,
     # Re-evaluate the best set, and the paper's beside it, on held-out seeds (never swept).
     picks = [best] if paper is None or paper == best else [best, paper]
     sets = [Axis(name=k, values=tuple(float(a[k][i]) for i in picks)) for k in axes]
-    if reuse_chunk is None:
-        reuse_chunk = jax.devices()[0].platform != "cpu"
-    chunk = manifest["chunk_size"] if reuse_chunk else None
     held_dir = out_dir / "held_out"
     if (held_dir / MANIFEST).exists():  # an earlier rerun: resume it as it was chunked
         chunk = json.loads((held_dir / MANIFEST).read_text())["spec"]["chunk_size"]
+    elif reuse_chunk or (reuse_chunk is None and jax.devices()[0].platform != "cpu"):
+        chunk = manifest["chunk_size"]
+    else:
+        chunk = None
     spec = SweepSpec(**{**spec_d, "axes": sets, "design": "points", "seeds": held_out,
                         "seed0": spec_d["seed0"] + 1_000_000, "chunk_size": chunk})  # fmt: skip
     held = run_sweep(spec, held_dir, progress=progress)
