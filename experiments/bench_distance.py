@@ -8,9 +8,10 @@ are timed in the same run on the same inputs, each as the controller calls it: d
 gradient w.r.t. q for both arms over a masked cloud (`env_evals_per_s` = configurations x
 points per second; the network runs on every point of each arm, its gradient at the per-link
 minimisers), and d_self value and gradient (`self_evals_per_s`, configurations per second).
-Networks: the paper's 4 x 256 (random weights; the speed does not depend on them) with the
-paper's inputs (`learned`) and with `features=kinematic` (`learned_kinematic`: the forward
-kinematics inside the network), or the checkpoints given. `ratio_exact_over_<model>` > 1 means
+Networks (random weights; the speed does not depend on them): the paper's 4 x 256 with the
+paper's inputs (`learned`) and the configs' defaults (`learned_default`: `configs/net/env.yaml`
+and `self.yaml`, i.e. the forward kinematics inside the networks and the self network's pair
+heads), or the checkpoints given. `ratio_exact_over_<model>` > 1 means
 the network is faster.
 """
 
@@ -22,9 +23,11 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import yaml
 
 from gms_jax import robot as R
 from gms_jax.bench import merge_results, platform_info, time_fn
+from gms_jax.constants import PROJECT_ROOT
 from gms_jax.distance import LearnedDistance, NetConfig, make_net
 from gms_jax.distance.kinematic import KinematicChain
 from gms_jax.geometry import ExactCapsuleDistance
@@ -35,15 +38,23 @@ SIZES = {  # (configurations, points), self configurations
 }
 
 
-def random_networks(robot, features: str = "sincos") -> LearnedDistance:
+def random_networks(robot, env_cfg: NetConfig, self_cfg: NetConfig) -> LearnedDistance:
     key = jax.random.PRNGKey(0)
     arm = robot.arms
     chain = KinematicChain.from_robot(robot)
-    env = make_net(NetConfig(kind="env", features=features), arm.q_min[0], arm.q_max[0], chain)
-    slf = make_net(NetConfig(kind="self", features=features), robot.q_min, robot.q_max, chain)
+    env = make_net(env_cfg, arm.q_min[0], arm.q_max[0], chain)
+    slf = make_net(self_cfg, robot.q_min, robot.q_max, chain)
     return LearnedDistance(robot=robot, env_params=env.init(key, jnp.zeros(7), jnp.zeros(3)),
                            self_params=slf.init(key, jnp.zeros(14)), env_net=env,
                            self_net=slf)  # fmt: skip
+
+
+def config_net(kind: str) -> NetConfig:
+    """The architecture of `configs/net/<kind>.yaml`: what `train_distance.py net=<kind>
+    train=gpu` trains (the CPU profile narrows the hidden layers)."""
+    return NetConfig(
+        **yaml.safe_load((PROJECT_ROOT / "configs" / "net" / f"{kind}.yaml").read_text())
+    )
 
 
 def main():
@@ -60,8 +71,10 @@ def main():
         learned = {"learned": LearnedDistance.from_checkpoints(robot, args.env_checkpoint,
                                                                args.self_checkpoint)}  # fmt: skip
     else:
-        learned = {"learned": random_networks(robot),
-                   "learned_kinematic": random_networks(robot, "kinematic")}  # fmt: skip
+        paper = [NetConfig(kind=k, features="sincos") for k in ("env", "self")]
+        learned = {"learned": random_networks(robot, *paper),
+                   "learned_default": random_networks(robot, config_net("env"),
+                                                      config_net("self"))}  # fmt: skip
     models = {**learned, "exact": ExactCapsuleDistance(robot)}
     nets = {name: {"env": m.env_net.cfg.to_dict(), "self": m.self_net.cfg.to_dict()}
             for name, m in learned.items()}  # fmt: skip

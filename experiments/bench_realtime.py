@@ -35,23 +35,12 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
 import argparse  # noqa: E402
 import gc  # noqa: E402
 import json  # noqa: E402
-import platform  # noqa: E402
 from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from gms_jax.provenance import atomic_write_text, git_revision  # noqa: E402
+from gms_jax.provenance import atomic_write_text, cpu_name, git_revision  # noqa: E402
 from gms_jax.realtime import Controller  # noqa: E402
-
-
-def cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "unknown"
 
 
 def clouds_for(rt: Controller, states, n: int, seed: int) -> list[np.ndarray]:

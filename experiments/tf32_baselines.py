@@ -28,7 +28,7 @@ import numpy as np
 
 from gms_jax.bench import platform_info
 from gms_jax.config import CompareConfig
-from gms_jax.provenance import atomic_write_text, git_revision
+from gms_jax.provenance import atomic_write_text
 from gms_jax.sim.compare import controllers, distance_models, setup
 from gms_jax.sim.evaluate import evaluate
 
@@ -51,8 +51,7 @@ def main():
     paper = jax.tree.map(lambda x: x[None], su.paper)
     paper_key = jax.random.PRNGKey(cfg.seed)[None]
     entries = controllers(cfg, robot, distance_models(cfg, robot))
-    result = platform_info() | {"git_revision": git_revision(), "n_random": args.n,
-                                "methods": {}}  # fmt: skip
+    result = platform_info() | {"n_random": args.n, "methods": {}}
     # (name, emulate_tf32, matmul precision of the whole rollout; None: gms_jax's "highest")
     variants = [("float32", False, None), ("tf32_gauss_newton", True, None)]
     if args.device_default:

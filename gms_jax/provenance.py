@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import platform
 import subprocess
 from collections.abc import Sequence
 from pathlib import Path
@@ -21,6 +22,17 @@ def git_revision() -> str:
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
     return rev or "unknown"
+
+
+def cpu_name() -> str:
+    """The host CPU's model name (`/proc/cpuinfo`), e.g. to name the machine of a CPU timing."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "unknown"
 
 
 def sha256_file(path: Path) -> str:

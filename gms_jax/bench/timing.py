@@ -9,6 +9,8 @@ from pathlib import Path
 import jax
 import numpy as np
 
+from gms_jax.provenance import cpu_name, git_revision
+
 
 def time_fn(fn, *args, reps: int = 10, warmup: int = 2) -> dict:
     """Times `fn(*args)` (already jitted) with block_until_ready, after warm-up calls.
@@ -36,13 +38,16 @@ def time_fn(fn, *args, reps: int = 10, warmup: int = 2) -> dict:
 
 
 def platform_info() -> dict:
-    """Backend, device name and count, and the jax version of this run."""
+    """Backend, device name and count, the host CPU (the device of a CPU run), the jax version
+    and the git revision of this run."""
     dev = jax.devices()[0]
     return {
         "platform": dev.platform,
         "device": dev.device_kind,
         "device_count": jax.device_count(),
+        "cpu": cpu_name(),
         "jax": jax.__version__,
+        "git_revision": git_revision(),
     }
 
 
