@@ -2,6 +2,9 @@
 # CPU default: a small network in a few minutes (accuracy stated in docs/results.md).
 net:
   hidden: [128, 128, 128]
+  # capsule heads pay at full size, not at this one (3,000 steps, seed 0, same held-out set):
+  # MAE 18.4 vs 17.1 mm, false-safe 0.26 vs 0.17 %, band cosine 0.672 vs 0.640 (docs/results.md)
+  capsule_heads: false
 train:
   env: {steps: 3000, batch: 8, lr: 3.0e-3, eval_every: 250, checkpoint_every: 1000, val_size: 16,
         grad_weight: 0.0, data_reuse: 1}
