@@ -15,7 +15,11 @@ from gms_jax import constants as C
 
 
 def git_revision() -> str:
-    """Short git revision of the project (with `-dirty` for local changes), or `unknown`."""
+    """Short git revision of the project (with `-dirty` for local changes), or `unknown`;
+    `$GMS_JAX_GIT_REVISION`, if set, instead (a copy of the tree whose git metadata is not its
+    own, as on the device machine, names the revision it was made from)."""
+    if rev := os.environ.get("GMS_JAX_GIT_REVISION", "").strip():
+        return rev
     try:
         rev = subprocess.run(["git", "describe", "--always", "--dirty"], cwd=C.PROJECT_ROOT,
                              capture_output=True, text=True, check=True).stdout.strip()  # fmt: skip
