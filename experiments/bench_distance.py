@@ -23,7 +23,7 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
-import yaml
+from omegaconf import OmegaConf
 
 from gms_jax import robot as R
 from gms_jax.bench import merge_results, platform_info, time_fn
@@ -52,9 +52,9 @@ def random_networks(robot, env_cfg: NetConfig, self_cfg: NetConfig) -> LearnedDi
 def config_net(kind: str) -> NetConfig:
     """The architecture of `configs/net/<kind>.yaml`: what `train_distance.py net=<kind>
     train=gpu` trains (the CPU profile narrows the hidden layers)."""
-    return NetConfig(
-        **yaml.safe_load((PROJECT_ROOT / "configs" / "net" / f"{kind}.yaml").read_text())
-    )
+    cfg = OmegaConf.to_container(OmegaConf.load(PROJECT_ROOT / "configs" / "net" / f"{kind}.yaml"))
+    assert isinstance(cfg, dict)
+    return NetConfig(**{str(k): v for k, v in cfg.items()})
 
 
 def main():
