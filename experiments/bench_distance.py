@@ -27,6 +27,7 @@ from omegaconf import OmegaConf
 
 from gms_jax import robot as R
 from gms_jax.bench import merge_results, platform_info, time_fn
+from gms_jax.config import from_hydra
 from gms_jax.constants import PROJECT_ROOT
 from gms_jax.distance import LearnedDistance, NetConfig, make_net
 from gms_jax.distance.kinematic import KinematicChain
@@ -52,9 +53,7 @@ def random_networks(robot, env_cfg: NetConfig, self_cfg: NetConfig) -> LearnedDi
 def config_net(kind: str) -> NetConfig:
     """The architecture of `configs/net/<kind>.yaml`: what `train_distance.py net=<kind>
     train=gpu` trains (the CPU profile narrows the hidden layers)."""
-    cfg = OmegaConf.to_container(OmegaConf.load(PROJECT_ROOT / "configs" / "net" / f"{kind}.yaml"))
-    assert isinstance(cfg, dict)
-    return NetConfig(**{str(k): v for k, v in cfg.items()})
+    return from_hydra(NetConfig, OmegaConf.load(PROJECT_ROOT / "configs" / "net" / f"{kind}.yaml"))
 
 
 def main():
