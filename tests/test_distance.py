@@ -140,6 +140,32 @@ def _fd(f, q, h=1e-6):
     return np.stack([(f(q + e * h) - f(q - e * h)) / (2 * h) for e in np.eye(q.shape[0])], -1)
 
 
+def test_pair_gradient_term_is_every_pairs_directional_derivative_error(robot):
+    """Self network with pair heads: the loss's gradient term (grad_weight) is the band-weighted
+    mean over samples and the 144 pairs of |d/dv net - d/dv exact| along the step's random unit
+    direction v, each derivative checked here by central differences (float64)."""
+    from gms_jax.distance.data import self_pairs
+    from gms_jax.distance.train import make_loss
+
+    net = make_net(NetConfig(kind="self", hidden=(16, 16), pair_heads=True),
+                   robot.q_min, robot.q_max)  # fmt: skip
+    params = net.init(jax.random.PRNGKey(1), jnp.zeros(14))
+    batch = self_batch(jax.random.PRNGKey(2), robot, 6)
+    key = jax.random.PRNGKey(3)
+    plain = make_loss(net, "self", robot, TrainConfig())(params, batch, key)
+    cfg = TrainConfig(grad_weight=1.0)
+    term = make_loss(net, "self", robot, cfg)(params, batch, key) - plain
+    v = jax.random.normal(key, batch.q.shape, batch.q.dtype)
+    v = np.asarray(v / jnp.linalg.norm(v, axis=-1, keepdims=True))
+    q, h = np.asarray(batch.q), 1e-6
+    exact = jax.vmap(lambda x: self_pairs(robot, x))
+    dn = (net.apply(params, q + h * v) - net.apply(params, q - h * v)) / (2 * h)
+    dt = (exact(q + h * v) - exact(q - h * v)) / (2 * h)
+    w = 1.0 + cfg.band_weight * (np.asarray(batch.pairs) < cfg.band)
+    np.testing.assert_allclose(term, np.mean(w * np.abs(dn - dt)), rtol=1e-6)
+    assert term > 0
+
+
 def test_kinematic_features_are_the_link_frame_geometry(robot):
     """`features="kinematic"`: the capsule distance of the point's link-frame coordinates is
     the oracle's per-link distance, and the keypoint distances are those between the arms'

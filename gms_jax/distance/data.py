@@ -168,9 +168,14 @@ def env_batch(key: jax.Array, arm: ArmModel, n_q: int, s: EnvSampling = EnvSampl
                     capsule_labels=jnp.swapaxes(caps, 1, 2))  # fmt: skip
 
 
+def self_pairs(robot: DualArm, q: jax.Array) -> jax.Array:
+    """Exact distances (144,) [m] of the 12 x 12 capsule pairs at q (14,) (the pair labels)."""
+    return self_distance_matrix(robot, q).reshape(-1)
+
+
 def self_distance(robot: DualArm, q: jax.Array) -> jax.Array:
     """Exact minimum arm-arm distance () [m] at q (14,) (the d_self label)."""
-    return jnp.min(self_distance_matrix(robot, q))
+    return jnp.min(self_pairs(robot, q))
 
 
 def self_batch(
@@ -181,7 +186,7 @@ def self_batch(
     lo, hi = widened_limits(robot.q_min, robot.q_max, s.widen)
     pool = n * s.oversample
     q = lo + jax.random.uniform(kq, (pool, C.N_JOINTS), lo.dtype) * (hi - lo)
-    pairs = jax.vmap(lambda qi: self_distance_matrix(robot, qi).reshape(-1))(q)
+    pairs = jax.vmap(lambda qi: self_pairs(robot, qi))(q)
     d = pairs.min(axis=-1)
     if s.oversample == 1:
         return SelfBatch(q=q, d=d, pairs=pairs)

@@ -5,7 +5,9 @@ self: the minimum, or with pair heads each capsule pair's distance plus the L1 o
 minimum), weighted by
 1 + band_weight below `band` (the region the QP acts in); optionally + grad_weight x the L1
 error of the directional derivative along a random joint direction v (one JVP of the network
-and one of the exact geometry per sample: gradient matching at the cost of a forward pass).
+and one of the exact geometry per sample: gradient matching at the cost of a forward pass;
+env: each link's derivative, self: the minimum's, or with pair heads every pair's, weighted as
+their values).
 Schedule: linear warm-up then cosine decay from lr to lr_end (Adam), over `steps` or over what
 fits `time_budget_s`. The random stream of step k is fold_in(seed, k) (with `data_reuse` > 1,
 its pick from the pool of fold_in(fold_in(seed, POOL_STREAM), k // refresh)), so a resumed run
@@ -168,6 +170,12 @@ def make_loss(net, kind: str, robot: DualArm, cfg: TrainConfig):
                 f_true = jax.vmap(lambda q, p: D.link_labels(arm, q, p))
                 dn = jax.jvp(f_net, (batch.q,), (v,))[1]
                 dt = jax.jvp(lambda q: f_true(q, batch.points), (batch.q,), (v,))[1]
+            elif net.cfg.pair_heads:  # every pair's derivative: 144 per sample, one JVP
+                f_net = lambda q: net.apply(params, q)  # noqa: E731
+                f_true = jax.vmap(lambda q: D.self_pairs(robot, q))
+                dn = jax.jvp(f_net, (batch.q,), (v,))[1]  # (B, 144)
+                dt = jax.jvp(f_true, (batch.q,), (v,))[1]
+                w = _weights(batch.pairs, cfg)
             else:
                 f_net = lambda q: min_distance(net.apply(params, q))  # noqa: E731
                 dn = jax.jvp(f_net, (batch.q,), (v,))[1]
