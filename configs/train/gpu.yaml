@@ -13,7 +13,10 @@ train:
   # data_reuse 4: each label serves 4 steps; beside fresh batches on one NVIDIA H200 (200 s
   # each, the card shared): 115,512 vs 79,443 steps, MAE 5.87 vs 6.37 mm, band cosine 0.858 vs
   # 0.849, false-safe 0.028 vs 0.048 % (results/train_distance_gpu.json, ab_self_data_reuse)
-  self: {steps: 1000000, batch: 8192, lr: 1.0e-3, warmup: 500, eval_every: 2000,
+  # lr 2e-3: three arms at once on one NVIDIA H200 (400 s each, ~170,000 steps): MAE 4.34 vs
+  # 5.17 mm, band cosine 0.887 vs 0.871, false-safe 0.005 vs 0.023 % at lr 1e-3 (5e-4: 6.33 mm,
+  # 0.855; results/train_distance_gpu.json, ab_self_lr_width and ab_self_reuse_batch)
+  self: {steps: 1000000, batch: 8192, lr: 2.0e-3, warmup: 500, eval_every: 2000,
          checkpoint_every: 10000, val_size: 20000, time_budget_s: 520,
          grad_weight: 0.0, data_reuse: 4}
 eval_size: {env: 256, self: 100000}
