@@ -19,6 +19,8 @@ filter:
 distance:
   hidden: [64, 64]
   features: kinematic # forward-kinematics features (docs/results.md); sincos: the paper's inputs
+  pair_heads: true     # the self network: one output per capsule pair (configs/net/self.yaml)
+  capsule_heads: false # the env network: per-link outputs, as the CPU profile (configs/train/cpu.yaml)
   steps: 600
   env_batch: 4
   self_batch: 1024

@@ -156,10 +156,15 @@ class DistanceStageConfig:
         eval_env, eval_self: held-out set sizes (configurations / samples).
         self_data_reuse: the self network's `TrainConfig.data_reuse` (its labels are most of
             its step on a CPU; the env network draws fresh batches).
+        pair_heads, capsule_heads: `NetConfig`'s output heads (self: one per capsule pair;
+            env: one per capsule), as `train_distance.py`'s CPU profile has them
+            (configs/net/*.yaml, configs/train/cpu.yaml).
     """
 
     hidden: list[int] = field(default_factory=lambda: [64, 64])
     features: str = "kinematic"
+    pair_heads: bool = True
+    capsule_heads: bool = False
     steps: int = 600
     env_batch: int = 4
     self_batch: int = 1024
