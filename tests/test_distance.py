@@ -140,10 +140,11 @@ def _fd(f, q, h=1e-6):
     return np.stack([(f(q + e * h) - f(q - e * h)) / (2 * h) for e in np.eye(q.shape[0])], -1)
 
 
-def test_pair_gradient_term_is_every_pairs_directional_derivative_error(robot):
+def test_pair_loss_terms(robot):
     """Self network with pair heads: the loss's gradient term (grad_weight) is the band-weighted
     mean over samples and the 144 pairs of |d/dv net - d/dv exact| along the step's random unit
-    direction v, each derivative checked here by central differences (float64)."""
+    direction v, each derivative checked here by central differences (float64); nearest_weight
+    adds its weight to the pairs within nearest_margin of the sample's minimum."""
     from gms_jax.distance.data import self_pairs
     from gms_jax.distance.train import make_loss
 
@@ -164,6 +165,13 @@ def test_pair_gradient_term_is_every_pairs_directional_derivative_error(robot):
     w = 1.0 + cfg.band_weight * (np.asarray(batch.pairs) < cfg.band)
     np.testing.assert_allclose(term, np.mean(w * np.abs(dn - dt)), rtol=1e-6)
     assert term > 0
+    near = TrainConfig(nearest_weight=2.0, nearest_margin=0.05)
+    extra = make_loss(net, "self", robot, near)(params, batch, key) - plain
+    pairs = np.asarray(batch.pairs)
+    mask = pairs < np.asarray(batch.d)[:, None] + 0.05
+    assert 6 <= mask.sum() < mask.size  # each sample's nearest pair, and not every pair
+    pred = np.asarray(net.apply(params, q))
+    np.testing.assert_allclose(extra, np.mean(2.0 * mask * np.abs(pred - pairs)), rtol=1e-6)
 
 
 def test_kinematic_features_are_the_link_frame_geometry(robot):

@@ -10,6 +10,9 @@ train:
         grad_weight: 0.0, data_reuse: 1}
   # data_reuse 4: each label serves 4 steps (labels are ~80 % of a self step here): the same
   # accuracy in 122 s instead of 323 s (results/data_reuse_cpu.json)
+  # nearest_weight 64: the pairs within 2 cm of each sample's minimum weigh 64 more (no step
+  # cost): seeds 0 / 1, MAE 15.08 / 14.88 vs 16.01 / 16.34 mm, band cosine 0.740 / 0.742 vs
+  # 0.732 / 0.731, false-safe 0.85 / 0.92 vs 1.01 / 1.03 % (results/self_nearest_weight_cpu.json)
   self: {steps: 3000, batch: 1024, lr: 3.0e-3, eval_every: 250, checkpoint_every: 1000, val_size: 2048,
-         grad_weight: 0.0, data_reuse: 4}
+         grad_weight: 0.0, data_reuse: 4, nearest_weight: 64.0}
 eval_size: {env: 48, self: 20000}

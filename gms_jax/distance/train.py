@@ -3,7 +3,8 @@
 Loss: L1 on every output (env: each link's distance, or with capsule heads each capsule's;
 self: the minimum, or with pair heads each capsule pair's distance plus the L1 of their
 minimum), weighted by
-1 + band_weight below `band` (the region the QP acts in); optionally + grad_weight x the L1
+1 + band_weight below `band` (the region the QP acts in; pair heads optionally + nearest_weight
+on the pairs within nearest_margin of the sample's minimum); optionally + grad_weight x the L1
 error of the directional derivative along a random joint direction v (one JVP of the network
 and one of the exact geometry per sample: gradient matching at the cost of a forward pass;
 env: each link's derivative, self: the minimum's, or with pair heads every pair's, weighted as
@@ -51,6 +52,9 @@ class TrainConfig:
         lr, lr_end, warmup: Adam schedule.
         band, band_weight: loss weight 1 + band_weight where the label < band [m].
         grad_weight: weight of the directional-derivative term (0: off).
+        nearest_weight, nearest_margin: self network with pair heads: extra loss weight on the
+            pairs within nearest_margin [m] of the configuration's minimum (the heads that
+            decide d_self and its gradient; 0: off).
         eval_every, checkpoint_every: in steps.
         val_size: validation configurations (env) or samples (self), fixed from seed + 1.
         seed: data and initialisation seed.
@@ -73,6 +77,8 @@ class TrainConfig:
     band: float = 0.2
     band_weight: float = 4.0
     grad_weight: float = 0.0
+    nearest_weight: float = 0.0
+    nearest_margin: float = 0.02
     eval_every: int = 250
     checkpoint_every: int = 1000
     val_size: int = 16
@@ -95,8 +101,10 @@ class TrainConfig:
             raise ValueError(f"train.lr must be >= train.lr_end > 0, got {self.lr}, {self.lr_end}")
         if self.time_budget_s is not None and self.time_budget_s <= 0:
             raise ValueError(f"train.time_budget_s must be > 0, got {self.time_budget_s}")
-        if self.warmup < 0 or self.band <= 0 or self.band_weight < 0 or self.grad_weight < 0:
-            raise ValueError("train.warmup, band_weight, grad_weight must be >= 0 and band > 0")
+        if min(self.warmup, self.band_weight, self.grad_weight, self.nearest_weight,
+               self.nearest_margin) < 0 or self.band <= 0:  # fmt: skip
+            raise ValueError("train.warmup, band_weight, grad_weight, nearest_weight, "
+                             "nearest_margin must be >= 0 and band > 0")  # fmt: skip
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -157,6 +165,8 @@ def make_loss(net, kind: str, robot: DualArm, cfg: TrainConfig):
         else:
             pred, label = net.apply(params, batch.q)[:, 0], batch.d
         w = _weights(label, cfg)
+        if kind == "self" and net.cfg.pair_heads and cfg.nearest_weight > 0:
+            w = w + cfg.nearest_weight * (label < batch.d[:, None] + cfg.nearest_margin)
         value = jnp.mean(w * jnp.abs(pred - label))
         if kind == "self":
             w = _weights(batch.d, cfg)  # the minimum's weights (and the gradient term's)
