@@ -25,10 +25,9 @@ def run(cfg: PipelineConfig, out_dir: Path) -> StageResult:
                                 eval_every=max(d.steps // 4, 1), checkpoint_every=d.steps,
                                 val_size=16 if kind == "env" else 2048, seed=cfg.seed,
                                 data_reuse=d.self_data_reuse if kind == "self" else 1)  # fmt: skip
-        heads = (
-            {"pair_heads": d.pair_heads} if kind == "self" else {"capsule_heads": d.capsule_heads}
-        )
-        net = NetConfig(kind=kind, hidden=tuple(d.hidden), features=d.features, **heads)
+        net = NetConfig(kind=kind, hidden=tuple(d.hidden), features=d.features,
+                        pair_heads=d.pair_heads and kind == "self",
+                        capsule_heads=d.capsule_heads and kind == "env")  # fmt: skip
         record = train(net, train_cfg, robot, path, progress=False)
         ev = evaluate_checkpoint(path, robot, size, seed=1000 + cfg.seed)["metrics"]
         first, last = record["history"][0]["val_mae"], record["final"]["val_mae"]
