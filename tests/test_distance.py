@@ -317,6 +317,11 @@ def test_bad_configs_name_the_field():
         TrainConfig(steps=0)
     with pytest.raises(ValueError, match=r"train\.lr"):
         TrainConfig(lr=1e-5, lr_end=1e-3)
+    from gms_jax.distance.train import make_loss
+
+    with pytest.raises(ValueError, match=r"train\.nearest_weight"):  # no pairs to weigh
+        make_loss(make_net(NetConfig(kind="self"), jnp.zeros(14), jnp.ones(14)), "self", None,
+                  TrainConfig(nearest_weight=1.0))  # fmt: skip
 
 
 def test_time_budget_only_shortens_the_plan():

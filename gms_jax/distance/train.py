@@ -152,6 +152,9 @@ def make_loss(net, kind: str, robot: DualArm, cfg: TrainConfig):
     if arm is not None and net.cfg.capsule_heads and tuple(arm.capsule_frame) != C.CAPSULE_FRAMES:
         raise ValueError(f"capsule heads assume the capsules of constants.CAPSULES (frames "
                          f"{C.CAPSULE_FRAMES}); this robot's are {arm.capsule_frame}")  # fmt: skip
+    if cfg.nearest_weight > 0 and not (kind == "self" and net.cfg.pair_heads):
+        raise ValueError(f"train.nearest_weight weighs the self network's capsule pairs; this "
+                         f"{kind} network has none (pair_heads: {net.cfg.pair_heads})")  # fmt: skip
 
     def loss(params, batch, key):
         if kind == "env" and net.cfg.capsule_heads:
@@ -165,7 +168,7 @@ def make_loss(net, kind: str, robot: DualArm, cfg: TrainConfig):
         else:
             pred, label = net.apply(params, batch.q)[:, 0], batch.d
         w = _weights(label, cfg)
-        if kind == "self" and net.cfg.pair_heads and cfg.nearest_weight > 0:
+        if cfg.nearest_weight > 0:  # pair heads (checked above)
             w = w + cfg.nearest_weight * (label < batch.d[:, None] + cfg.nearest_margin)
         value = jnp.mean(w * jnp.abs(pred - label))
         if kind == "self":
