@@ -43,6 +43,15 @@ LINK_CAPSULES = (
     tuple(CAPSULE_FRAMES.index(f) for f in range(N_FRAMES)),
     tuple(len(CAPSULE_FRAMES) - 1 - CAPSULE_FRAMES[::-1].index(f) for f in range(N_FRAMES)),
 )
+# Per capsule pair (left i, right j, row-major: the self network's pair heads), the indices of
+# its four endpoint distances among the 24 x 24 (row-major) keypoint distances of
+# `distance.kinematic.self_features`, whose keypoints are the 12 capsule starts a, then the
+# 12 ends b: [a_i a_j, a_i b_j, b_i a_j, b_i b_j].
+PAIR_KEYPOINTS = tuple(
+    tuple(left * 2 * N_CAPSULES + right for left in (i, N_CAPSULES + i)
+          for right in (j, N_CAPSULES + j))
+    for i in range(N_CAPSULES) for j in range(N_CAPSULES)
+)  # fmt: skip
 TCP_SITE = "tcp"
 QD_MAX_NUMERIC = "qd_max"
 ACTUATORS = tuple(f"actuator{i}" for i in range(1, N_ARM_JOINTS + 1))

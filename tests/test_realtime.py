@@ -209,6 +209,48 @@ def test_numpy_pair_head_self_net_matches_flax(robot):
     np.testing.assert_allclose(g, np.asarray(g_want), atol=1e-10)
 
 
+def test_pairwise_self_net_numpy_and_onnx_match_flax(bundle, robot):
+    """A pairwise self network (one MLP shared by the capsule pairs): the NumPy rows (the 4
+    nearest pairs, gradients through the keypoint distances and the chain) and the ONNX
+    graph against Flax."""
+    from gms_jax.export.onnx import mlp_to_onnx, onnx_parity
+
+    cfg = NetConfig(kind="self", hidden=(16, 16), features="kinematic", pair_heads=True,
+                    pairwise=True)  # fmt: skip
+    lo, hi = np.asarray(robot.q_min), np.asarray(robot.q_max)
+    net = make_net(cfg, lo, hi, KinematicChain.from_robot(robot))
+    params = net.init(jax.random.PRNGKey(5), jnp.zeros(14))
+    layers = params["params"]
+    n = len(cfg.hidden) + 1
+    arrays = [tuple(np.asarray(layers[f"Dense_{i}"][k], np.float64) for i in range(n))
+              for k in ("kernel", "bias")]  # fmt: skip
+    mlp = NumpyMLP("self", "kinematic", "silu", lo, hi, *arrays,
+                   pair_embedding=np.asarray(layers["pair_embedding"], np.float64))  # fmt: skip
+    assert mlp.n_outputs == C.N_CAPSULES**2 and mlp.pairwise
+    rt = Controller.from_bundle(bundle)
+    rng = np.random.default_rng(6)
+    for _ in range(3):
+        q = rng.uniform(lo, hi)
+        S = rt.chain.frames(q)
+        x, cache = rt.features.self_(*rt._capsules(S))
+        d, g = mlp.smallest(q, 4, x, lambda g_x, S=S, cache=cache: rt.features.self_grad(
+            S, cache, g_x))  # fmt: skip
+        out = np.asarray(net.apply(params, jnp.asarray(q)))
+        pairs = np.argsort(out, kind="stable")[:4]
+        np.testing.assert_allclose(d, out[pairs], atol=1e-12)
+        for row, pair in zip(g, pairs, strict=True):
+            want = jax.grad(lambda qq, pair=pair: net.apply(params, qq)[pair])(jnp.asarray(q))
+            np.testing.assert_allclose(row, np.asarray(want), atol=1e-10)
+    flat = {"params/pair_embedding": np.asarray(layers["pair_embedding"], np.float32)} | {
+        f"params/Dense_{i}/{k}": np.asarray(layers[f"Dense_{i}"][k], np.float32)
+        for i in range(n) for k in ("kernel", "bias")
+    }  # fmt: skip
+    model = mlp_to_onnx(cfg, lo, hi, flat, net.chain)
+    p32 = jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), params)
+    diff = onnx_parity(model, lambda qq, _: net.apply(p32, jnp.asarray(qq)), cfg, n=64)
+    assert diff is not None and diff < 1e-5
+
+
 def _tampered(bundle, tmp_path, edit):
     dst = tmp_path / "t"
     shutil.copytree(bundle, dst)

@@ -15,6 +15,13 @@ a link of two capsules has a crease where the two capsules' distances cross (ins
 robot above all), which one smooth output cannot follow but the minimum of two smooth heads
 can; the network still returns 9 per-link outputs, and `per_capsule=True` gives the heads
 (trained on per-capsule labels).
+With `pairwise` (self, kinematic features, pair heads), each pair's output comes from one MLP
+of `hidden`, its weights shared by the 144 pairs, on that pair's own inputs only: the four
+distances between its capsules' endpoints (left a, b to right a, b) and a learned embedding of
+the pair (its radii and lengths, which the four distances do not say). Two segments of fixed
+lengths are fixed up to a rigid motion by those four distances, so their distance is a
+function of them alone: the shared MLP learns one 4-input function per pair instead of one
+network mapping 576 inputs to 144 outputs through 256 units.
 
 Joint inputs are normalised by the limits to [-1, 1] (x = 2 (q - lo) / (hi - lo) - 1) and, with
 `features="sincos"`, expanded to [x, sin q, cos q] (FACTS 8). Points enter in metres. With
@@ -32,6 +39,7 @@ from dataclasses import asdict, dataclass, field
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from gms_jax import constants as C
 from gms_jax.distance.kinematic import KinematicChain, env_point_features, self_features
@@ -62,6 +70,9 @@ class NetConfig:
         pair_heads: `self` only: one output per capsule pair instead of the minimum alone.
         capsule_heads: `env` only: one head per capsule, each link's output the minimum of
             its heads (module docstring).
+        pairwise: `self` only (with `kinematic` features and `pair_heads`): `hidden` is one
+            MLP shared by the capsule pairs, each on its four endpoint distances and a learned
+            pair embedding (module docstring).
     """
 
     kind: str = "env"
@@ -70,6 +81,7 @@ class NetConfig:
     features: str = "sincos"
     pair_heads: bool = False
     capsule_heads: bool = False
+    pairwise: bool = False
 
     def __post_init__(self):
         if self.kind not in KINDS:
@@ -88,6 +100,12 @@ class NetConfig:
             raise ValueError("net.pair_heads is for the self network (env has per-link outputs)")
         if self.capsule_heads and self.kind != "env":
             raise ValueError("net.capsule_heads is for the env network (self has pair_heads)")
+        if self.pairwise and not (self.kind == "self" and self.pair_heads
+                                  and self.features == "kinematic"):  # fmt: skip
+            raise ValueError(
+                "net.pairwise is for a self network with net.pair_heads and "
+                "net.features=kinematic (it reads each pair's keypoint distances)"
+            )
 
     @property
     def n_joints(self) -> int:
@@ -119,6 +137,16 @@ def capsule_to_link(heads: jax.Array) -> jax.Array:
     """(..., 12) per-capsule distances -> (..., 9) per link (the minimum over its capsules)."""
     first, second = C.LINK_CAPSULES
     return jnp.minimum(heads[..., list(first)], heads[..., list(second)])
+
+
+PAIR_EMBED_STD = 0.5  # initial spread of the pairwise network's pair embedding
+
+
+def pair_inputs(distances: jax.Array) -> jax.Array:
+    """(..., 576) keypoint distances (`kinematic.self_features`) -> (..., 144, 4): per pair
+    (left capsule i, right capsule j), row-major, its four endpoint distances
+    (`constants.PAIR_KEYPOINTS`)."""
+    return distances[..., np.asarray(C.PAIR_KEYPOINTS)]
 
 
 def joint_features(q: jax.Array, q_lo: jax.Array, q_hi: jax.Array, features: str) -> jax.Array:
@@ -168,12 +196,22 @@ class DistanceMLP(nn.Module):
                  jnp.broadcast_to(p, (*batch, p.shape[-1]))],
                 axis=-1,
             )  # fmt: skip
+        elif self.cfg.pairwise:
+            x = pair_inputs(self_features(chain, q))  # (..., 144, 4)
         elif chain is not None:
             x = jnp.concatenate([x, self_features(chain, q)], axis=-1)
         act = ACTIVATIONS[self.cfg.activation]
         # The platform's fast matmul (TF32 on a recent NVIDIA GPU), not the library-wide
         # `highest` of gms_jax.numerics: the weights are fitted to ~mm, not to float32 bits.
         dense = functools.partial(nn.Dense, precision=jax.lax.Precision.DEFAULT)
+        if self.cfg.pairwise:
+            width, *rest = self.cfg.hidden
+            embed = self.param("pair_embedding", nn.initializers.normal(PAIR_EMBED_STD),
+                               (C.N_CAPSULES**2, width), x.dtype)  # fmt: skip
+            x = act(dense(width)(x) + embed)
+            for width in rest:
+                x = act(dense(width)(x))
+            return dense(1)(x)[..., 0]
         for width in self.cfg.hidden:
             x = act(dense(width)(x))
         out = dense(self.cfg.n_heads)(x)

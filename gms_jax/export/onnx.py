@@ -126,14 +126,8 @@ def _self_kinematic(gr: _Graph, chain: KinematicChain) -> str:
     return gr.op("Reshape", dist, _ints(gr, [-1, (2 * C.N_CAPSULES) ** 2]))
 
 
-def mlp_to_onnx(cfg: NetConfig, q_lo, q_hi, weights: dict[str, np.ndarray],
-                chain: KinematicChain | None = None) -> onnx.ModelProto:  # fmt: skip
-    """ONNX model of a distance network; weights as flattened `params/Dense_i/{kernel,bias}`;
-    `chain` for a kinematic-feature network."""
-    if cfg.features == "kinematic" and chain is None:
-        raise ValueError("a kinematic-feature network needs its KinematicChain for ONNX")
-    gr = _Graph()
-    n = cfg.n_joints
+def _mlp_inputs(gr: _Graph, cfg: NetConfig, q_lo, q_hi, chain: KinematicChain | None) -> str:
+    """(B, n_in): the joint features, then the point or the kinematic features."""
     q_lo, q_hi = np.asarray(q_lo, np.float64), np.asarray(q_hi, np.float64)
     scale = gr.const(2.0 / (q_hi - q_lo))
     x = gr.op("Sub", gr.op("Mul", gr.op("Sub", "q", gr.const(q_lo)), scale), gr.const(1.0))
@@ -145,14 +139,34 @@ def mlp_to_onnx(cfg: NetConfig, q_lo, q_hi, weights: dict[str, np.ndarray],
         parts.append(_env_kinematic(gr, chain) if cfg.kind == "env" else _self_kinematic(gr, chain))
     elif cfg.kind == "env":
         parts.append("point")
-    h = gr.op("Concat", *parts, axis=1) if len(parts) > 1 else parts[0]
+    return gr.op("Concat", *parts, axis=1) if len(parts) > 1 else parts[0]
+
+
+def mlp_to_onnx(cfg: NetConfig, q_lo, q_hi, weights: dict[str, np.ndarray],
+                chain: KinematicChain | None = None) -> onnx.ModelProto:  # fmt: skip
+    """ONNX model of a distance network; weights as flattened `params/Dense_i/{kernel,bias}`
+    (and a pairwise network's `params/pair_embedding`);
+    `chain` for a kinematic-feature network."""
+    if cfg.features == "kinematic" and chain is None:
+        raise ValueError("a kinematic-feature network needs its KinematicChain for ONNX")
+    gr = _Graph()
+    n = cfg.n_joints
+    if cfg.pairwise:  # no joint features: each pair's 4 keypoint distances (B, 144, 4)
+        assert chain is not None
+        h = gr.op("Gather", _self_kinematic(gr, chain), _ints(gr, C.PAIR_KEYPOINTS), axis=1)
+    else:
+        h = _mlp_inputs(gr, cfg, q_lo, q_hi, chain)
     n_layers = len(cfg.hidden) + 1
     for i in range(n_layers):
         w = gr.const(weights[f"params/Dense_{i}/kernel"], f"Dense_{i}.kernel")
         b = gr.const(weights[f"params/Dense_{i}/bias"], f"Dense_{i}.bias")
         h = gr.op("Add", gr.op("MatMul", h, w), b)
+        if i == 0 and cfg.pairwise:
+            h = gr.op("Add", h, gr.const(weights["params/pair_embedding"], "pair_embedding"))
         if i < n_layers - 1:
             h = _activation(gr, cfg.activation, h)
+    if cfg.pairwise:  # (B, 144, 1) -> (B, 144)
+        h = gr.op("Squeeze", h, _ints(gr, [2]))
     if cfg.capsule_heads:  # each link the minimum of its capsules' heads (nets.capsule_to_link)
         first, second = C.LINK_CAPSULES
         h = gr.op("Min", gr.op("Gather", h, _ints(gr, first), axis=1),

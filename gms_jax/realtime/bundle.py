@@ -129,11 +129,15 @@ def _network(path: Path, manifest: dict, kind: str) -> NumpyMLP:
                "self": (2 * C.N_CAPSULES) ** 2 if features == "kinematic" else 0}[kind]  # fmt: skip
     n_in = n_q * (1 if features == "raw" else 3) + n_extra
     capsule_heads = kind == "env" and bool(arch.get("capsule_heads", False))
+    pairwise = kind == "self" and bool(arch.get("pairwise", False))
     if kind == "env":
         n_out = C.N_CAPSULES if capsule_heads else C.N_FRAMES
     else:
         n_out = C.N_CAPSULES**2 if arch.get("pair_heads") else 1
-    widths = [n_in, *arch["hidden"], n_out]
+    if pairwise and not (features == "kinematic" and n_out == C.N_CAPSULES**2):
+        _fail(path, "self network: pairwise needs kinematic features and pair heads")
+    # A pairwise network's MLP maps one pair's 4 distances to its output.
+    widths = [4, *arch["hidden"], 1] if pairwise else [n_in, *arch["hidden"], n_out]
     kernels: list[np.ndarray] = []
     biases: list[np.ndarray] = []
     for i, (w_in, w_out) in enumerate(itertools.pairwise(widths)):
@@ -145,16 +149,25 @@ def _network(path: Path, manifest: dict, kind: str) -> NumpyMLP:
                 _fail(path, f"{WEIGHTS[kind]}: {key} has shape {weights[key].shape}, the "
                             f"architecture needs {shape}")  # fmt: skip
             out.append(np.asarray(weights[key], np.float64))
-    if len(weights) != 2 * (len(widths) - 1):
+    embedding = None
+    if pairwise:
+        key, shape = "params/pair_embedding", (n_out, widths[1])
+        if key not in weights or weights[key].shape != shape:
+            got = weights[key].shape if key in weights else "missing"
+            _fail(path, f"{WEIGHTS[kind]}: {key} is {got}, the architecture needs {shape}")
+        embedding = np.asarray(weights[key], np.float64)
+    n_tensors = 2 * (len(widths) - 1) + pairwise
+    if len(weights) != n_tensors:
         _fail(path, f"{WEIGHTS[kind]}: {len(weights)} tensors, the architecture has "
-                    f"{2 * (len(widths) - 1)}")  # fmt: skip
+                    f"{n_tensors}")  # fmt: skip
     frames = tuple(int(f) for f in manifest["robot"]["capsule_frame"])
     if capsule_heads and frames != C.CAPSULE_FRAMES:
         _fail(path, f"env network: capsule heads need the capsules {C.CAPSULES} (frames "
                     f"{C.CAPSULE_FRAMES}), the robot has frames {frames}")  # fmt: skip
     return NumpyMLP(kind=kind, features=norm["features"], activation=arch["activation"],
                     q_lo=q_lo, q_hi=q_hi, kernels=tuple(kernels), biases=tuple(biases),
-                    link_heads=C.LINK_CAPSULES if capsule_heads else None)  # fmt: skip
+                    link_heads=C.LINK_CAPSULES if capsule_heads else None,
+                    pair_embedding=embedding)  # fmt: skip
 
 
 def read_bundle(path: str | Path) -> Bundle:

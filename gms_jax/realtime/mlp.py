@@ -12,6 +12,10 @@ The first layer is split into its joint rows and its extra rows: the joint part
 backpropagates chosen outputs at chosen points to the joint angles (the QP's row gradients);
 for a `kinematic` network `input_grad` also returns the gradient w.r.t. the extra inputs, which
 the caller takes through the forward kinematics.
+
+A `pairwise` self network (`NetConfig.pairwise`) reads no joint features: its one MLP runs on
+the 144 rows [the pair's four keypoint distances] (+ the pair's embedding in the first layer),
+and the backward pass runs only for the pairs asked for.
 """
 
 from __future__ import annotations
@@ -23,7 +27,10 @@ from typing import Any
 
 import numpy as np
 
+from gms_jax import constants as C
+
 _SQRT_2_OVER_PI = np.sqrt(2.0 / np.pi)
+_PAIR_KEYPOINTS = np.asarray(C.PAIR_KEYPOINTS)  # (144, 4)
 
 
 def _sigmoid(x):
@@ -95,6 +102,8 @@ class NumpyMLP:
         kernels, biases: per Dense layer, (in, out) and (out,).
         link_heads: an env network with capsule heads: per link, its first and second head
             (the link's output is their minimum, `per_link`); None: one output per link.
+        pair_embedding: a `pairwise` self network's (144, H) pair embedding (module
+            docstring); None for the others.
     """
 
     kind: str
@@ -105,14 +114,19 @@ class NumpyMLP:
     kernels: tuple[np.ndarray, ...]
     biases: tuple[np.ndarray, ...]
     link_heads: tuple[tuple[int, ...], tuple[int, ...]] | None = None
+    pair_embedding: np.ndarray | None = None
 
     @property
     def n_joints(self) -> int:
         return self.q_lo.shape[0]
 
     @property
+    def pairwise(self) -> bool:
+        return self.pair_embedding is not None
+
+    @property
     def n_outputs(self) -> int:
-        return self.kernels[-1].shape[1]
+        return self.pair_embedding.shape[0] if self.pairwise else self.kernels[-1].shape[1]
 
     @property
     def kinematic(self) -> bool:
@@ -141,7 +155,9 @@ class NumpyMLP:
         """The same network computing in `dtype` (float32 halves the cost of a step; the
         weights are trained in float32)."""
         cast = lambda xs: tuple(np.asarray(x, dtype) for x in xs)  # noqa: E731
-        return dataclasses.replace(self, kernels=cast(self.kernels), biases=cast(self.biases))
+        embedding = None if self.pair_embedding is None else self.pair_embedding.astype(dtype)
+        return dataclasses.replace(self, kernels=cast(self.kernels), biases=cast(self.biases),
+                                   pair_embedding=embedding)  # fmt: skip
 
     @property
     def dtype(self):
@@ -160,6 +176,8 @@ class NumpyMLP:
         Returns:
             (P, 9) for env or (B, 1 or 144) for self, and the cache (pre-activations).
         """
+        if self.pairwise:
+            return self._pairwise_forward(q, extra)
         f = self._features(q).astype(self.dtype)
         w0, b0 = self.kernels[0], self.biases[0]
         nf = self.n_features
@@ -175,6 +193,34 @@ class NumpyMLP:
             auxes.append(aux)
         q_rows = q if owner is None else q[owner]
         return h @ self.kernels[-1] + self.biases[-1], (q_rows, pres, auxes)
+
+    def _pairwise_forward(self, q: np.ndarray, extra: np.ndarray):
+        """`forward` of a pairwise network: (B, 144) and the cache."""
+        x = extra.astype(self.dtype)[:, _PAIR_KEYPOINTS]  # (B, 144, 4)
+        pre = x @ self.kernels[0] + (self.biases[0] + self.pair_embedding)
+        h, aux = _act(self.activation, pre)
+        pres, auxes = [pre], [aux]
+        for w, b in zip(self.kernels[1:-1], self.biases[1:-1], strict=True):
+            pre = h @ w + b
+            h, aux = _act(self.activation, pre)
+            pres.append(pre)
+            auxes.append(aux)
+        out = h @ self.kernels[-1][:, 0] + self.biases[-1][0]
+        return out, (q, pres, auxes)
+
+    def _pairwise_grad(self, cache, rows: np.ndarray, pairs: np.ndarray):
+        """`input_grad` of a pairwise network: zeros (k, 14) (no joint features) and the
+        gradients (k, 576) w.r.t. the keypoint distances, each row's four entries."""
+        _, pres, auxes = cache
+        k = pairs.shape[0]
+        g = np.broadcast_to(self.kernels[-1][:, 0], (k, self.kernels[-1].shape[0]))
+        for i in range(len(pres) - 1, -1, -1):
+            pre, aux = pres[i][rows, pairs], auxes[i]
+            g = g * _act_grad(self.activation, pre, None if aux is None else aux[rows, pairs])
+            g = g @ self.kernels[i].T
+        dx = np.zeros((k, self.pair_embedding.shape[0] * 4))
+        np.put_along_axis(dx, _PAIR_KEYPOINTS[pairs], g, axis=1)
+        return np.zeros((k, self.n_joints)), dx
 
     @functools.cached_property
     def _link_heads(self) -> tuple[np.ndarray, np.ndarray] | None:
@@ -202,6 +248,8 @@ class NumpyMLP:
         cotangents, W @ G, k padded to a multiple of 8 with copies of the last row: OpenBLAS's
         small-matrix kernels take 8 columns faster than 3 to 6, and W @ G reads the forward
         pass's weights in their own layout (one copy in cache; G^T @ W^T costs ~1.7x)."""
+        if self.pairwise:
+            return self._pairwise_grad(cache, rows, outputs)
         q_rows, pres, auxes = cache
         k = rows.shape[0]
         if k % 8:
