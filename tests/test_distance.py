@@ -212,10 +212,14 @@ def test_kinematic_features_are_the_link_frame_geometry(robot):
         KinematicChain.from_robot(robot.replace(arms=other))
 
 
-@pytest.mark.parametrize("features", ["sincos", "kinematic"])
+@pytest.mark.parametrize("features", ["sincos", "kinematic", "pairwise"])
 def test_learned_model_gradients_match_finite_differences(robot, features, tmp_path):
-    """float64 networks (random weights, smooth activation): autodiff rows == central FD."""
+    """float64 networks (random weights, smooth activation): autodiff rows == central FD.
+    `pairwise`: kinematic features, the self network one MLP shared by the capsule pairs."""
     from gms_jax.distance.kinematic import KinematicChain
+
+    pairwise = features == "pairwise"
+    features = "kinematic" if pairwise else features
 
     arm = robot.arms
     chain = KinematicChain.from_robot(robot)
@@ -224,7 +228,8 @@ def test_learned_model_gradients_match_finite_differences(robot, features, tmp_p
                         capsule_heads=features == "kinematic")  # fmt: skip
     env_net = make_net(env_cfg, arm.q_min[0], arm.q_max[0], chain)
     self_net = make_net(NetConfig(kind="self", hidden=(32, 32), pair_heads=True,
-                                  features=features), robot.q_min, robot.q_max, chain)  # fmt: skip
+                                  features=features, pairwise=pairwise),
+                        robot.q_min, robot.q_max, chain)  # fmt: skip
     key = jax.random.PRNGKey(0)
     q0 = jnp.zeros(7)
     model = LearnedDistance(
@@ -313,6 +318,8 @@ def test_bad_configs_name_the_field():
         NetConfig(kind="env", pair_heads=True)
     with pytest.raises(ValueError, match=r"net\.capsule_heads"):
         NetConfig(kind="self", capsule_heads=True)
+    with pytest.raises(ValueError, match=r"net\.pairwise"):  # it reads the keypoint distances
+        NetConfig(kind="self", pair_heads=True, features="sincos", pairwise=True)
     with pytest.raises(ValueError, match=r"train\.steps"):
         TrainConfig(steps=0)
     with pytest.raises(ValueError, match=r"train\.lr"):
