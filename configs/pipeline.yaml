@@ -21,6 +21,7 @@ distance:
   features: kinematic # forward-kinematics features (docs/results.md); sincos: the paper's inputs
   pair_heads: true     # the self network: one output per capsule pair (configs/net/self.yaml)
   capsule_heads: false # the env network: per-link outputs, as the CPU profile (configs/train/cpu.yaml)
+  pairwise: false      # true: the self network one MLP shared by the capsule pairs (configs/net/self.yaml)
   steps: 600
   env_batch: 4
   self_batch: 1024

@@ -159,12 +159,15 @@ class DistanceStageConfig:
         pair_heads, capsule_heads: `NetConfig`'s output heads (self: one per capsule pair;
             env: one per capsule), as `train_distance.py`'s CPU profile has them
             (configs/net/*.yaml, configs/train/cpu.yaml).
+        pairwise: the self network as one MLP (`hidden`) shared by the capsule pairs
+            (`NetConfig.pairwise`; needs `pair_heads` and kinematic features).
     """
 
     hidden: list[int] = field(default_factory=lambda: [64, 64])
     features: str = "kinematic"
     pair_heads: bool = True
     capsule_heads: bool = False
+    pairwise: bool = False
     steps: int = 600
     env_batch: int = 4
     self_batch: int = 1024
@@ -183,6 +186,9 @@ class DistanceStageConfig:
 
         if self.features not in FEATURES:
             raise ValueError(f"distance.features must be one of {FEATURES}, got {self.features!r}")
+        if self.pairwise and not (self.pair_heads and self.features == "kinematic"):
+            raise ValueError("distance.pairwise needs distance.pair_heads and "
+                             "distance.features=kinematic (it reads each pair's keypoints)")
 
 
 @dataclass

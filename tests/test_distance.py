@@ -428,3 +428,31 @@ def test_train_ab_tabulates_finished_arms_reruns_none_and_reports_a_failed_one(t
     row = json.loads((tmp_path / "ab.json").read_text())["arms"][1]
     assert row["arm"] == "broken" and row["returncode"] != 0 and "mae" not in row
     assert "no_such_net" in (tmp_path / "broken.log").read_text()
+
+
+def test_training_profiles_give_each_kind_its_architecture():
+    """configs/train/*.yaml: each network kind gets its profile's `arch` entry (the self
+    network pairwise on the CPU), and command-line `net.*` overrides still win."""
+    import importlib.util
+
+    from hydra import compose, initialize_config_dir
+
+    spec = importlib.util.spec_from_file_location("td", C.PROJECT_ROOT / "experiments" /
+                                                  "train_distance.py")  # fmt: skip
+    td = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(td)
+    got = {}
+    with initialize_config_dir(config_dir=str(C.PROJECT_ROOT / "configs"), version_base="1.3"):
+        for overrides in (["net=env"], ["net=self"], ["net=env", "train=gpu"],
+                          ["net=self", "train=gpu"], ["net=self", "net.hidden=[8,8]"],
+                          ["net=self", "net.pairwise=false"]):  # fmt: skip
+            net, _, _ = td.build(compose("train_distance", overrides=overrides))
+            got[" ".join(overrides)] = (net.hidden, net.capsule_heads, net.pairwise)
+    assert got == {
+        "net=env": ((128, 128, 128), False, False),
+        "net=self": ((64, 64, 64), False, True),
+        "net=env train=gpu": ((256,) * 4, True, False),
+        "net=self train=gpu": ((256,) * 4, False, False),
+        "net=self net.hidden=[8,8]": ((8, 8), False, True),
+        "net=self net.pairwise=false": ((64, 64, 64), False, False),
+    }

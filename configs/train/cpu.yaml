@@ -1,10 +1,19 @@
 # @package _global_
 # CPU default: a small network in a few minutes (accuracy stated in docs/results.md).
-net:
-  hidden: [128, 128, 128]
+# The architecture per network kind (`net.kind` picks its entry; `net.hidden=...` etc. on the
+# command line still win).
+arch:
   # capsule heads pay at full size, not at this one (3,000 steps, seed 0, same held-out set):
   # MAE 18.4 vs 17.1 mm, false-safe 0.26 vs 0.17 %, band cosine 0.672 vs 0.640 (docs/results.md)
-  capsule_heads: false
+  env: {hidden: [128, 128, 128], capsule_heads: false}
+  # pairwise 3 x 64 (batch 256) beside 3 x 128 one MLP (batch 1,024), 3,000 steps, seed 0:
+  # MAE 6.54 vs 15.08 mm, band cosine 0.875 vs 0.740, false-safe 0.071 vs 0.85 %
+  # (results/self_pairwise_cpu.json)
+  self: {hidden: [64, 64, 64], pairwise: true}
+net:
+  hidden: ${arch.${net.kind}.hidden}
+  capsule_heads: ${oc.select:arch.${net.kind}.capsule_heads,false}
+  pairwise: ${oc.select:arch.${net.kind}.pairwise,false}
 train:
   env: {steps: 3000, batch: 8, lr: 3.0e-3, eval_every: 250, checkpoint_every: 1000, val_size: 16,
         grad_weight: 0.0, data_reuse: 1}
@@ -13,6 +22,6 @@ train:
   # nearest_weight 64: the pairs within 2 cm of each sample's minimum weigh 64 more (no step
   # cost): seeds 0 / 1, MAE 15.08 / 14.88 vs 16.01 / 16.34 mm, band cosine 0.740 / 0.742 vs
   # 0.732 / 0.731, false-safe 0.85 / 0.92 vs 1.01 / 1.03 % (results/self_nearest_weight_cpu.json)
-  self: {steps: 3000, batch: 1024, lr: 3.0e-3, eval_every: 250, checkpoint_every: 1000, val_size: 2048,
+  self: {steps: 3000, batch: 256, lr: 3.0e-3, eval_every: 250, checkpoint_every: 1000, val_size: 2048,
          grad_weight: 0.0, data_reuse: 4, nearest_weight: 64.0}
 eval_size: {env: 48, self: 20000}

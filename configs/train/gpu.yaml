@@ -4,8 +4,15 @@
 # rate since the last one no longer fits it (another job on the card), and the cosine schedule
 # ends there. 520 s each: one network alone on the card, within the 10-minute goal and one
 # device call (results/train_distance_gpu.json).
+# The architecture per network kind (`net.kind` picks its entry; `net.hidden=...` etc. on the
+# command line still win).
+arch:
+  env: {hidden: [256, 256, 256, 256], capsule_heads: true}
+  self: {hidden: [256, 256, 256, 256], pairwise: false}
 net:
-  hidden: [256, 256, 256, 256]
+  hidden: ${arch.${net.kind}.hidden}
+  capsule_heads: ${oc.select:arch.${net.kind}.capsule_heads,false}
+  pairwise: ${oc.select:arch.${net.kind}.pairwise,false}
 train:
   env: {steps: 1000000, batch: 64, lr: 1.0e-3, warmup: 500, eval_every: 2000,
         checkpoint_every: 10000, val_size: 64, time_budget_s: 520,

@@ -27,12 +27,13 @@ def run(cfg: PipelineConfig, out_dir: Path) -> StageResult:
                                 data_reuse=d.self_data_reuse if kind == "self" else 1)  # fmt: skip
         net = NetConfig(kind=kind, hidden=tuple(d.hidden), features=d.features,
                         pair_heads=d.pair_heads and kind == "self",
-                        capsule_heads=d.capsule_heads and kind == "env")  # fmt: skip
+                        capsule_heads=d.capsule_heads and kind == "env",
+                        pairwise=d.pairwise and kind == "self")  # fmt: skip
         record = train(net, train_cfg, robot, path, progress=False)
         ev = evaluate_checkpoint(path, robot, size, seed=1000 + cfg.seed)["metrics"]
         first, last = record["history"][0]["val_mae"], record["final"]["val_mae"]
-        rows.append((f"{kind} network ({'x'.join(map(str, d.hidden))}, {d.features}, "
-                     f"{d.steps} steps)",
+        shape = "x".join(map(str, d.hidden)) + (" pairwise" if net.pairwise else "")
+        rows.append((f"{kind} network ({shape}, {d.features}, {d.steps} steps)",
                      f"val MAE {1e3 * first:.0f} -> {1e3 * last:.0f} mm in "
                      f"{record['train_time_s']:.0f} s; held-out MAE {1e3 * ev['mae']:.1f} mm, "
                      f"band {1e3 * ev['band_mae']:.1f} mm, grad cosine "
