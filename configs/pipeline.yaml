@@ -21,10 +21,11 @@ distance:
   features: kinematic # forward-kinematics features (docs/results.md); sincos: the paper's inputs
   pair_heads: true     # the self network: one output per capsule pair (configs/net/self.yaml)
   capsule_heads: false # the env network: per-link outputs, as the CPU profile (configs/train/cpu.yaml)
-  pairwise: false      # true: the self network one MLP shared by the capsule pairs (configs/net/self.yaml)
+  pairwise: true       # the self network one MLP shared by the capsule pairs (configs/net/self.yaml):
+                       # here held-out MAE 14.3 vs 24.9 mm, cosine 0.783 vs 0.689 (docs/results.md)
   steps: 600
   env_batch: 4
-  self_batch: 1024
+  self_batch: 256
   eval_env: 16
   eval_self: 5000
   self_data_reuse: 4  # each self label serves 4 steps (results/data_reuse_cpu.json)

@@ -167,10 +167,10 @@ class DistanceStageConfig:
     features: str = "kinematic"
     pair_heads: bool = True
     capsule_heads: bool = False
-    pairwise: bool = False
+    pairwise: bool = True
     steps: int = 600
     env_batch: int = 4
-    self_batch: int = 1024
+    self_batch: int = 256
     eval_env: int = 16
     eval_self: int = 5000
     self_data_reuse: int = 4
@@ -187,8 +187,10 @@ class DistanceStageConfig:
         if self.features not in FEATURES:
             raise ValueError(f"distance.features must be one of {FEATURES}, got {self.features!r}")
         if self.pairwise and not (self.pair_heads and self.features == "kinematic"):
-            raise ValueError("distance.pairwise needs distance.pair_heads and "
-                             "distance.features=kinematic (it reads each pair's keypoints)")
+            raise ValueError(
+                "distance.pairwise needs distance.pair_heads and "
+                "distance.features=kinematic (it reads each pair's keypoints)"
+            )
 
 
 @dataclass
