@@ -197,6 +197,7 @@ class DistanceMLP(nn.Module):
                 axis=-1,
             )  # fmt: skip
         elif self.cfg.pairwise:
+            assert chain is not None  # kinematic features (NetConfig checks)
             x = pair_inputs(self_features(chain, q))  # (..., 144, 4)
         elif chain is not None:
             x = jnp.concatenate([x, self_features(chain, q)], axis=-1)

@@ -126,7 +126,9 @@ class NumpyMLP:
 
     @property
     def n_outputs(self) -> int:
-        return self.pair_embedding.shape[0] if self.pairwise else self.kernels[-1].shape[1]
+        if self.pair_embedding is not None:
+            return self.pair_embedding.shape[0]
+        return self.kernels[-1].shape[1]
 
     @property
     def kinematic(self) -> bool:
@@ -177,6 +179,8 @@ class NumpyMLP:
             (P, 9) for env or (B, 1 or 144) for self, and the cache (pre-activations).
         """
         if self.pairwise:
+            if extra is None:
+                raise ValueError("a pairwise network needs the keypoint distances (extra)")
             return self._pairwise_forward(q, extra)
         f = self._features(q).astype(self.dtype)
         w0, b0 = self.kernels[0], self.biases[0]
@@ -218,7 +222,7 @@ class NumpyMLP:
             pre, aux = pres[i][rows, pairs], auxes[i]
             g = g * _act_grad(self.activation, pre, None if aux is None else aux[rows, pairs])
             g = g @ self.kernels[i].T
-        dx = np.zeros((k, self.pair_embedding.shape[0] * 4))
+        dx = np.zeros((k, (2 * C.N_CAPSULES) ** 2))  # the keypoint distances
         np.put_along_axis(dx, _PAIR_KEYPOINTS[pairs], g, axis=1)
         return np.zeros((k, self.n_joints)), dx
 
