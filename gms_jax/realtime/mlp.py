@@ -188,6 +188,13 @@ class NumpyMLP:
         pre = f @ w0[:nf] + b0
         if extra is not None:
             pre = (pre if owner is None else pre[owner]) + extra.astype(self.dtype) @ w0[nf:]
+        h, pres, auxes = self._hidden(pre)
+        q_rows = q if owner is None else q[owner]
+        return h @ self.kernels[-1] + self.biases[-1], (q_rows, pres, auxes)
+
+    def _hidden(self, pre: np.ndarray):
+        """The hidden layers from the first layer's pre-activation: the last hidden output,
+        and every layer's pre-activation and `_act` aux (the backward pass's cache)."""
         h, aux = _act(self.activation, pre)
         pres, auxes = [pre], [aux]
         for w, b in zip(self.kernels[1:-1], self.biases[1:-1], strict=True):
@@ -195,22 +202,13 @@ class NumpyMLP:
             h, aux = _act(self.activation, pre)
             pres.append(pre)
             auxes.append(aux)
-        q_rows = q if owner is None else q[owner]
-        return h @ self.kernels[-1] + self.biases[-1], (q_rows, pres, auxes)
+        return h, pres, auxes
 
     def _pairwise_forward(self, q: np.ndarray, extra: np.ndarray):
         """`forward` of a pairwise network: (B, 144) and the cache."""
         x = extra.astype(self.dtype)[:, _PAIR_KEYPOINTS]  # (B, 144, 4)
-        pre = x @ self.kernels[0] + (self.biases[0] + self.pair_embedding)
-        h, aux = _act(self.activation, pre)
-        pres, auxes = [pre], [aux]
-        for w, b in zip(self.kernels[1:-1], self.biases[1:-1], strict=True):
-            pre = h @ w + b
-            h, aux = _act(self.activation, pre)
-            pres.append(pre)
-            auxes.append(aux)
-        out = h @ self.kernels[-1][:, 0] + self.biases[-1][0]
-        return out, (q, pres, auxes)
+        h, pres, auxes = self._hidden(x @ self.kernels[0] + (self.biases[0] + self.pair_embedding))
+        return h @ self.kernels[-1][:, 0] + self.biases[-1][0], (q, pres, auxes)
 
     def _pairwise_grad(self, cache, rows: np.ndarray, pairs: np.ndarray):
         """`input_grad` of a pairwise network: zeros (k, 14) (no joint features) and the
