@@ -8,6 +8,9 @@
 # command line still win).
 arch:
   env: {hidden: [256, 256, 256, 256], capsule_heads: true}
+  # pairwise (one MLP shared by the capsule pairs) wins on the CPU by far (5.44 vs 15.08 mm,
+  # results/self_pairwise_cpu.json) but is not yet measured at this size: try
+  # `net.pairwise=true 'net.hidden=[128,128,128]'`
   self: {hidden: [256, 256, 256, 256], pairwise: false}
 net:
   hidden: ${arch.${net.kind}.hidden}
