@@ -207,8 +207,14 @@ class NumpyMLP:
     def _pairwise_forward(self, q: np.ndarray, extra: np.ndarray):
         """`forward` of a pairwise network: (B, 144) and the cache."""
         x = extra.astype(self.dtype)[:, _PAIR_KEYPOINTS]  # (B, 144, 4)
-        h, pres, auxes = self._hidden(x @ self.kernels[0] + (self.biases[0] + self.pair_embedding))
+        h, pres, auxes = self._hidden(x @ self.kernels[0] + self._pair_bias)
         return h @ self.kernels[-1][:, 0] + self.biases[-1][0], (q, pres, auxes)
+
+    @functools.cached_property
+    def _pair_bias(self) -> np.ndarray:
+        """(144, H): the first layer's bias plus each pair's embedding, built once."""
+        assert self.pair_embedding is not None
+        return self.biases[0] + self.pair_embedding
 
     def _pairwise_grad(self, cache, rows: np.ndarray, pairs: np.ndarray):
         """`input_grad` of a pairwise network: zeros (k, 14) (no joint features) and the
