@@ -29,6 +29,8 @@ distance:
   eval_env: 16
   eval_self: 5000
   self_data_reuse: 4  # each self label serves 4 steps (results/data_reuse_cpu.json)
+  self_nearest_weight: 1024.0  # the pairs near each sample's minimum weigh more (configs/train/cpu.yaml):
+                               # here MAE 14.15 vs 14.30 mm, cosine 0.789 vs 0.783, false-safe 0.48 vs 0.82 %
 sweep:
   held_out: 4
   spec:

@@ -161,6 +161,8 @@ class DistanceStageConfig:
             (configs/net/*.yaml, configs/train/cpu.yaml).
         pairwise: the self network as one MLP (`hidden`) shared by the capsule pairs
             (`NetConfig.pairwise`; needs `pair_heads` and kinematic features).
+        self_nearest_weight: the self network's `TrainConfig.nearest_weight` (extra loss weight
+            on the capsule pairs near each sample's minimum; needs `pair_heads`).
     """
 
     hidden: list[int] = field(default_factory=lambda: [64, 64])
@@ -174,12 +176,20 @@ class DistanceStageConfig:
     eval_env: int = 16
     eval_self: int = 5000
     self_data_reuse: int = 4
+    self_nearest_weight: float = 1024.0
 
     def __post_init__(self):
         for name in ("steps", "env_batch", "self_batch", "eval_env", "eval_self",
                      "self_data_reuse"):  # fmt: skip
             if getattr(self, name) < 1:
                 raise ValueError(f"distance.{name} must be >= 1, got {getattr(self, name)}")
+        if not self.self_nearest_weight >= 0:
+            raise ValueError(
+                f"distance.self_nearest_weight must be >= 0, got {self.self_nearest_weight}"
+            )
+        if self.self_nearest_weight > 0 and not self.pair_heads:
+            raise ValueError("distance.self_nearest_weight weighs the self network's capsule "
+                             "pairs: it needs distance.pair_heads (or set it to 0)")  # fmt: skip
         if not self.hidden or min(self.hidden) < 1:
             raise ValueError(f"distance.hidden must be widths >= 1, got {self.hidden}")
         from gms_jax.distance.nets import FEATURES

@@ -97,6 +97,11 @@ def test_config_validation_names_the_field():
         GeometryStageConfig(n_random=0)
     with pytest.raises(ValueError, match=r"distance\.steps"):
         DistanceStageConfig(steps=0)
+    with pytest.raises(ValueError, match=r"distance\.self_nearest_weight must be >= 0"):
+        DistanceStageConfig(self_nearest_weight=-1.0)
+    with pytest.raises(ValueError, match=r"distance\.self_nearest_weight .* distance\.pair_heads"):
+        DistanceStageConfig(pair_heads=False, pairwise=False)
+    assert DistanceStageConfig(pair_heads=False, pairwise=False, self_nearest_weight=0.0)
     with pytest.raises(ValueError, match=r"compare\.env_checkpoint"):
         CompareConfig(distance="learned")
     with pytest.raises(ValueError, match=r"compare\.distance"):

@@ -29,5 +29,5 @@ train:
   self: {steps: 1000000, batch: 8192, lr: 2.0e-3, warmup: 500, eval_every: 2000,
          checkpoint_every: 10000, val_size: 20000, time_budget_s: 520,
          grad_weight: 0.0, data_reuse: 4,
-         nearest_weight: 0.0}  # 64 in the CPU profile; not yet measured at full size
+         nearest_weight: 0.0}  # 1,024 in the CPU profile; not yet measured at full size
 eval_size: {env: 256, self: 100000}
