@@ -21,11 +21,12 @@ def run(cfg: PipelineConfig, out_dir: Path) -> StageResult:
         ("self", d.self_batch, d.eval_self),
     ):
         path = out_dir / "distance" / kind
-        own = {"data_reuse": d.self_data_reuse, "nearest_weight": d.self_nearest_weight}
+        is_self = kind == "self"
         train_cfg = TrainConfig(steps=d.steps, batch=batch, lr=3e-3, warmup=50,
                                 eval_every=max(d.steps // 4, 1), checkpoint_every=d.steps,
-                                val_size=16 if kind == "env" else 2048, seed=cfg.seed,
-                                **(own if kind == "self" else {}))  # fmt: skip
+                                val_size=2048 if is_self else 16, seed=cfg.seed,
+                                data_reuse=d.self_data_reuse if is_self else 1,
+                                nearest_weight=d.self_nearest_weight if is_self else 0)  # fmt: skip
         net = NetConfig(kind=kind, hidden=tuple(d.hidden), features=d.features,
                         pair_heads=d.pair_heads and kind == "self",
                         capsule_heads=d.capsule_heads and kind == "env",
