@@ -21,7 +21,7 @@ train:
   # accuracy in 122 s instead of 323 s (results/data_reuse_cpu.json)
   # nearest_weight: the pairs within 2 cm of each sample's minimum weigh this much more (no step
   # cost). 1,024 beside 64 on the pairwise network, seeds 0 / 1: MAE 5.59 / 6.83 vs 6.54 / 8.51
-  # mm, band cosine 0.890 / 0.877 vs 0.876 / 0.856, false-safe 0.031 / 0.024 vs 0.071 / 0.165 %
+  # mm, band cosine 0.890 / 0.877 vs 0.875 / 0.856, false-safe 0.031 / 0.024 vs 0.071 / 0.165 %
   # (4,096: no better; results/self_nearest_weight_pairwise_cpu.json). On the one MLP 64 beside
   # 0 (results/self_nearest_weight_cpu.json): 15.08 vs 16.01 mm.
   self: {steps: 3000, batch: 256, lr: 3.0e-3, eval_every: 250, checkpoint_every: 1000, val_size: 2048,
