@@ -9,8 +9,10 @@
 arch:
   env: {hidden: [256, 256, 256, 256], capsule_heads: true}
   # pairwise (one MLP shared by the capsule pairs) wins on the CPU by far (5.44 vs 15.08 mm,
-  # results/self_pairwise_cpu.json) but is not yet measured at this size: try
-  # `net.pairwise=true 'net.hidden=[128,128,128]'`
+  # results/self_pairwise_cpu.json), and on an H100 `net.pairwise=true 'net.hidden=[128,128,128]'
+  # train.self.nearest_weight=1024` for 180 s alone gave 2.92 mm, band cosine 0.929 against
+  # this 4 x 256 network's 4.36 mm, 0.888 (results/networks/h100_pairwise); the default stays
+  # until a full-length run measures it
   self: {hidden: [256, 256, 256, 256], pairwise: false}
 net:
   hidden: ${arch.${net.kind}.hidden}
