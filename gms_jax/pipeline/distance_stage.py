@@ -28,9 +28,9 @@ def run(cfg: PipelineConfig, out_dir: Path) -> StageResult:
                                 data_reuse=d.self_data_reuse if is_self else 1,
                                 nearest_weight=d.self_nearest_weight if is_self else 0)  # fmt: skip
         net = NetConfig(kind=kind, hidden=tuple(d.hidden), features=d.features,
-                        pair_heads=d.pair_heads and kind == "self",
-                        capsule_heads=d.capsule_heads and kind == "env",
-                        pairwise=d.pairwise and kind == "self")  # fmt: skip
+                        pair_heads=d.pair_heads and is_self,
+                        capsule_heads=d.capsule_heads and not is_self,
+                        pairwise=d.pairwise and is_self)  # fmt: skip
         record = train(net, train_cfg, robot, path, progress=False)
         ev = evaluate_checkpoint(path, robot, size, seed=1000 + cfg.seed)["metrics"]
         first, last = record["history"][0]["val_mae"], record["final"]["val_mae"]
