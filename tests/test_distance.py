@@ -357,8 +357,13 @@ def test_evaluation_metrics_on_known_numbers():
     b = np.array([[1.0, 0.0], [1.0, 0.0], [-1.0, -1.0], [1.0, 0.0]])  # cos 1, 0, -1, (none)
     crease = np.array([False, True, True, True])  # samples 2, 3 (and 4, no cosine) near one
     switch = np.array([True, False, True, False])  # the network's nearest is another part
+    axis = np.array([0.01, 0.03, 0.01, 0.2])  # the nearest pair's axis distances
     c = _cosines(a, b, np.array([-0.1, 0.05, 0.1, 0.1]), np.array([2, 0, 2, 1]), n_links=3,
-                 crease=crease, switch=switch)  # fmt: skip
+                 crease=crease, switch=switch, axis=axis)  # fmt: skip
+    crossing, mid, far = c["grad_cosine_band_by_axis"]  # [0, 2 cm), [2, 5 cm), beyond
+    assert (crossing["samples"], mid["samples"], far["samples"]) == (2, 1, 0)
+    assert crossing["cosine"] == pytest.approx(0.0)  # samples 1 and 3: cos 1, -1
+    assert crossing["deficit_share"] == pytest.approx(2 / 3) and np.isnan(far["cosine"])
     assert c["grad_cosine_band_switch"] == pytest.approx(0.0)  # samples 1 and 3: cos 1, -1
     assert c["grad_switch_rate"] == pytest.approx(2.0 / 3.0)
     assert c["grad_cosine_band_switch_share"] == pytest.approx(2.0 / 3.0)  # 0 + 2 of 3

@@ -25,7 +25,10 @@ distance, the minimum of the per-link outputs; for `self` the arm-arm minimum):
   switches: `switch_gap_median`, the median over those samples of how much farther (exact)
   the pair it picks is than the nearest, beside `near_tie_rate`, the share of the gradient
   samples whose two nearest pairs are within TIE (2 mm) of each other, and
-  `nearest_pair_head_mae`, the error of the nearest pair's own head;
+  `nearest_pair_head_mae`, the error of the nearest pair's own head; and (any self network)
+  `grad_cosine_band_by_axis`, as `..._by_distance` per bin of AXIS_BINS of the nearest pair's
+  axis distance (its exact distance plus the two radii): where the two capsules' axes cross,
+  the exact gradient turns over (the axis distance is |offset| along their common normal);
 - false_safe_rate: P(predicted d >= lambda | true d < lambda - 0.01 m): of the truly unsafe
   samples, the fraction the network calls safe (with `false_safe_count` and the denominator);
 - link_mae (env): the per-link outputs' MAE.
@@ -55,6 +58,7 @@ UNSAFE_MARGIN = 0.01
 TIE = 0.002  # [m] two capsule pairs this close count as a tie (near_tie_rate)
 CREASE = 0.05  # [m] a two-capsule link's capsules within this of each other: near its crease
 COSINE_BINS = (-np.inf, -0.02, 0.0, LAMBDA, BAND)  # [m] edges of grad_cosine_band_by_distance
+AXIS_BINS = (0.0, 0.02, 0.05, np.inf)  # [m] edges of grad_cosine_band_by_axis
 
 
 def _summary(pred, true, lam, band) -> dict:
@@ -77,11 +81,13 @@ def _summary(pred, true, lam, band) -> dict:
     }
 
 
-def _cosines(a, b, true, link=None, n_links: int = 9, crease=None, switch=None) -> dict:
+def _cosines(a, b, true, link=None, n_links: int = 9, crease=None, switch=None,
+             axis=None) -> dict:  # fmt: skip
     """grad_cosine_band and its breakdown (module docstring) of gradients a, b (S, n) at
     samples of true distance `true` (S,), nearest link `link` (S,), `crease` (S,) bool (near
-    a tie of the nearest link's two capsules) and `switch` (S,) bool (the network's smallest
-    output is not the exact nearest) if given."""
+    a tie of the nearest link's two capsules), `switch` (S,) bool (the network's smallest
+    output is not the exact nearest) and `axis` (S,), the nearest pair's axis distance, if
+    given."""
     num = np.sum(a * b, -1)
     den = np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1)
     ok = den > 1e-12
@@ -113,13 +119,16 @@ def _cosines(a, b, true, link=None, n_links: int = 9, crease=None, switch=None) 
         out["grad_cosine_band_switch"] = mean(cos[other])
         out["grad_switch_rate"] = float(np.mean(other)) if other.size else float("nan")
         out["grad_cosine_band_switch_share"] = share(other)
-    d = true[ok]
-    out["grad_cosine_band_by_distance"] = [
-        {"lo": float(lo), "hi": float(hi), "samples": int(m.sum()), "cosine": mean(cos[m]),
-         "deficit_share": share(m)}
-        for lo, hi in itertools.pairwise(COSINE_BINS)
-        for m in [(d >= lo) & (d < hi)]
-    ]  # fmt: skip
+
+    def bins(x, edges):
+        return [{"lo": float(lo), "hi": float(hi), "samples": int(m.sum()),
+                 "cosine": mean(cos[m]), "deficit_share": share(m)}
+                for lo, hi in itertools.pairwise(edges)
+                for m in [(x >= lo) & (x < hi)]]  # fmt: skip
+
+    out["grad_cosine_band_by_distance"] = bins(true[ok], COSINE_BINS)
+    if axis is not None:
+        out["grad_cosine_band_by_axis"] = bins(axis[ok], AXIS_BINS)
     return out
 
 
@@ -205,12 +214,17 @@ def evaluate_self(
 
     g_net, heads = jax.vmap(jax.grad(d_and_heads, has_aux=True))(qs)
     g_true = jax.vmap(jax.grad(lambda x: self_distance(robot, x)))(qs)
+    pairs = np.asarray(jax.vmap(lambda x: self_distance_matrix(robot, x).reshape(-1))(qs))
+    radius = np.asarray(robot.arms.capsule_radius, np.float64)  # (2, 12)
+    radii = (radius[0][:, None] + radius[1][None, :]).reshape(-1)
+    nearest = pairs.argmin(-1)
+    axis = pairs[np.arange(pick.size), nearest] + radii[nearest]
     switch: np.ndarray | None = None
     why: dict[str, float] = {}
     if net.cfg.n_outputs > 1:  # pair heads: one output per capsule pair, as the labels' order
-        pairs = np.asarray(jax.vmap(lambda x: self_distance_matrix(robot, x).reshape(-1))(qs))
         switch, why = _switches(np.asarray(heads).reshape(pick.size, -1), pairs)
-    out |= _cosines(np.asarray(g_net), np.asarray(g_true), true[pick], switch=switch) | why
+    out |= _cosines(np.asarray(g_net), np.asarray(g_true), true[pick], switch=switch,
+                    axis=axis) | why  # fmt: skip
     out["grad_samples"] = int(pick.size)
     return out, {"true": true, "pred": pred}
 
@@ -291,10 +305,11 @@ def write_evaluation(out_dir: Path, kind: str, metrics: dict, figure: Path | Non
                      f"{metrics['switch_gap_median']:.4f} m / "
                      f"{100 * metrics['near_tie_rate']:.1f} % / "
                      f"{metrics['nearest_pair_head_mae']:.4f} m"))  # fmt: skip
-    for b in metrics.get("grad_cosine_band_by_distance", []):
-        rows.append((f"gradient cosine, true d in [{b['lo']:g}, {b['hi']:g}) m",
-                     f"{b['cosine']:.4f} ({b['samples']} samples, "
-                     f"{100 * b['deficit_share']:.0f} % of the deficit)"))  # fmt: skip
+    for key, what in (("by_distance", "true d"), ("by_axis", "the nearest pair's axis distance")):
+        for b in metrics.get(f"grad_cosine_band_{key}", []):
+            rows.append((f"gradient cosine, {what} in [{b['lo']:g}, {b['hi']:g}) m",
+                         f"{b['cosine']:.4f} ({b['samples']} samples, "
+                         f"{100 * b['deficit_share']:.0f} % of the deficit)"))  # fmt: skip
     lines = [f"# {kind} network evaluation", "", "| metric | value |", "|---|---|"]
     lines += [f"| {k} | {v} |" for k, v in rows]
     for k, v in (extra or {}).items():
