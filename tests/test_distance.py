@@ -457,7 +457,7 @@ def test_training_profiles_give_each_kind_its_architecture():
         "net=env": ((128, 128, 128), False, False),
         "net=self": ((64, 64, 64), False, True),
         "net=env train=gpu": ((256,) * 4, True, False),
-        "net=self train=gpu": ((256,) * 4, False, False),
+        "net=self train=gpu": ((128, 128, 128), False, True),
         "net=self net.hidden=[8,8]": ((8, 8), False, True),
         "net=self net.pairwise=false": ((64, 64, 64), False, False),
     }

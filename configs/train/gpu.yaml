@@ -1,19 +1,19 @@
 # @package _global_
-# Full models (4 x 256) on one GPU. Each run is time-boxed: after 200 timed steps its length is
-# fixed to what fits time_budget_s (compile included), shortened at every evaluation where the
-# rate since the last one no longer fits it (another job on the card), and the cosine schedule
-# ends there. 520 s each: one network alone on the card, within the 10-minute goal and one
-# device call (results/train_distance_gpu.json).
+# Full models (env 4 x 256, self pairwise 3 x 128) on one GPU. Each run is time-boxed: after
+# 200 timed steps its length is fixed to what fits time_budget_s (compile included), shortened
+# at every evaluation where the rate since the last one no longer fits it (another job on the
+# card), and the cosine schedule ends there. 520 s each: one network alone on the card, within
+# the 10-minute goal and one device call (results/train_distance_gpu.json).
 # The architecture per network kind (`net.kind` picks its entry; `net.hidden=...` etc. on the
 # command line still win).
 arch:
   env: {hidden: [256, 256, 256, 256], capsule_heads: true}
-  # pairwise (one MLP shared by the capsule pairs) wins on the CPU by far (5.44 vs 15.08 mm,
-  # results/self_pairwise_cpu.json), and on an H100 `net.pairwise=true 'net.hidden=[128,128,128]'
-  # train.self.nearest_weight=1024` for 180 s alone gave 2.92 mm, band cosine 0.929 against
-  # this 4 x 256 network's 4.36 mm, 0.888 (results/networks/h100_pairwise); the default stays
-  # until a full-length run measures it
-  self: {hidden: [256, 256, 256, 256], pairwise: false}
+  # self: pairwise (one MLP shared by the capsule pairs, 3 x 128) with nearest_weight 1,024 (below),
+  # on one NVIDIA H100 for 440 s beside the env run: 2.60 mm, band cosine 0.930, false-safe 0
+  # (results/networks/h100_shared_440/self), against the 4 x 256 one MLP's 4.36 mm, 0.888,
+  # 0.008 % in 591 s (results/networks/h100_kinematic/self); on the CPU too (5.44 vs 15.08 mm,
+  # results/self_pairwise_cpu.json)
+  self: {hidden: [128, 128, 128], pairwise: true}
 net:
   hidden: ${arch.${net.kind}.hidden}
   capsule_heads: ${oc.select:arch.${net.kind}.capsule_heads,false}
@@ -31,5 +31,5 @@ train:
   self: {steps: 1000000, batch: 8192, lr: 2.0e-3, warmup: 500, eval_every: 2000,
          checkpoint_every: 10000, val_size: 20000, time_budget_s: 520,
          grad_weight: 0.0, data_reuse: 4,
-         nearest_weight: 0.0}  # 1,024 in the CPU profile; not yet measured at full size
+         nearest_weight: 1024.0}  # as the CPU profile (configs/train/cpu.yaml)
 eval_size: {env: 256, self: 100000}
