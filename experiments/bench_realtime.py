@@ -1,6 +1,7 @@
 """Step latency of the exported real-time controller on one CPU core, against SciPy SLSQP.
 
     python experiments/bench_realtime.py [--bundle outputs/bundle] [--points 500 2000 10000]
+        [--versus <another bundle>]
 
 States: the `paper` scenario as the controller drives it in C MuJoCo (40 Hz, 18 s), replayed
 open loop; at each state the cameras' cloud has N points: 1/4 on the obstacles' visible
@@ -14,6 +15,8 @@ walls of the room, outside the arms' vicinity). Per N, over the replayed steps:
   reference's torch networks), the QP's nonlinear rows solved by SciPy SLSQP from dq = 0 with
   maxiter 2 (the reference code), every evaluation running the networks at q + dq;
 - `slsqp_same_points`: SLSQP as above on our points (candidates, gate): the solver alone;
+- `versus` (with `--versus B`): bundle B's controller as it ships, on the same states and
+  clouds, to compare two bundles' networks on this machine in one run;
 latency p50 / p99 / max [us] over `--rounds` replays of each variant taken in turn (so that
 the machine's slow spells fall on all alike), the mean time per stage, `ratio_vs_slsqp` =
 slsqp_paper p50 / ours p50 (`ratio_vs_slsqp_same_points` beside it), the same latencies and
@@ -124,6 +127,8 @@ def main():
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--rounds", type=int, default=3, help="replays of each variant, in turn")
     parser.add_argument("--out", type=Path, default=Path("results/bench_realtime.json"))
+    parser.add_argument("--versus", type=Path, default=None,
+                        help="another bundle, timed in turn with this one")  # fmt: skip
     args = parser.parse_args()
     cores = sorted(os.sched_getaffinity(0))
     os.sched_setaffinity(0, {cores[0]})
@@ -143,6 +148,8 @@ def main():
         "slsqp_paper": Controller.from_bundle(args.bundle, net_dtype="float32", **every, **slsqp),
         "slsqp_same_points": Controller.from_bundle(args.bundle, **mine, **slsqp),
     }
+    if args.versus is not None:
+        variants["versus"] = Controller.from_bundle(args.versus, **mine)
     alone = {  # each shortcut of ours on its own, against `full`
         "env_gate": {"env_gate": ours.env_gate},
         "self_gate": {"self_gate": ours.self_gate},
@@ -166,6 +173,7 @@ def main():
     result = {
         "platform": "cpu", "cpu": cpu_name(), "cores_used": 1, "numpy": np.__version__,
         "git_revision": git_revision(), "bundle": str(args.bundle),
+        **({} if args.versus is None else {"versus": str(args.versus)}),
         "env_net": manifest["networks"]["env"]["net"],
         "self_net": manifest["networks"]["self"]["net"],
         "controller": manifest["controller"],
@@ -206,6 +214,7 @@ def main():
             "stages_mean_us": stages,
             "obstacle_near": vicinity,
             "stages_mean_us_slsqp_paper": runs["slsqp_paper"][2],
+            **({"stages_mean_us_versus": runs["versus"][2]} if "versus" in runs else {}),
             **{f"shortcuts_{k}": v for k, v in together.items()},
             "shortcut_effects": effects,
         }  # fmt: skip
