@@ -331,13 +331,13 @@ def test_bad_configs_name_the_field():
                   TrainConfig(nearest_weight=1.0))  # fmt: skip
 
 
-def test_time_budget_only_shortens_the_plan():
-    # 1,000 planned steps, 400 done, 60 s left: at 10 steps/s 600 more fit (the plan stands);
+def test_time_budget_fits_the_plan():
+    # 1,000 configured steps, 400 done, 60 s left: at 10 steps/s 600 more fit (all of them);
     # at 5 steps/s (another job on the card) only 300 more; past the budget it stops now.
     assert fit_total(1000, 400, 10.0, 60.0) == 1000
     assert fit_total(1000, 400, 5.0, 60.0) == 700
     assert fit_total(1000, 400, 5.0, -3.0) == 400
-    assert fit_total(1000, 400, 1e6, 60.0) == 1000  # never longer than planned
+    assert fit_total(1000, 400, 1e6, 60.0) == 1000  # never longer than the configured steps
 
 
 def test_evaluation_metrics_on_known_numbers():

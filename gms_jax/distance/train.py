@@ -59,9 +59,10 @@ class TrainConfig:
         val_size: validation configurations (env) or samples (self), fixed from seed + 1.
         seed: data and initialisation seed.
         time_budget_s: if set, the run's length is fixed after CALIBRATION_STEPS steps to what
-            fits the budget (at most `steps`) and shortened at every evaluation where the rate
-            since the last one says it no longer fits (e.g. another job took part of the card);
-            the schedule decays to lr_end at its end (`fit_total`).
+            fits the budget (at most `steps`) and refitted at every evaluation to the rate
+            since the last one: shortened when it no longer fits (e.g. another job took part
+            of the card), lengthened when the rate has climbed; the schedule decays to lr_end
+            at its end (`fit_total`).
         data_reuse: 1 draws every step's batch afresh; r > 1 generates a pool of POOL_BATCHES
             batches every POOL_BATCHES * r steps and draws each step's batch from it (a
             random subset), so every labelled sample serves r steps on average and the label
@@ -119,11 +120,12 @@ def learning_rate(cfg: TrainConfig, step: int, total: int) -> float:
     return cfg.lr_end + 0.5 * (cfg.lr - cfg.lr_end) * (1 + np.cos(np.pi * frac))
 
 
-def fit_total(total: int, done: int, rate: float, remaining_s: float) -> int:
+def fit_total(cap: int, done: int, rate: float, remaining_s: float) -> int:
     """Length of a time-budgeted run after `done` steps: the steps that `rate` [steps/s] fits
-    into `remaining_s`, never more than the planned `total` (the schedule only shortens) nor
-    fewer than `done`."""
-    return max(done, min(total, done + int(rate * max(remaining_s, 0.0))))
+    into `remaining_s`, never more than `cap` (the configured `steps`) nor fewer than `done`.
+    Refitted at every evaluation, it lengthens as well as shortens, so a rate that still climbs
+    after the first fit (a card warming up) is not left unused."""
+    return max(done, min(cap, done + int(rate * max(remaining_s, 0.0))))
 
 
 def optimizer(cfg: TrainConfig) -> optax.GradientTransformation:
@@ -313,6 +315,7 @@ def train(
     t0 = time.perf_counter()
     value = jnp.nan
     total = int(manifest_total) if manifest_total else cfg.steps
+    cap = max(total, cfg.steps)  # a time budget may lengthen the run up to the configured steps
     end = total if stop_after is None else min(total, start + stop_after)
     done = start
     mark_step, mark_t = start, t0
@@ -335,8 +338,8 @@ def train(
                 jax.block_until_ready(value)  # steps per second since the last measurement
                 now = time.perf_counter()
                 rate = (done - mark_step) / (now - mark_t)
-                total = fit_total(total, done, rate, cfg.time_budget_s - (now - t0))
-                end = min(end, total)
+                total = fit_total(cap, done, rate, cfg.time_budget_s - (now - t0))
+                end = total if stop_after is None else min(total, start + stop_after)
                 mark_step, mark_t = done, now
                 if bar is not None:
                     bar.total = total
