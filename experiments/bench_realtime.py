@@ -9,7 +9,8 @@ surfaces, 1/4 on the robot's own capsules (removed by the filter), 1/2 backgroun
 walls of the room, outside the arms' vicinity). Per N, over the replayed steps:
 - `ours`: the controller as the bundle ships it (env network only for links within `env_gate`
   of the cloud, on the `candidates` points nearest each, float32 networks; arm-arm rows at or
-  above `self_gate` dropped before their backward pass; dual Newton QP);
+  above `self_gate` dropped before their backward pass; a pairwise self network only on the
+  capsule pairs `self_margin` leaves in reach of a row; dual Newton QP);
 - `full`: the env network on every filtered point, every link, float64 (the JAX controller);
 - `slsqp_paper`: the paper's step: the env network on every filtered point (float32, as the
   reference's torch networks), the QP's nonlinear rows solved by SciPy SLSQP from dq = 0 with
@@ -24,7 +25,8 @@ ratio over only the steps where the filter keeps points (`obstacle_near`: an obs
 arms' vicinity, so the env network and its rows run; on the others the step is IK, filter,
 d_self and the QP), and the effect of the shortcuts on dq against `full`: all of ours
 together (`shortcuts_*`) and each alone (`shortcut_effects`: the env gate, the self gate, the
-candidates, half as many candidates, float32), as the largest |ddq| and the shares of steps
+self margin's pair pruning, the candidates, half as many candidates, float32), as the largest
+|ddq| and the shares of steps
 where it exceeds 1e-6 and 1e-4 rad. Pinned to one core with one BLAS thread. Prints one JSON
 object and writes results/bench_realtime.json, and beside it bench_realtime.png (the latency
 distributions of ours, the exact step and the paper's step per N).
@@ -139,7 +141,8 @@ def main():
 
     mine = {"deadline_s": 10.0} | ({} if args.candidates is None else
                                    {"candidates": args.candidates})  # fmt: skip
-    every = {"candidates": None, "env_gate": None, "self_gate": None, "deadline_s": 10.0}
+    every = {"candidates": None, "env_gate": None, "self_gate": None, "self_margin": None,
+             "deadline_s": 10.0}  # fmt: skip
     slsqp = {"qp_solver": "slsqp", "slsqp_maxiter": 2}
     exact = every | {"net_dtype": "float64"}  # the JAX controller's step
     ours = Controller.from_bundle(args.bundle, **mine)
@@ -153,6 +156,7 @@ def main():
     alone = {  # each shortcut of ours on its own, against `full`
         "env_gate": {"env_gate": ours.env_gate},
         "self_gate": {"self_gate": ours.self_gate},
+        "self_margin": {"self_margin": ours.self_margin},
         "candidates": {"candidates": ours.candidates},
         "half_candidates": {"candidates": max(1, (ours.candidates or 2) // 2)},
         "float32": {"net_dtype": "float32"},
@@ -178,7 +182,7 @@ def main():
         "self_net": manifest["networks"]["self"]["net"],
         "controller": manifest["controller"],
         "ours": {"candidates": ours.candidates, "env_gate": ours.env_gate,
-                 "self_gate": ours.self_gate,
+                 "self_gate": ours.self_gate, "self_margin": ours.self_margin,
                  "net_dtype": str(ours.env_net.dtype)},
         "states": len(pick), "rounds": args.rounds,
         "cloud": "1/4 obstacle surfaces, 1/4 robot surface, 1/2 room",

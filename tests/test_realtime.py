@@ -35,10 +35,10 @@ from gms_jax.robot.ik import ik_dls
 N_POINTS = 128
 
 
-def _checkpoint(path, robot, kind, hidden, activation, seed, features="sincos"):
+def _checkpoint(path, robot, kind, hidden, activation, seed, features="sincos", pairwise=False):
     # The kinematic env network has capsule heads (each link the minimum of two heads).
     cfg = NetConfig(kind=kind, hidden=hidden, activation=activation, pair_heads=kind == "self",
-                    features=features,
+                    features=features, pairwise=pairwise,
                     capsule_heads=kind == "env" and features == "kinematic")  # fmt: skip
     lo, hi = np.asarray(robot.q_min), np.asarray(robot.q_max)
     net = make_net(cfg, lo[:7] if kind == "env" else lo, hi[:7] if kind == "env" else hi,
@@ -91,6 +91,16 @@ def kin_bundle(tmp_path_factory, kin_checkpoints):
     return _export(tmp_path_factory, "kin_bundle", kin_checkpoints)
 
 
+@pytest.fixture(scope="session")
+def pairwise_bundle(tmp_path_factory, kin_checkpoints, robot):
+    """The kinematic env network and a pairwise self network with an evaluation beside it
+    (max error 0.02 m: the export's `auto` self margin)."""
+    root = tmp_path_factory.mktemp("pairwise")
+    self_ = _checkpoint(root / "self", robot, "self", (16, 16), "silu", 4, "kinematic", True)
+    (self_ / "eval.json").write_text(json.dumps({"metrics": {"max_abs_error": 0.01999}}))
+    return _export(tmp_path_factory, "pairwise_bundle", (kin_checkpoints[0], self_))
+
+
 BUNDLES = pytest.mark.parametrize("kind", ["sincos", "kinematic"])
 
 
@@ -116,6 +126,9 @@ def test_bundle_round_trip(bundle, checkpoints, robot):
     rt = Controller.from_bundle(bundle)
     np.testing.assert_allclose(rt.chain.q_min, np.asarray(robot.q_min))
     assert rt.candidates == m["controller"]["candidates"] == 8
+    assert m["controller"]["self_margin"] is None and rt.self_margin is None  # not pairwise
+    with pytest.raises(ValueError, match="self_margin is for a pairwise"):
+        Controller.from_bundle(bundle, self_margin=0.01)
     assert rt.env_net.dtype == np.float32 and m["controller"]["net_dtype"] == "float32"
 
 
@@ -241,6 +254,19 @@ def test_pairwise_self_net_numpy_and_onnx_match_flax(bundle, robot):
         for row, pair in zip(g, pairs, strict=True):
             want = jax.grad(lambda qq, pair=pair: net.apply(params, qq)[pair])(jnp.asarray(q))
             np.testing.assert_allclose(row, np.asarray(want), atol=1e-10)
+        # On a subset of the pairs: the 4 smallest of theirs, the same gradients; an empty
+        # subset gives +inf rows.
+        some = np.flatnonzero(rng.random(C.N_CAPSULES**2) < 0.3)
+        d_s, g_s = mlp.smallest(q, 4, x, lambda g_x, S=S, cache=cache: rt.features.self_grad(
+            S, cache, g_x), pairs=some)  # fmt: skip
+        picked = some[np.argsort(out[some], kind="stable")[:4]]
+        np.testing.assert_allclose(d_s, out[picked], atol=1e-12)
+        g_all = mlp.smallest(q, 144, x, lambda g_x, S=S, cache=cache: rt.features.self_grad(
+            S, cache, g_x))[1]  # fmt: skip
+        rank = np.argsort(np.argsort(out, kind="stable"))  # each pair's row in g_all
+        np.testing.assert_allclose(g_s, g_all[rank[picked]], atol=1e-12)
+        d_e, g_e = mlp.smallest(q, 4, x, None, pairs=some[:0])
+        assert np.all(np.isinf(d_e)) and not g_e.any()
     flat = {"params/pair_embedding": np.asarray(layers["pair_embedding"], np.float32)} | {
         f"params/Dense_{i}/{k}": np.asarray(layers[f"Dense_{i}"][k], np.float32)
         for i in range(n) for k in ("kernel", "bias")
@@ -472,6 +498,40 @@ def test_self_gate_drops_only_far_arm_arm_rows(bundle, robot):
         lever = (lever + radius[:, None]) * gated.features.moved_by  # (2, 7, 24)
         lever_sums.append(lever.max(-1).sum(-1))
     assert np.max(lever_sums) < 3.7 < SELF_GATE_GRAD_BOUND / 4
+
+
+def test_self_pairs_keep_every_pair_that_can_give_a_row(pairwise_bundle, robot):
+    """The capsule-pair bounds from the endpoint distances hold against the exact pair
+    distances, and for any outputs within the bundle's self margin of the exact distances the
+    4 smallest below the self gate are among the pairs the controller evaluates."""
+    from gms_jax.geometry.oracle import self_distance_matrix
+    from gms_jax.realtime.features import KEYPOINT_EPS
+    from gms_jax.realtime.geometry import capsule_pair_bounds
+
+    rt = Controller.from_bundle(pairwise_bundle, deadline_s=10.0)
+    assert read_bundle(pairwise_bundle).controller["self_margin"] == rt.self_margin == 0.02
+    assert Controller.from_bundle(pairwise_bundle, self_margin=None).self_margin is None
+    with pytest.raises(ValueError, match="self_margin"):
+        Controller.from_bundle(pairwise_bundle, self_margin=-0.01)
+    with pytest.raises(ValueError, match="self_margin"):
+        ExportConfig(self_margin="always")
+    pair_distances = jax.jit(lambda q: self_distance_matrix(robot, q))
+    rng = np.random.default_rng(12)
+    kept_counts = []
+    for i in range(40):
+        q = _state(robot, rng)[0] if i % 2 else rng.uniform(rt.chain.q_min, rt.chain.q_max)
+        _, (_, dist) = rt.features.self_(*rt._capsules(rt.chain.frames(q)))
+        lower, upper = capsule_pair_bounds(dist * dist - KEYPOINT_EPS**2, rt.cap_half,
+                                           rt.cap_r_flat.reshape(2, -1))  # fmt: skip
+        exact = np.asarray(pair_distances(jnp.asarray(q)))
+        assert np.all(lower <= exact + 1e-9) and np.all(exact <= upper + 1e-9)
+        kept = rt._self_pairs(dist)
+        for _ in range(50):
+            out = (exact + rng.uniform(-rt.self_margin, rt.self_margin, exact.shape)).ravel()
+            rows = np.argsort(out, kind="stable")[:4]
+            assert np.isin(rows[out[rows] < rt.self_gate], kept).all()
+        kept_counts.append(kept.size)
+    assert min(kept_counts) < 20 and max(kept_counts) > 4, kept_counts
 
 
 @BUNDLES

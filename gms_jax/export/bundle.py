@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -69,6 +70,12 @@ class ExportConfig:
             network's largest error on its held-out set (`eval.json` beside the checkpoint),
             so a link the network could place inside the binding range is never skipped; no
             gate when the checkpoint has no evaluation. None: every link.
+        self_margin: a pairwise self network runs in the real-time controller only on the
+            capsule pairs whose output, if within this [m] of the pair's distance, could give
+            an arm-arm row (`gms_jax.realtime.Controller._self_pairs`). `auto` (default): the
+            self network's largest error on its held-out set (`eval.json` beside the
+            checkpoint); None (also for a self network that is not pairwise, or one without an
+            evaluation): every pair.
         net_dtype: the real-time controller's network arithmetic, `float32` (the weights' own
             precision; ~2x faster) or `float64` (the JAX controller's numbers to ~1e-9 rad).
     """
@@ -89,6 +96,7 @@ class ExportConfig:
     robot_margin: float = 0.01
     candidates: int | None = 8
     env_gate: float | str | None = "auto"
+    self_margin: float | str | None = "auto"
     net_dtype: str = "float32"
 
     def __post_init__(self):
@@ -104,6 +112,9 @@ class ExportConfig:
         gate = self.env_gate
         if gate is not None and gate != "auto" and not (isinstance(gate, int | float) and gate > 0):
             raise ValueError(f"export.env_gate must be 'auto', None or > 0 [m], got {gate!r}")
+        m = self.self_margin
+        if m is not None and m != "auto" and not (isinstance(m, int | float) and m >= 0):
+            raise ValueError(f"export.self_margin must be 'auto', None or >= 0 [m], got {m!r}")
         if self.net_dtype not in ("float32", "float64"):
             raise ValueError(f"export.net_dtype must be float32 or float64, got {self.net_dtype!r}")
         if self.candidates is not None and self.candidates < 1:
@@ -111,9 +122,10 @@ class ExportConfig:
         if self.control_period_s <= 0 or self.r_cap <= 0 or self.robot_margin < 0:
             raise ValueError("export: control_period_s and r_cap must be > 0, robot_margin >= 0")
 
-    def controller(self, self_outputs: int, env_gate: float | None = None) -> dict:
+    def controller(self, self_outputs: int, env_gate: float | None = None,
+                   self_margin: float | None = None) -> dict:  # fmt: skip
         """The manifest's controller section for a self network with `self_outputs` and the
-        resolved env gate (`resolve_env_gate`)."""
+        resolved env gate and self margin (`resolve_env_gate`, `resolve_self_margin`)."""
         return {
             "method": self.method, "barrier": self.barrier, "mode": self.mode,
             "env_rows": self.env_rows, "self_rows": min(self.self_rows, self_outputs),
@@ -122,7 +134,7 @@ class ExportConfig:
             "ik": {"iters": self.ik_iters, "damping": self.ik_damping,
                    "step_clip": self.ik_step_clip, "rot_weight": self.ik_rot_weight},
             "perception": {"r_cap": self.r_cap, "robot_margin": self.robot_margin},
-            "candidates": self.candidates, "env_gate": env_gate,
+            "candidates": self.candidates, "env_gate": env_gate, "self_margin": self_margin,
             "net_dtype": self.net_dtype,
         }  # fmt: skip
 
@@ -130,16 +142,34 @@ class ExportConfig:
 GATE_BASE = 0.2  # [m] above the ~0.16 m beyond which no row can bind (realtime.controller)
 
 
-def resolve_env_gate(cfg: ExportConfig, env: Checkpoint) -> float | None:
-    """The bundle's env gate [m]: cfg.env_gate, or for `auto` GATE_BASE + the env network's
-    held-out max |error| from `eval.json` beside its checkpoint (None without one)."""
-    if cfg.env_gate != "auto":
-        return None if cfg.env_gate is None else float(cfg.env_gate)
-    path = Path(env.path) / "eval.json"
+def held_out_max_error(ckpt: Checkpoint) -> float | None:
+    """A checkpoint's largest |error| [m] on its held-out set (`eval.json` beside it; None
+    without one)."""
+    path = Path(ckpt.path) / "eval.json"
     if not path.is_file():
         return None
-    err = json.loads(path.read_text())["metrics"]["max_abs_error"]
-    return round(GATE_BASE + float(err), 4)
+    return float(json.loads(path.read_text())["metrics"]["max_abs_error"])
+
+
+def resolve_env_gate(cfg: ExportConfig, env: Checkpoint) -> float | None:
+    """The bundle's env gate [m]: cfg.env_gate, or for `auto` GATE_BASE + the env network's
+    held-out max |error| (None without an evaluation)."""
+    if cfg.env_gate != "auto":
+        return None if cfg.env_gate is None else float(cfg.env_gate)
+    err = held_out_max_error(env)
+    return None if err is None else round(GATE_BASE + err, 4)
+
+
+def resolve_self_margin(cfg: ExportConfig, self_: Checkpoint) -> float | None:
+    """The bundle's self margin [m]: None unless the self network is pairwise; cfg.self_margin,
+    or for `auto` the self network's held-out max |error| rounded up to 0.1 mm (None without an
+    evaluation)."""
+    if not self_.net.cfg.pairwise or cfg.self_margin is None:
+        return None
+    if cfg.self_margin != "auto":
+        return float(cfg.self_margin)
+    err = held_out_max_error(self_)
+    return None if err is None else math.ceil(err * 1e4) / 1e4
 
 
 def params_dict(params: QPParams) -> dict:
@@ -231,7 +261,9 @@ def export_bundle(out_dir: Path, env: Path | Checkpoint, self_: Path | Checkpoin
         "robot": robot,
         "networks": networks,
         "controller": cfg.controller(
-            ckpts["self"].net.cfg.n_outputs, resolve_env_gate(cfg, ckpts["env"])
+            ckpts["self"].net.cfg.n_outputs,
+            resolve_env_gate(cfg, ckpts["env"]),
+            resolve_self_margin(cfg, ckpts["self"]),
         ),
         "qp_params": params_dict(params.validate()),
         "source": source or {},

@@ -11,13 +11,16 @@ whole pipeline of `gms_jax.sim.rollout`'s control step for one robot:
     gradients from the networks (numpy forward and backward);
  5. the QP of paper Eq. 4-5 solved by the dual Newton method of `gms_jax.control.solver`.
 
-With `candidates=None, env_gate=None, self_gate=None, net_dtype="float64"` these are the JAX
+With `candidates=None, env_gate=None, self_gate=None, self_margin=None, net_dtype="float64"`
+these are the JAX
 controller's numbers (`gms_jax.control.Controller` with a `LearnedDistance`) to ~1e-9 rad
 (tests/test_realtime.py). The defaults are faster: the env network runs only for links within
 `env_gate` of the cloud (0.2 m + the network's held-out max error) and only on the
 `candidates` (8) points nearest each such link by the exact capsule distance, in float32; the
 arm-arm rows from `self_gate` up (0.28 m with the paper's parameters), which cannot bind in
-one step, skip their backward pass (bench_realtime.py measures the effect on dq).
+one step, skip their backward pass; a pairwise self network runs only on the capsule pairs
+that bounds from the endpoint distances and `self_margin` (the network's held-out max error)
+leave in reach of a row (`_self_pairs`; bench_realtime.py measures the effect of each on dq).
 
 `step` never raises: invalid input (NaN, wrong shape), stale input, a missed deadline or an
 internal error return the hold command dq = 0 with a status (`STATUS_NAMES`).
@@ -34,8 +37,14 @@ import numpy as np
 
 from gms_jax.realtime import qp
 from gms_jax.realtime.bundle import Bundle, read_bundle
-from gms_jax.realtime.features import KinematicFeatures
-from gms_jax.realtime.geometry import Segments, bounding_box, in_box, point_features
+from gms_jax.realtime.features import KEYPOINT_EPS, KinematicFeatures
+from gms_jax.realtime.geometry import (
+    Segments,
+    bounding_box,
+    capsule_pair_bounds,
+    in_box,
+    point_features,
+)
 from gms_jax.realtime.kinematics import HAND, ArmChain, damped_pinv_apply, ik_dls, pose_error
 
 SOLVED, INFEASIBLE, MAX_ITER, INVALID_INPUT = (
@@ -140,6 +149,11 @@ class Controller:
             before their backward pass (`_self_gate`: no such row can bind); `auto`
             (default): the bound for the bundle's method and parameters; None: every row
             (with the other shortcuts off, exactly the JAX controller).
+        self_margin: a pairwise self network runs only on the capsule pairs whose output,
+            if within this [m] of the pair's distance, could be among the `self_rows`
+            smallest below `self_gate` (`_self_pairs`); None: on all 144 (exactly the JAX
+            controller); `bundle` (default): the bundle's `controller.self_margin` (None for
+            bundles written before it or without a pairwise self network).
         deadline_s: a step slower than this returns the hold command (default: the bundle's
             control period).
         max_age_s: an observation older than this (by its `stamp`) is stale.
@@ -156,8 +170,9 @@ class Controller:
 
     def __init__(self, bundle: Bundle, *, candidates: int | str | None = "bundle",
                  env_gate: float | str | None = "bundle", self_gate: float | str | None = "auto",
-                 deadline_s: float | None = None, max_age_s: float | None = None,
-                 params: dict | None = None, net_dtype: str = "bundle",
+                 self_margin: float | str | None = "bundle", deadline_s: float | None = None,
+                 max_age_s: float | None = None, params: dict | None = None,
+                 net_dtype: str = "bundle",
                  qp_solver: str = "dual_newton", slsqp_maxiter: int = 2):  # fmt: skip
         c = bundle.controller
         self.bundle = bundle
@@ -199,6 +214,14 @@ class Controller:
         if self_gate is not None and not (isinstance(self_gate, int | float) and self_gate > 0):
             raise ValueError(f"self_gate must be 'auto', None or > 0 [m], got {self_gate!r}")
         self.self_gate = None if self_gate is None else float(self_gate)
+        if self_margin == "bundle":
+            self_margin = c.get("self_margin") if self.self_net.pairwise else None
+        if self_margin is not None:
+            if not (isinstance(self_margin, int | float) and self_margin >= 0):
+                raise ValueError(f"self_margin must be None or >= 0 [m], got {self_margin!r}")
+            if not (self.self_net.pairwise and self.self_net.kinematic):
+                raise ValueError("self_margin is for a pairwise self network")
+        self.self_margin = None if self_margin is None else float(self_margin)
         if qp_solver not in ("dual_newton", "slsqp"):
             raise ValueError(f"qp_solver must be dual_newton or slsqp, got {qp_solver!r}")
         self.qp_solver, self.slsqp_maxiter = qp_solver, int(slsqp_maxiter)
@@ -213,6 +236,7 @@ class Controller:
         self.cap_a = np.einsum("akxy,aky->akx", fa[..., :3, :3], r["capsule_a"]) + fa[..., :3, 3]
         self.cap_b = np.einsum("akxy,aky->akx", fa[..., :3, :3], r["capsule_b"]) + fa[..., :3, 3]
         self.cap_r_flat = r["capsule_radius"].reshape(-1, 1)
+        self.cap_half = 0.5 * np.linalg.norm(r["capsule_b"] - r["capsule_a"], axis=-1)  # (2, 12)
         counts = np.bincount(frames, minlength=HAND + 1)
         if np.any(np.diff(frames) < 0) or counts.min() < 1 or counts.max() > 2:
             raise ValueError("capsules must be listed by frame, one or two per frame")
@@ -457,11 +481,33 @@ class Controller:
         if self.self_net.kinematic:
             x, x_cache = self.features.self_(*self._capsules(S))
             d[2 * k :], grad[2 * k :] = self.self_net.smallest(
-                q, ks, x, lambda g_x: self.features.self_grad(S, x_cache, g_x), self.self_gate
+                q,
+                ks,
+                x,
+                lambda g_x: self.features.self_grad(S, x_cache, g_x),
+                self.self_gate,
+                None if self.self_margin is None else self._self_pairs(x_cache[1]),
             )
         else:
             d[2 * k :], grad[2 * k :] = self.self_net.smallest(q, ks, gate=self.self_gate)
         return d, grad
+
+    def _self_pairs(self, dist: np.ndarray) -> np.ndarray:
+        """The pairs (ascending flat indices) a pairwise self network runs on, from the
+        smoothed keypoint distances dist (24, 24) of `KinematicFeatures.self_`.
+
+        With every output within m = `self_margin` of its pair's distance, bounded below and
+        above by L and U (`geometry.capsule_pair_bounds`), a pair's output is at least L - m,
+        and at least `self_rows` outputs are at most the k-th smallest U + m: a pair with L - m
+        at or above that, or at or above `self_gate` (where rows are dropped anyway), can give
+        no row, and is not evaluated."""
+        sq = dist * dist - KEYPOINT_EPS**2
+        lower, upper = capsule_pair_bounds(sq, self.cap_half, self.cap_r_flat.reshape(2, -1))
+        m, k = self.self_margin, self.self_rows
+        cutoff = np.partition(upper.reshape(-1), k - 1)[k - 1] + m
+        if self.self_gate is not None:
+            cutoff = min(cutoff, self.self_gate)
+        return np.flatnonzero(lower.reshape(-1) - m < cutoff)
 
     def _slsqp(self, h, g, A, b, lo, hi, on, q, kept, selection) -> qp.QPResult:
         """The step's problem by SciPy SLSQP from dq = 0, as the paper solved it: for the

@@ -10,6 +10,9 @@ with the point features X = [p, |p|^2, 1] (5,),
 
 Arrays are laid out (segments, points) so reductions over the segments run along the leading
 axis (contiguous, vectorised). In float64 the expansion costs ~1e-16 m^2 of cancellation.
+
+`capsule_pair_bounds` bounds the distance of every left-right capsule pair from the squared
+distances between their endpoints alone (which the self network's features already hold).
 """
 
 from __future__ import annotations
@@ -76,3 +79,27 @@ def bounding_box(a: np.ndarray, b: np.ndarray, margin: float) -> tuple[np.ndarra
     """Axis-aligned box (lo, hi) (3,) containing every point within `margin` of the segments."""
     ends = np.concatenate([a.reshape(-1, 3), b.reshape(-1, 3)])
     return ends.min(axis=0) - margin, ends.max(axis=0) + margin
+
+
+def capsule_pair_bounds(sq: np.ndarray, half: np.ndarray, radius: np.ndarray):
+    """Lower and upper bounds (n, n) [m] on the signed distance of left capsule i and right
+    capsule j, from the squared distances sq (2n, 2n) [m^2] between their endpoints (rows: the
+    left arm's, columns: the right arm's; a of all n capsules, then b), the half-lengths
+    (2, n) [m] and radii (2, n) [m] of both arms' capsules.
+
+    Upper: the nearer endpoint pair's distance minus both radii (the segments are no farther
+    apart than any two of their points). Lower: the midpoints' distance minus both half-lengths
+    and radii (each segment lies within its half-length of its midpoint). With endpoints
+    m +- u and m' +- v, the four squared endpoint distances |m - m' +- u -+ v|^2 sum to
+    4 |m - m'|^2 + 4 |u|^2 + 4 |v|^2 (the cross terms cancel), so the midpoints' distance needs
+    no positions."""
+    n = half.shape[1]
+    aa, ab, ba, bb = sq[:n, :n], sq[:n, n:], sq[n:, :n], sq[n:, n:]
+    h2 = half * half
+    mid_sq = 0.25 * (aa + ab + ba + bb) - h2[0][:, None] - h2[1][None, :]
+    mid = np.sqrt(np.maximum(mid_sq, 0.0))
+    radii = radius[0][:, None] + radius[1][None, :]
+    lower = mid - half[0][:, None] - half[1][None, :] - radii
+    nearest = np.minimum(np.minimum(aa, ab), np.minimum(ba, bb))
+    upper = np.sqrt(np.maximum(nearest, 0.0)) - radii
+    return lower, upper

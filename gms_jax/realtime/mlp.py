@@ -165,7 +165,7 @@ class NumpyMLP:
     def dtype(self):
         return self.kernels[0].dtype
 
-    def forward(self, q: np.ndarray, extra: np.ndarray | None = None, owner=None):
+    def forward(self, q: np.ndarray, extra: np.ndarray | None = None, owner=None, pairs=None):
         """Outputs and the cache for `grad_q`.
 
         Args:
@@ -174,14 +174,15 @@ class NumpyMLP:
                 in the base frame of arm owner[j] [m] or (P, 27) link-frame coordinates; a
                 kinematic self network (B, 576).
             owner: env only, (P,) int index into q of each point.
+            pairs: a pairwise network only: the pair indices (m,) to evaluate (None: all 144).
 
         Returns:
-            (P, 9) for env or (B, 1 or 144) for self, and the cache (pre-activations).
+            (P, 9) for env or (B, 1, 144 or m) for self, and the cache (pre-activations).
         """
         if self.pairwise:
             if extra is None:
                 raise ValueError("a pairwise network needs the keypoint distances (extra)")
-            return self._pairwise_forward(q, extra)
+            return self._pairwise_forward(q, extra, pairs)
         f = self._features(q).astype(self.dtype)
         w0, b0 = self.kernels[0], self.biases[0]
         nf = self.n_features
@@ -204,11 +205,16 @@ class NumpyMLP:
             auxes.append(aux)
         return h, pres, auxes
 
-    def _pairwise_forward(self, q: np.ndarray, extra: np.ndarray):
-        """`forward` of a pairwise network: (B, 144) and the cache."""
-        x = extra.astype(self.dtype)[:, _PAIR_KEYPOINTS]  # (B, 144, 4)
-        h, pres, auxes = self._hidden(x @ self.kernels[0] + self._pair_bias)
-        return h @ self.kernels[-1][:, 0] + self.biases[-1][0], (q, pres, auxes)
+    def _pairwise_forward(self, q: np.ndarray, extra: np.ndarray, pairs=None):
+        """`forward` of a pairwise network: (B, 144), or (B, m) for the m `pairs`, and the
+        cache (which records the pairs)."""
+        if pairs is None:
+            keypoints, bias = _PAIR_KEYPOINTS, self._pair_bias
+        else:
+            keypoints, bias = _PAIR_KEYPOINTS[pairs], self._pair_bias[pairs]
+        x = extra.astype(self.dtype)[:, keypoints]  # (B, 144 or m, 4)
+        h, pres, auxes = self._hidden(x @ self.kernels[0] + bias)
+        return h @ self.kernels[-1][:, 0] + self.biases[-1][0], (q, pres, auxes, pairs)
 
     @functools.cached_property
     def _pair_bias(self) -> np.ndarray:
@@ -218,8 +224,9 @@ class NumpyMLP:
 
     def _pairwise_grad(self, cache, rows: np.ndarray, pairs: np.ndarray):
         """`input_grad` of a pairwise network: zeros (k, 14) (no joint features) and the
-        gradients (k, 576) w.r.t. the keypoint distances, each row's four entries."""
-        _, pres, auxes = cache
+        gradients (k, 576) w.r.t. the keypoint distances, each row's four entries; `pairs`
+        index the forward pass's outputs (its own `pairs`, if it had some)."""
+        _, pres, auxes, evaluated = cache
         k = pairs.shape[0]
         g = np.broadcast_to(self.kernels[-1][:, 0], (k, self.kernels[-1].shape[0]))
         for i in range(len(pres) - 1, -1, -1):
@@ -227,7 +234,8 @@ class NumpyMLP:
             g = g * _act_grad(self.activation, pre, None if aux is None else aux[rows, pairs])
             g = g @ self.kernels[i].T
         dx = np.zeros((k, (2 * C.N_CAPSULES) ** 2))  # the keypoint distances
-        np.put_along_axis(dx, _PAIR_KEYPOINTS[pairs], g, axis=1)
+        which = pairs if evaluated is None else evaluated[pairs]
+        np.put_along_axis(dx, _PAIR_KEYPOINTS[which], g, axis=1)
         return np.zeros((k, self.n_joints)), dx
 
     @functools.cached_property
@@ -284,21 +292,31 @@ class NumpyMLP:
             raise ValueError("a kinematic network's q-gradient needs the chain: input_grad")
         return self.input_grad(cache, rows, outputs)[0]
 
-    def smallest(self, q: np.ndarray, k: int = 1, extra=None, extra_grad=None, gate=None):
+    def smallest(self, q: np.ndarray, k: int = 1, extra=None, extra_grad=None, gate=None,
+                 pairs=None):  # fmt: skip
         """The k smallest outputs (k,) ascending (ties: the lower index first, as
         `jax.lax.top_k`) and their gradients (k, n_joints) at q (n_joints,): d_self rows, the
         k nearest capsule pairs of a pair-head network (as `LearnedDistance.self_rows`).
         A kinematic network takes its `extra` (n_extra,) at q and `extra_grad`, the map of
         extra-input gradients (k, n_extra) to joint gradients (k, n_joints). Outputs at or
-        above `gate` come back as +inf with zero gradients, and cost no backward pass."""
-        out, cache = self.forward(q[None], None if extra is None else extra[None])
+        above `gate` come back as +inf with zero gradients, and cost no backward pass. A
+        pairwise network evaluates only `pairs` (ascending pair indices; None: all), the
+        others taken as +inf (the caller's bound says none of them is among the k smallest
+        outputs below the gate); fewer than k give +inf rows."""
+        if pairs is not None and not self.pairwise:
+            raise ValueError("pairs are for a pairwise network")
+        d = np.full(k, np.inf)
+        dq = np.zeros((k, self.n_joints))
+        if pairs is not None and pairs.size == 0:
+            return d, dq
+        out, cache = self.forward(q[None], None if extra is None else extra[None],
+                                  pairs=pairs)  # fmt: skip
         j = np.argsort(out[0], kind="stable")[:k]
-        d = out[0, j].astype(np.float64)
+        d[: j.size] = out[0, j]
         if gate is not None:
-            near = d < gate
-            d[~near] = np.inf
+            near = d[: j.size] < gate
+            d[: j.size][~near] = np.inf
             j = j[near]
-        dq = np.zeros((d.shape[0], self.n_joints))
         if j.size:
             g, dx = self.input_grad(cache, np.zeros(j.size, int), j)
             dq[: j.size] = g if dx is None else g + extra_grad(dx)
