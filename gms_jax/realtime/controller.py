@@ -12,9 +12,8 @@ whole pipeline of `gms_jax.sim.rollout`'s control step for one robot:
  5. the QP of paper Eq. 4-5 solved by the dual Newton method of `gms_jax.control.solver`.
 
 With `candidates=None, env_gate=None, self_gate=None, self_margin=None, net_dtype="float64"`
-these are the JAX
-controller's numbers (`gms_jax.control.Controller` with a `LearnedDistance`) to ~1e-9 rad
-(tests/test_realtime.py). The defaults are faster: the env network runs only for links within
+these are the JAX controller's numbers (`gms_jax.control.Controller` with a `LearnedDistance`)
+to ~1e-9 rad (tests/test_realtime.py). The defaults are faster: the env network runs only for links within
 `env_gate` of the cloud (0.2 m + the network's held-out max error) and only on the
 `candidates` (8) points nearest each such link by the exact capsule distance, in float32; the
 arm-arm rows from `self_gate` up (0.28 m with the paper's parameters), which cannot bind in
