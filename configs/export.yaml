@@ -21,7 +21,7 @@ export:                  # the controller the bundle describes (gms_jax.export.E
   robot_margin: 0.01
   candidates: 8          # env network on the 8 points nearest each link (null: every point)
   env_gate: auto         # and only for links nearer the cloud than 0.2 m + the env network's held-out
-                         # max error (0.30 m for the H100 network); a number [m], or null: every link
+                         # max error (0.225 m for the bundle's network); a number [m], or null: every link
   self_margin: auto      # a pairwise self network only on the capsule pairs that could give a row if
                          # within its held-out max error of their distance; a number [m], or null: all
   net_dtype: float32     # network arithmetic of the real-time controller (float64: JAX's numbers)

@@ -401,8 +401,8 @@ class Controller:
         `env_gate`. Such a row could only bind if log(d / lambda) <= |grad d|_1 |dq|_inf / d,
         and |grad d|_1 is at most the sum of the seven joints' lever arms (~7 m for the FR3):
         with the paper's lambda = 0.1 m and 0.01 rad per step no row beyond ~0.16 m can, so
-        the export's `auto` gate, 0.2 m plus the env network's largest held-out error (0.30 m
-        for the H100 network), never skips a link the network could place in that range
+        the export's `auto` gate, 0.2 m plus the env network's largest held-out error (0.225 m
+        for the bundle's network, 0.30 m for an early one), never skips a link the network could place in that range
         (bench_realtime.py measures the effect on dq). With `candidates` only the c points
         nearest each gated-in link are kept (exact capsule distance)."""
         per_link = d_caps[self.link_first]  # (18, K): links of the left arm, then the right
