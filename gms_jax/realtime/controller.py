@@ -13,8 +13,8 @@ whole pipeline of `gms_jax.sim.rollout`'s control step for one robot:
 
 With `candidates=None, env_gate=None, self_gate=None, self_margin=None, net_dtype="float64"`
 these are the JAX controller's numbers (`gms_jax.control.Controller` with a `LearnedDistance`)
-to ~1e-9 rad (tests/test_realtime.py). The defaults are faster: the env network runs only for links within
-`env_gate` of the cloud (0.2 m + the network's held-out max error) and only on the
+to ~1e-9 rad (tests/test_realtime.py). The defaults are faster: the env network runs only for
+links within `env_gate` of the cloud (0.2 m + the network's held-out max error) and only on the
 `candidates` (8) points nearest each such link by the exact capsule distance, in float32; the
 arm-arm rows from `self_gate` up (0.28 m with the paper's parameters), which cannot bind in
 one step, skip their backward pass; a pairwise self network runs only on the capsule pairs
@@ -402,9 +402,10 @@ class Controller:
         and |grad d|_1 is at most the sum of the seven joints' lever arms (~7 m for the FR3):
         with the paper's lambda = 0.1 m and 0.01 rad per step no row beyond ~0.16 m can, so
         the export's `auto` gate, 0.2 m plus the env network's largest held-out error (0.225 m
-        for the bundle's network, 0.30 m for an early one), never skips a link the network could place in that range
-        (bench_realtime.py measures the effect on dq). With `candidates` only the c points
-        nearest each gated-in link are kept (exact capsule distance)."""
+        for the bundle's network, 0.30 m for an early one), never skips a link the network
+        could place in that range (bench_realtime.py measures the effect on dq). With
+        `candidates` only the c points nearest each gated-in link are kept (exact capsule
+        distance)."""
         per_link = d_caps[self.link_first]  # (18, K): links of the left arm, then the right
         np.minimum(per_link, d_caps[self.link_second], out=per_link)
         n = per_link.shape[1]

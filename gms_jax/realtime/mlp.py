@@ -177,7 +177,8 @@ class NumpyMLP:
             pairs: a pairwise network only: the pair indices (m,) to evaluate (None: all 144).
 
         Returns:
-            (P, 9) for env or (B, 1, 144 or m) for self, and the cache (pre-activations).
+            (P, 9) for env or (B, 1 or 144, or m of a pairwise network's `pairs`) for self,
+            and the cache (pre-activations).
         """
         if self.pairwise:
             if extra is None:
