@@ -1,8 +1,8 @@
 # @package _global_
 # Full models (env 4 x 256, self pairwise 3 x 128) on one GPU. Each run is time-boxed: after
-# 200 timed steps its length is fixed to what fits time_budget_s (compile included), shortened
-# at every evaluation where the rate since the last one no longer fits it (another job on the
-# card), and the cosine schedule ends there. 520 s each: one network alone on the card, within
+# 200 timed steps its length is fixed to what fits time_budget_s (compile included), refitted
+# at every evaluation to the rate since the last one (shorter when another job takes part of
+# the card, longer when the rate has climbed), and the cosine schedule ends there. 520 s each: one network alone on the card, within
 # the 10-minute goal and one device call (results/train_distance_gpu.json).
 # The architecture per network kind (`net.kind` picks its entry; `net.hidden=...` etc. on the
 # command line still win).
