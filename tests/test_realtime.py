@@ -505,7 +505,6 @@ def test_self_pairs_keep_every_pair_that_can_give_a_row(pairwise_bundle, robot):
     distances, and for any outputs within the bundle's self margin of the exact distances the
     4 smallest below the self gate are among the pairs the controller evaluates."""
     from gms_jax.geometry.oracle import self_distance_matrix
-    from gms_jax.realtime.features import KEYPOINT_EPS
     from gms_jax.realtime.geometry import capsule_pair_bounds
 
     rt = Controller.from_bundle(pairwise_bundle, deadline_s=10.0)
@@ -520,12 +519,11 @@ def test_self_pairs_keep_every_pair_that_can_give_a_row(pairwise_bundle, robot):
     kept_counts = []
     for i in range(40):
         q = _state(robot, rng)[0] if i % 2 else rng.uniform(rt.chain.q_min, rt.chain.q_max)
-        _, (_, dist) = rt.features.self_(*rt._capsules(rt.chain.frames(q)))
-        lower, upper = capsule_pair_bounds(dist * dist - KEYPOINT_EPS**2, rt.cap_half,
-                                           rt.cap_r_flat.reshape(2, -1))  # fmt: skip
+        _, (_, _, sq) = rt.features.self_(*rt._capsules(rt.chain.frames(q)))
+        lower, upper = capsule_pair_bounds(sq, rt.cap_half, rt.cap_radius)
         exact = np.asarray(pair_distances(jnp.asarray(q)))
         assert np.all(lower <= exact + 1e-9) and np.all(exact <= upper + 1e-9)
-        kept = rt._self_pairs(dist)
+        kept = rt._self_pairs(sq)
         for _ in range(50):
             out = (exact + rng.uniform(-rt.self_margin, rt.self_margin, exact.shape)).ravel()
             rows = np.argsort(out, kind="stable")[:4]

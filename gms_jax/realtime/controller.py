@@ -36,7 +36,7 @@ import numpy as np
 
 from gms_jax.realtime import qp
 from gms_jax.realtime.bundle import Bundle, read_bundle
-from gms_jax.realtime.features import KEYPOINT_EPS, KinematicFeatures
+from gms_jax.realtime.features import KinematicFeatures
 from gms_jax.realtime.geometry import (
     Segments,
     bounding_box,
@@ -235,6 +235,7 @@ class Controller:
         self.cap_a = np.einsum("akxy,aky->akx", fa[..., :3, :3], r["capsule_a"]) + fa[..., :3, 3]
         self.cap_b = np.einsum("akxy,aky->akx", fa[..., :3, :3], r["capsule_b"]) + fa[..., :3, 3]
         self.cap_r_flat = r["capsule_radius"].reshape(-1, 1)
+        self.cap_radius = r["capsule_radius"]  # (2, 12)
         self.cap_half = 0.5 * np.linalg.norm(r["capsule_b"] - r["capsule_a"], axis=-1)  # (2, 12)
         counts = np.bincount(frames, minlength=HAND + 1)
         if np.any(np.diff(frames) < 0) or counts.min() < 1 or counts.max() > 2:
@@ -486,23 +487,22 @@ class Controller:
                 x,
                 lambda g_x: self.features.self_grad(S, x_cache, g_x),
                 self.self_gate,
-                None if self.self_margin is None else self._self_pairs(x_cache[1]),
+                None if self.self_margin is None else self._self_pairs(x_cache[2]),
             )
         else:
             d[2 * k :], grad[2 * k :] = self.self_net.smallest(q, ks, gate=self.self_gate)
         return d, grad
 
-    def _self_pairs(self, dist: np.ndarray) -> np.ndarray:
+    def _self_pairs(self, sq: np.ndarray) -> np.ndarray:
         """The pairs (ascending flat indices) a pairwise self network runs on, from the
-        smoothed keypoint distances dist (24, 24) of `KinematicFeatures.self_`.
+        squared keypoint distances sq (24, 24) of `KinematicFeatures.self_`.
 
         With every output within m = `self_margin` of its pair's distance, bounded below and
         above by L and U (`geometry.capsule_pair_bounds`), a pair's output is at least L - m,
         and at least `self_rows` outputs are at most the k-th smallest U + m: a pair with L - m
         at or above that, or at or above `self_gate` (where rows are dropped anyway), can give
         no row, and is not evaluated."""
-        sq = dist * dist - KEYPOINT_EPS**2
-        lower, upper = capsule_pair_bounds(sq, self.cap_half, self.cap_r_flat.reshape(2, -1))
+        lower, upper = capsule_pair_bounds(sq, self.cap_half, self.cap_radius)
         m, k = self.self_margin, self.self_rows
         cutoff = np.partition(upper.reshape(-1), k - 1)[k - 1] + m
         if self.self_gate is not None:

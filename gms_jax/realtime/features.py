@@ -67,14 +67,15 @@ class KinematicFeatures:
     # ---- self -------------------------------------------------------------------------------
 
     def self_(self, cap_a: np.ndarray, cap_b: np.ndarray):
-        """(576,) keypoint distances and what `self_grad` needs, from the world capsule
-        endpoints (2, 12, 3)."""
+        """(576,) keypoint distances and what `self_grad` needs (with the squared distances
+        (24, 24) last), from the world capsule endpoints (2, 12, 3)."""
         kph = np.ones((2, 2 * cap_a.shape[1], 4))  # keypoints, homogeneous (2, 24, 4)
         kph[:, : cap_a.shape[1], :3], kph[:, cap_a.shape[1] :, :3] = cap_a, cap_b
         kp = kph[..., :3]
         diff = kp[0][:, None, :] - kp[1][None, :, :]  # (24, 24, 3)
-        dist = np.sqrt(np.einsum("lrx,lrx->lr", diff, diff) + KEYPOINT_EPS**2)
-        return dist.reshape(-1), (kph, dist)
+        sq = np.einsum("lrx,lrx->lr", diff, diff)  # (24, 24) [m^2]
+        dist = np.sqrt(sq + KEYPOINT_EPS**2)
+        return dist.reshape(-1), (kph, dist, sq)
 
     def self_grad(self, S: np.ndarray, cache, g: np.ndarray) -> np.ndarray:
         """(k, 14): gradients (k, 576) w.r.t. the keypoint distances -> w.r.t. q.
@@ -84,7 +85,7 @@ class KinematicFeatures:
         it moves of f_l . (z_j x (k_l - a_j)) = <f_l [k_l, 1]^T, [[z_j]_x, -z_j x a_j]>: the
         3 x 4 outer products summed per joint by one (7, 24) product, then one contraction
         with each joint's 3 x 4 hinge matrix (no 24 x 7 keypoint Jacobians)."""
-        kph, dist = cache
+        kph, dist, _ = cache
         kp = kph[..., :3]
         w = g.reshape(-1, *dist.shape) / dist  # (k, 24 left, 24 right)
         # [sum_r w_lr k_r, sum_r w_lr] by one product per arm
