@@ -7,7 +7,10 @@ Prints one JSON object (merged into the results file under the platform's key). 
 are timed in the same run on the same inputs, each as the controller calls it: d_env value and
 gradient w.r.t. q for both arms over a masked cloud (`env_evals_per_s` = configurations x
 points per second; the network runs on every point of each arm, its gradient at the per-link
-minimisers), and d_self value and gradient (`self_evals_per_s`, configurations per second).
+minimisers), and d_self value and gradient (`self_evals_per_s`, configurations per second),
+in chunks of `--self-chunk` configurations (`jax.lax.map`: a pairwise self network holds
+144 pair activations per configuration, ~70 KiB in float32, and 2^20 at once would not fit
+a card).
 Networks (random weights; the speed does not depend on them): the paper's 4 x 256 with the
 paper's inputs (`learned`) and the configs' defaults (`learned_default`: `configs/net/env.yaml`
 and `self.yaml`, i.e. the forward kinematics inside the networks and the self network's pair
@@ -56,12 +59,23 @@ def config_net(kind: str) -> NetConfig:
     return from_hydra(NetConfig, OmegaConf.load(PROJECT_ROOT / "configs" / "net" / f"{kind}.yaml"))
 
 
+def chunked(fn, batch: int, chunk: int):
+    """fn vmapped over a batch, in sequential chunks of `chunk` when the batch is larger."""
+    if batch <= chunk:
+        return jax.vmap(fn)
+    if batch % chunk:
+        raise ValueError(f"batch {batch} is not a multiple of the chunk {chunk}")
+    return lambda q: jax.lax.map(fn, q, batch_size=chunk)
+
+
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--out", type=Path, default=Path("results/bench_distance.json"))
     parser.add_argument("--env-checkpoint", type=Path, default=None)
     parser.add_argument("--self-checkpoint", type=Path, default=None)
     parser.add_argument("--reps", type=int, default=10)
+    parser.add_argument("--self-chunk", type=int, default=65536,
+                        help="d_self configurations per vmapped call (larger batches: lax.map)")
     args = parser.parse_args()
     info = platform_info()
     section = "gpu" if info["platform"] == "gpu" else "cpu"
@@ -77,7 +91,8 @@ def main():
     models = {**learned, "exact": ExactCapsuleDistance(robot)}
     nets = {name: {"env": m.env_net.cfg.to_dict(), "self": m.self_net.cfg.to_dict()}
             for name, m in learned.items()}  # fmt: skip
-    out = {**info, "dtype": "float32", "networks": nets, "env": [], "self": []}
+    out = {**info, "dtype": "float32", "networks": nets, "self_chunk": args.self_chunk,
+           "env": [], "self": []}
     key = jax.random.PRNGKey(1)
     for b, n in SIZES[section]["env"]:
         kq, kp = jax.random.split(jax.random.fold_in(key, b * n))
@@ -99,7 +114,7 @@ def main():
                                maxval=robot.q_max)  # fmt: skip
         row = {"configs": b}
         for name, model in models.items():
-            t = time_fn(jax.jit(jax.vmap(model.d_self)), q, reps=args.reps)
+            t = time_fn(jax.jit(chunked(model.d_self, b, args.self_chunk)), q, reps=args.reps)
             row[f"{name}_self_evals_per_s"] = b / t["median_s"]
             row[f"{name}_time_ms"] = 1e3 * t["median_s"]
         for name in learned:
