@@ -8,6 +8,10 @@ points_per_obstacle: 128
 seed: 0
 rerun: true                # one .rrd per rate (needs rerun-sdk)
 progress: true
+process:                   # gms_jax.realtime.process.configure_process, before the loops
+  core: null               # pin to a core: first, a core number, or null (leave the affinity)
+  keep_memory: true        # glibc keeps what a step frees (no page faults in the steps)
+  lock_memory: false       # mlockall (needs CAP_IPC_LOCK or RLIMIT_MEMLOCK)
 
 hydra:
   run:

@@ -74,8 +74,12 @@ def main():
     parser.add_argument("--env-checkpoint", type=Path, default=None)
     parser.add_argument("--self-checkpoint", type=Path, default=None)
     parser.add_argument("--reps", type=int, default=10)
-    parser.add_argument("--self-chunk", type=int, default=65536,
-                        help="d_self configurations per vmapped call (larger batches: lax.map)")
+    parser.add_argument(
+        "--self-chunk",
+        type=int,
+        default=65536,
+        help="d_self configurations per vmapped call (larger batches: lax.map)",
+    )
     args = parser.parse_args()
     info = platform_info()
     section = "gpu" if info["platform"] == "gpu" else "cpu"
@@ -91,8 +95,14 @@ def main():
     models = {**learned, "exact": ExactCapsuleDistance(robot)}
     nets = {name: {"env": m.env_net.cfg.to_dict(), "self": m.self_net.cfg.to_dict()}
             for name, m in learned.items()}  # fmt: skip
-    out = {**info, "dtype": "float32", "networks": nets, "self_chunk": args.self_chunk,
-           "env": [], "self": []}
+    out = {
+        **info,
+        "dtype": "float32",
+        "networks": nets,
+        "self_chunk": args.self_chunk,
+        "env": [],
+        "self": [],
+    }
     key = jax.random.PRNGKey(1)
     for b, n in SIZES[section]["env"]:
         kq, kp = jax.random.split(jax.random.fold_in(key, b * n))

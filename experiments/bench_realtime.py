@@ -1,7 +1,7 @@
 """Step latency of the exported real-time controller on one CPU core, against SciPy SLSQP.
 
     python experiments/bench_realtime.py [--bundle outputs/bundle] [--points 500 2000 10000]
-        [--versus <another bundle>]
+        [--versus <another bundle>] [--versus-rev <git revision>]
 
 States: the `paper` scenario as the controller drives it in C MuJoCo (40 Hz, 18 s), replayed
 open loop; at each state the cameras' cloud has N points: 1/4 on the obstacles' visible
@@ -16,6 +16,10 @@ walls of the room, outside the arms' vicinity). Per N, over the replayed steps:
   reference's torch networks), the QP's nonlinear rows solved by SciPy SLSQP from dq = 0 with
   maxiter 2 (the reference code), every evaluation running the networks at q + dq;
 - `slsqp_same_points`: SLSQP as above on our points (candidates, gate): the solver alone;
+- `versus_rev` (with `--versus-rev R`): the controller of git revision R (its
+  gms_jax/realtime, imported under another name: `controller_at`) with this bundle as it
+  ships, to time a change of the code against the code before it in one run (with its dq's
+  largest difference from ours, `versus_rev_max_abs_ddq`);
 - `versus` (with `--versus B`): bundle B's controller as it ships, on the same states and
   clouds, to compare two bundles' networks on this machine in one run;
 latency p50 / p99 / max [us] over `--rounds` replays of each variant taken in turn (so that
@@ -27,7 +31,11 @@ d_self and the QP), and the effect of the shortcuts on dq against `full`: all of
 together (`shortcuts_*`) and each alone (`shortcut_effects`: the env gate, the self gate, the
 self margin's pair pruning, the candidates, half as many candidates, float32), as the largest
 |ddq| and the shares of steps
-where it exceeds 1e-6 and 1e-4 rad. Pinned to one core with one BLAS thread. Prints one JSON
+where it exceeds 1e-6 and 1e-4 rad. Pinned to one core with one BLAS thread; after one replay of
+`ours` per N with the default allocator (`default_allocator`: its latencies, not taken in turn
+with the others, and its minor page faults per step), the real-time setup of
+`gms_jax.realtime.process` (`keep_memory`: glibc keeps what a step frees), under which every
+variant is timed (`minor_faults_per_step`, each variant's last round). Prints one JSON
 object and writes results/bench_realtime.json, and beside it bench_realtime.png (the latency
 distributions of ours, the exact step and the paper's step per N).
 """
@@ -35,7 +43,7 @@ distributions of ours, the exact step and the paper's step per N).
 import os
 
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ[_var] = "1"
+    os.environ[_var] = "1"  # (process.BLAS_THREAD_VARS: set before numpy loads)
 
 import argparse  # noqa: E402
 import gc  # noqa: E402
@@ -46,6 +54,7 @@ import numpy as np  # noqa: E402
 
 from gms_jax.provenance import atomic_write_text, cpu_name, git_revision  # noqa: E402
 from gms_jax.realtime import Controller  # noqa: E402
+from gms_jax.realtime.process import configure_process, minor_faults  # noqa: E402
 
 
 def clouds_for(rt: Controller, states, n: int, seed: int) -> list[np.ndarray]:
@@ -81,11 +90,38 @@ def clouds_for(rt: Controller, states, n: int, seed: int) -> list[np.ndarray]:
     return out
 
 
+def controller_at(rev: str) -> type:
+    """The `Controller` class of gms_jax/realtime at git revision `rev`: the package's files
+    from `git show`, imported as the package `_realtime_<sha>.realtime` (its imports of
+    gms_jax.realtime renamed; the rest of gms_jax is today's)."""
+    import importlib
+    import subprocess
+    import sys
+    import tempfile
+
+    def git(*a):
+        return subprocess.run(["git", *a], capture_output=True, text=True, check=True,
+                              cwd=Path(__file__).resolve().parent.parent).stdout  # fmt: skip
+
+    name = f"_realtime_{git('rev-parse', '--short', rev).strip()}"
+    root = Path(tempfile.mkdtemp(prefix="bench_realtime_"))
+    package = root / name / "realtime"
+    package.mkdir(parents=True)
+    (root / name / "__init__.py").write_text("")
+    for path in git("ls-tree", "--name-only", rev, "gms_jax/realtime/").split():
+        text = git("show", f"{rev}:{path}").replace("gms_jax.realtime", f"{name}.realtime")
+        (package / Path(path).name).write_text(text)
+    sys.path.insert(0, str(root))
+    return importlib.import_module(f"{name}.realtime").Controller
+
+
 def replay(rt: Controller, states, clouds):
-    """Steps through the states; latency [us], dq per step, stage means [us], and per step
-    whether the filter kept points (an obstacle in the arms' vicinity)."""
+    """Steps through the states; latency [us], dq per step, stage means [us], per step
+    whether the filter kept points (an obstacle in the arms' vicinity), and the minor page
+    faults per step."""
     rt.reset()
     lat, dqs, stages, near = [], [], {}, []
+    faults = minor_faults()
     for q, pose, cloud in zip(states["q"], states["poses"], clouds, strict=True):
         dq, info = rt.step(q, cloud, pose)
         lat.append(info.latency_s * 1e6)
@@ -93,17 +129,19 @@ def replay(rt: Controller, states, clouds):
         near.append(info.n_kept > 0)
         for name, v in info.stages_s.items():
             stages[name] = stages.get(name, 0.0) + v * 1e6 / len(clouds)
+    faults = (minor_faults() - faults) / len(clouds)
     stages = {k: round(v, 1) for k, v in stages.items()}
-    return np.asarray(lat), np.asarray(dqs), stages, np.asarray(near)
+    return np.asarray(lat), np.asarray(dqs), stages, np.asarray(near), faults
 
 
 def rounds(controllers: dict[str, Controller], states, clouds, n: int):
     """`replay` of each controller in turn, n rounds: the latencies of all rounds, dq and
-    stage means of the first, and the vicinity flags of all rounds."""
+    stage means of the first, the vicinity flags of all rounds and the faults per step of
+    the last (the first steps of the first round grow the heap)."""
     runs = [{name: replay(rt, states, clouds) for name, rt in controllers.items()}
             for _ in range(n)]  # fmt: skip
     return {name: (np.concatenate([r[name][0] for r in runs]), *runs[0][name][1:3],
-                   np.concatenate([r[name][3] for r in runs]))
+                   np.concatenate([r[name][3] for r in runs]), runs[-1][name][4])
             for name in controllers}  # fmt: skip
 
 
@@ -129,11 +167,12 @@ def main():
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--rounds", type=int, default=3, help="replays of each variant, in turn")
     parser.add_argument("--out", type=Path, default=Path("results/bench_realtime.json"))
+    parser.add_argument("--versus-rev", default=None,
+                        help="a git revision whose controller is timed in turn")  # fmt: skip
     parser.add_argument("--versus", type=Path, default=None,
                         help="another bundle, timed in turn with this one")  # fmt: skip
     args = parser.parse_args()
-    cores = sorted(os.sched_getaffinity(0))
-    os.sched_setaffinity(0, {cores[0]})
+    pinned = configure_process(core="first", keep_memory=False)
 
     from gms_jax.robot import load_dual_arm
     from gms_jax.sim import paper_scenario
@@ -153,6 +192,8 @@ def main():
     }
     if args.versus is not None:
         variants["versus"] = Controller.from_bundle(args.versus, **mine)
+    if args.versus_rev is not None:
+        variants["versus_rev"] = controller_at(args.versus_rev).from_bundle(args.bundle, **mine)
     alone = {  # each shortcut of ours on its own, against `full`
         "env_gate": {"env_gate": ours.env_gate},
         "self_gate": {"self_gate": ours.self_gate},
@@ -178,6 +219,7 @@ def main():
         "platform": "cpu", "cpu": cpu_name(), "cores_used": 1, "numpy": np.__version__,
         "git_revision": git_revision(), "bundle": str(args.bundle),
         **({} if args.versus is None else {"versus": str(args.versus)}),
+        **({} if args.versus_rev is None else {"versus_rev": args.versus_rev}),
         "env_net": manifest["networks"]["env"]["net"],
         "self_net": manifest["networks"]["self"]["net"],
         "controller": manifest["controller"],
@@ -189,12 +231,18 @@ def main():
         "points": {},
     }  # fmt: skip
     panels = {}
-    for n in args.points:
-        clouds = clouds_for(ours, states, n, args.seed)
-        gc.collect()
-        gc.freeze()  # as the real-time loop: the collector never scans JAX's objects mid-step
+    clouds_n = {n: clouds_for(ours, states, n, args.seed) for n in args.points}
+    gc.collect()
+    gc.freeze()  # as the real-time loop: the collector never scans JAX's objects mid-step
+    default_allocator = {}
+    for n, clouds in clouds_n.items():
+        lat, *_, faults = replay(ours, states, clouds)
+        default_allocator[n] = stats(lat) | {"minor_faults_per_step": faults}
+    setup = configure_process(core=None, keep_memory=True)
+    result["process"] = setup.to_dict() | {"core": pinned.core}
+    for n, clouds in clouds_n.items():
         runs = rounds({"ours": ours, **variants}, states, clouds, args.rounds)
-        lat, dq, stages, near = runs.pop("ours")
+        lat, dq, stages, near, faults = runs.pop("ours")
         ref = runs["full"][1]
         together = dq_effect(dq, ref)
         effects = {
@@ -210,15 +258,25 @@ def main():
             "ratio_vs_slsqp": float(np.percentile(paper_lat[near], 50)
                                     / np.percentile(lat[near], 50)),
         } if near.any() else {"share_of_steps": 0.0}  # fmt: skip
+        by_rev = {} if "versus_rev" not in runs else {
+            "stages_mean_us_versus_rev": runs["versus_rev"][2],
+            "versus_rev_max_abs_ddq": float(np.abs(runs["versus_rev"][1] - dq).max()),
+            "speedup_vs_rev_p50": float(p50["versus_rev"] / np.percentile(lat, 50)),
+            "speedup_vs_rev_p99": float(np.percentile(runs["versus_rev"][0], 99)
+                                        / np.percentile(lat, 99)),
+        }  # fmt: skip
         result["points"][str(n)] = {
             "ours": stats(lat), **{name: stats(r[0]) for name, r in runs.items()},
             "ratio_vs_slsqp": float(p50["slsqp_paper"] / np.percentile(lat, 50)),
             "ratio_vs_slsqp_same_points": float(p50["slsqp_same_points"]
                                                 / np.percentile(lat, 50)),
             "stages_mean_us": stages,
+            "minor_faults_per_step": {"ours": faults, **{k: r[4] for k, r in runs.items()}},
+            "default_allocator": default_allocator[n],
             "obstacle_near": vicinity,
             "stages_mean_us_slsqp_paper": runs["slsqp_paper"][2],
             **({"stages_mean_us_versus": runs["versus"][2]} if "versus" in runs else {}),
+            **by_rev,
             **{f"shortcuts_{k}": v for k, v in together.items()},
             "shortcut_effects": effects,
         }  # fmt: skip

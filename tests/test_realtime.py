@@ -607,7 +607,8 @@ def test_realtime_imports_no_jax(bundle, robot):
     np.savez(bundle.parent / "state.npz", q=q, tp=tp, tr=tr, pts=pts)
     code = f"""
 import sys, numpy as np
-from gms_jax.realtime import Controller
+from gms_jax.realtime import Controller, configure_process
+configure_process(core=None)
 s = np.load({str(bundle.parent / "state.npz")!r})
 rt = Controller.from_bundle({str(bundle)!r}, deadline_s=10.0)
 dq, info = rt.step(s['q'], s['pts'], (s['tp'], s['tr']))
@@ -623,6 +624,51 @@ print('ok')
         cwd=Path(__file__).resolve().parent.parent,
     )
     assert out.returncode == 0 and "ok" in out.stdout, out.stderr
+
+
+_FAULTS = """
+import sys, numpy as np
+from gms_jax.realtime.process import configure_process, minor_faults
+if sys.argv[1] == "keep":
+    setup = configure_process(core=None, keep_memory=True)
+    assert setup.keep_memory and setup.core is None, setup
+def step():  # 12 MiB of temporaries at once, as the filter has at 10,000 points
+    xs = [np.ones(1 << 18) for _ in range(6)]
+    return sum(x.sum() for x in xs)
+for _ in range(3):
+    step()
+start = minor_faults()
+for _ in range(50):
+    step()
+print((minor_faults() - start) / 50)
+"""
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="glibc's mallopt")
+def test_keep_memory_stops_the_page_faults_of_repeated_temporaries():
+    """By default glibc trims the heap top the six freed 2 MiB blocks leave (more than twice
+    the largest block) and the next step faults their 3,072 pages in again; with
+    `keep_memory` the heap keeps them (each in a fresh process: the setting is
+    process-wide)."""
+    faults = {}
+    for mode in ("default", "keep"):
+        out = subprocess.run([sys.executable, "-c", _FAULTS, mode], capture_output=True,
+                             text=True, cwd=Path(__file__).resolve().parent.parent)  # fmt: skip
+        assert out.returncode == 0, out.stderr
+        faults[mode] = float(out.stdout.split()[-1])
+    assert faults["default"] > 100, faults
+    assert faults["keep"] < 1, faults
+
+
+def test_configure_process_checks_the_core():
+    from gms_jax.realtime.process import configure_process
+
+    with pytest.raises(ValueError, match="core 100000 is not one"):
+        configure_process(core=100000, keep_memory=False)
+    with pytest.raises(ValueError, match="core must be"):
+        configure_process(core="last", keep_memory=False)
+    assert configure_process(core=None, keep_memory=False).to_dict() == {
+        "core": None, "keep_memory": False, "lock_memory": False, "notes": []}  # fmt: skip
 
 
 def test_latency_figure_draws_each_panel(tmp_path):

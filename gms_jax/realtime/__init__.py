@@ -1,7 +1,8 @@
 """The real-time controller for one physical robot: numpy only (no JAX import anywhere below).
 
 `Controller.from_bundle(path)` loads a bundle written by `gms_jax.export`; `step(q, points,
-targets) -> (dq, StepInfo)` runs one control step (see `controller.py`).
+targets) -> (dq, StepInfo)` runs one control step (see `controller.py`); `configure_process`
+sets up the process that runs the loop (`process.py`).
 """
 
 from gms_jax.realtime.bundle import Bundle, BundleError, read_bundle
@@ -18,7 +19,8 @@ from gms_jax.realtime.controller import (
     Controller,
     StepInfo,
 )
+from gms_jax.realtime.process import configure_process, minor_faults
 
 __all__ = ["DEADLINE_MISSED", "HOLDS", "INFEASIBLE", "INTERNAL_ERROR", "INVALID_INPUT",
            "MAX_ITER", "SOLVED", "STALE_INPUT", "STATUS_NAMES", "Bundle", "BundleError",
-           "Controller", "StepInfo", "read_bundle"]  # fmt: skip
+           "Controller", "StepInfo", "configure_process", "minor_faults", "read_bundle"]  # fmt: skip

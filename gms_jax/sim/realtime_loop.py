@@ -173,10 +173,12 @@ def run_loop(controller, scenario: Scenario, *, rate_hz: float, duration_s: floa
 
 
 def run_rates(bundle: Path, rates, duration_s: float, candidates, points_per_obstacle: int,
-              seed: int, out_dir: Path, rerun: bool, progress: bool) -> dict:  # fmt: skip
+              seed: int, out_dir: Path, rerun: bool, progress: bool,
+              process: dict | None = None) -> dict:  # fmt: skip
     """Runs the paper scenario with the bundle at each rate (per-period bounds rescaled);
     writes realtime.json, realtime.md, latency.png (and .rrd files) to out_dir; returns the
-    summary (per rate: misses, late ticks, latency percentiles, statuses, metrics)."""
+    summary (per rate: misses, late ticks, latency percentiles, statuses, metrics; `process`,
+    the caller's `gms_jax.realtime.process` setup, recorded beside them)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -190,7 +192,7 @@ def run_rates(bundle: Path, rates, duration_s: float, candidates, points_per_obs
     robot = load_dual_arm()
     scenario = paper_scenario(robot, duration_s=duration_s)
     summary = {"bundle": str(bundle), "duration_s": duration_s, "candidates": candidates,
-               "rates": {}}  # fmt: skip
+               **({} if process is None else {"process": process}), "rates": {}}  # fmt: skip
     out_dir.mkdir(parents=True, exist_ok=True)
     fig, ax = plt.subplots(figsize=(6, 3.5))
     for rate in rates:
