@@ -23,4 +23,5 @@ from gms_jax.realtime.process import configure_process, minor_faults
 
 __all__ = ["DEADLINE_MISSED", "HOLDS", "INFEASIBLE", "INTERNAL_ERROR", "INVALID_INPUT",
            "MAX_ITER", "SOLVED", "STALE_INPUT", "STATUS_NAMES", "Bundle", "BundleError",
-           "Controller", "StepInfo", "configure_process", "minor_faults", "read_bundle"]  # fmt: skip
+           "Controller", "StepInfo", "configure_process", "minor_faults",
+           "read_bundle"]  # fmt: skip
