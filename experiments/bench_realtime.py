@@ -22,22 +22,22 @@ walls of the room, outside the arms' vicinity). Per N, over the replayed steps:
   largest difference from ours, `versus_rev_max_abs_ddq`);
 - `versus` (with `--versus B`): bundle B's controller as it ships, on the same states and
   clouds, to compare two bundles' networks on this machine in one run;
-latency p50 / p99 / max [us] over `--rounds` replays of each variant taken in turn (so that
-the machine's slow spells fall on all alike), the mean time per stage, `ratio_vs_slsqp` =
-slsqp_paper p50 / ours p50 (`ratio_vs_slsqp_same_points` beside it), the same latencies and
-ratio over only the steps where the filter keeps points (`obstacle_near`: an obstacle in the
-arms' vicinity, so the env network and its rows run; on the others the step is IK, filter,
-d_self and the QP), and the effect of the shortcuts on dq against `full`: all of ours
-together (`shortcuts_*`) and each alone (`shortcut_effects`: the env gate, the self gate, the
-self margin's pair pruning, the candidates, half as many candidates, float32), as the largest
-|ddq| and the shares of steps
-where it exceeds 1e-6 and 1e-4 rad. Pinned to one core with one BLAS thread; after one replay of
-`ours` per N with the default allocator (`default_allocator`: its latencies, not taken in turn
-with the others, and its minor page faults per step), the real-time setup of
-`gms_jax.realtime.process` (`keep_memory`: glibc keeps what a step frees), under which every
-variant is timed (`minor_faults_per_step`, each variant's last round). Prints one JSON
-object and writes results/bench_realtime.json, and beside it bench_realtime.png (the latency
-distributions of ours, the exact step and the paper's step per N).
+latency p50 / p99 / max [us] over `--rounds` replays, the variants interleaved step by step
+(`rounds`: so that the machine's slow spells fall on all alike), the mean time per stage,
+`ratio_vs_slsqp` = slsqp_paper p50 / ours p50 (`ratio_vs_slsqp_same_points` beside it), the same
+latencies and ratio over only the steps where the filter keeps points (`obstacle_near`: an
+obstacle in the arms' vicinity, so the env network and its rows run; on the others the step is
+IK, filter, d_self and the QP), and the effect of the shortcuts on dq against `full`: all of
+ours together (`shortcuts_*`) and each alone (`shortcut_effects`: the env gate, the self gate,
+the self margin's pair pruning, the candidates, half as many candidates, float32), as the
+largest |ddq| and the shares of steps where it exceeds 1e-6 and 1e-4 rad. Pinned to one core
+with one BLAS thread; after one replay of `ours` per N with the default allocator
+(`default_allocator`: its latencies, not taken in turn with the others, and its minor page
+faults per step), the real-time setup of `gms_jax.realtime.process` (`keep_memory`: glibc keeps
+what a step frees), under which every variant is timed (`minor_faults_per_step`, each variant's
+last round). Prints one JSON object and writes results/bench_realtime.json, and beside it
+bench_realtime.png (the latency distributions of ours, the exact step and the paper's step per
+N).
 """
 
 import os
@@ -135,13 +135,35 @@ def replay(rt: Controller, states, clouds):
 
 
 def rounds(controllers: dict[str, Controller], states, clouds, n: int):
-    """`replay` of each controller in turn, n rounds: the latencies of all rounds, dq and
-    stage means of the first, the vicinity flags of all rounds and the faults per step of
-    the last (the first steps of the first round grow the heap)."""
-    runs = [{name: replay(rt, states, clouds) for name, rt in controllers.items()}
-            for _ in range(n)]  # fmt: skip
-    return {name: (np.concatenate([r[name][0] for r in runs]), *runs[0][name][1:3],
-                   np.concatenate([r[name][3] for r in runs]), runs[-1][name][4])
+    """n replays of the states by every controller, interleaved: at each state each controller
+    steps in turn (the order reversed every other round), so that the machine's slow spells
+    fall on all alike. Per controller: the latencies of all rounds, dq and the stage means of
+    the first round, the vicinity flags of all rounds and the minor page faults per step of
+    the last round (the first steps grow the heap)."""
+    lat = {k: [] for k in controllers}
+    near = {k: [] for k in controllers}
+    dqs = {k: [] for k in controllers}
+    stages: dict[str, dict[str, float]] = {k: {} for k in controllers}
+    faults = dict.fromkeys(controllers, 0)
+    order = list(controllers.items())
+    for r in range(n):
+        for rt in controllers.values():
+            rt.reset()
+        for q, pose, cloud in zip(states["q"], states["poses"], clouds, strict=True):
+            for name, rt in order if r % 2 == 0 else order[::-1]:
+                before = minor_faults()
+                dq, info = rt.step(q, cloud, pose)
+                if r == n - 1:
+                    faults[name] += minor_faults() - before
+                lat[name].append(info.latency_s * 1e6)
+                near[name].append(info.n_kept > 0)
+                if r == 0:
+                    dqs[name].append(dq)
+                    for stage, v in info.stages_s.items():
+                        stages[name][stage] = stages[name].get(stage, 0.0) + v * 1e6 / len(clouds)
+    return {name: (np.asarray(lat[name]), np.asarray(dqs[name]),
+                   {k: round(v, 1) for k, v in stages[name].items()}, np.asarray(near[name]),
+                   faults[name] / len(clouds))
             for name in controllers}  # fmt: skip
 
 
@@ -165,7 +187,7 @@ def main():
     parser.add_argument("--candidates", type=int, default=None,
                         help="env network points per link (default: the bundle's)")  # fmt: skip
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--rounds", type=int, default=3, help="replays of each variant, in turn")
+    parser.add_argument("--rounds", type=int, default=3, help="replays, the variants interleaved")
     parser.add_argument("--out", type=Path, default=Path("results/bench_realtime.json"))
     parser.add_argument("--versus-rev", default=None,
                         help="a git revision whose controller is timed in turn")  # fmt: skip

@@ -386,13 +386,15 @@ class Controller:
         P = pts.T
         P = P[:, in_box(P, lo, hi)]  # NaN compares False: non-finite points go here
         X = point_features(P)
-        near = Segments.of(seg_a, seg_b).sq_distances(X).min(axis=0, initial=np.inf)
-        keep = near <= self.r_cap**2
-        P, X = P[:, keep], X[:, keep]
+        # Robot points first (the cloud's points on the arms lie in the box and within r_cap
+        # of the segments): the vicinity test then runs on fewer points; the same set.
         a, b = self._capsules(S)
         d = np.sqrt(Segments.of(a, b).sq_distances(X)) - self.cap_r_flat
         off = d.min(axis=0, initial=np.inf) >= self.margin
-        return P[:, off].T, d[:, off]
+        P, X, d = P[:, off], X[:, off], d[:, off]
+        near = Segments.of(seg_a, seg_b).sq_distances(X).min(axis=0, initial=np.inf)
+        keep = near <= self.r_cap**2
+        return P[:, keep].T, d[:, keep]
 
     def _link_points(self, d_caps):
         """Per arm, the indices of the points the env network runs on, and the links (18,)
