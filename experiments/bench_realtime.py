@@ -29,15 +29,15 @@ latencies and ratio over only the steps where the filter keeps points (`obstacle
 obstacle in the arms' vicinity, so the env network and its rows run; on the others the step is
 IK, filter, d_self and the QP), and the effect of the shortcuts on dq against `full`: all of
 ours together (`shortcuts_*`) and each alone (`shortcut_effects`: the env gate, the self gate,
-the self margin's pair pruning, the candidates, half as many candidates, float32), as the
-largest |ddq| and the shares of steps where it exceeds 1e-6 and 1e-4 rad. Pinned to one core
-with one BLAS thread; after one replay of `ours` per N with the default allocator
-(`default_allocator`: its latencies, not taken in turn with the others, and its minor page
-faults per step), the real-time setup of `gms_jax.realtime.process` (`keep_memory`: glibc keeps
-what a step frees), under which every variant is timed (`minor_faults_per_step`, each variant's
-last round). Prints one JSON object and writes results/bench_realtime.json, and beside it
-bench_realtime.png (the latency distributions of ours, the exact step and the paper's step per
-N).
+the self margin's pair pruning, the candidates, half as many candidates, float32 networks, the
+float32 filter), as the largest |ddq| and the shares of steps where it exceeds 1e-6 and 1e-4
+rad. Pinned to one core with one BLAS thread; after one replay of `ours` per N with the default
+allocator (`default_allocator`: its latencies, not taken in turn with the others, and its minor
+page faults per step), the real-time setup of `gms_jax.realtime.process` (`keep_memory`: glibc
+keeps what a step frees), under which every variant is timed (`minor_faults_per_step`, each
+variant's last round). Prints one JSON object and writes results/bench_realtime.json, and beside
+it bench_realtime.png (the latency distributions of ours, the exact step and the paper's step
+per N).
 """
 
 import os
@@ -203,7 +203,7 @@ def main():
     mine = {"deadline_s": 10.0} | ({} if args.candidates is None else
                                    {"candidates": args.candidates})  # fmt: skip
     every = {"candidates": None, "env_gate": None, "self_gate": None, "self_margin": None,
-             "deadline_s": 10.0}  # fmt: skip
+             "filter_dtype": "float64", "deadline_s": 10.0}  # fmt: skip
     slsqp = {"qp_solver": "slsqp", "slsqp_maxiter": 2}
     exact = every | {"net_dtype": "float64"}  # the JAX controller's step
     ours = Controller.from_bundle(args.bundle, **mine)
@@ -223,6 +223,7 @@ def main():
         "candidates": {"candidates": ours.candidates},
         "half_candidates": {"candidates": max(1, (ours.candidates or 2) // 2)},
         "float32": {"net_dtype": "float32"},
+        "filter_float32": {"filter_dtype": "float32"},
     }
     alone = {name: Controller.from_bundle(args.bundle, **(exact | kw))
              for name, kw in alone.items()}  # fmt: skip
@@ -247,7 +248,7 @@ def main():
         "controller": manifest["controller"],
         "ours": {"candidates": ours.candidates, "env_gate": ours.env_gate,
                  "self_gate": ours.self_gate, "self_margin": ours.self_margin,
-                 "net_dtype": str(ours.env_net.dtype)},
+                 "net_dtype": str(ours.env_net.dtype), "filter_dtype": str(ours.filter_dtype)},
         "states": len(pick), "rounds": args.rounds,
         "cloud": "1/4 obstacle surfaces, 1/4 robot surface, 1/2 room",
         "points": {},

@@ -418,6 +418,38 @@ def test_invalid_input_gives_hold(bundle, robot):
     assert not info.hold and np.all(np.isfinite(dq))
 
 
+def test_float32_filter_keeps_the_same_points(bundle, robot):
+    """The float32 filter (the default) against float64 on random states with points placed
+    on the robot's capsules and in the cloud around the hands: the same points kept, their
+    capsule distances within 1e-5 m, and the same dq."""
+    f32 = Controller.from_bundle(bundle, deadline_s=10.0)
+    f64 = Controller.from_bundle(bundle, filter_dtype="float64", deadline_s=10.0)
+    assert f32.filter_dtype == np.float32 and f64.filter_dtype == np.float64
+    rng = np.random.default_rng(11)
+    kept_any = 0
+    for _ in range(20):
+        q, tp, tr, pts = _state(robot, rng)
+        S = f64.chain.frames(q)
+        a, b = f64._capsules(S)
+        c = rng.integers(0, 24, 100)
+        u = rng.normal(size=(100, 3))
+        u /= np.linalg.norm(u, axis=1, keepdims=True)
+        on_robot = (a.reshape(-1, 3)[c] + rng.uniform(0, 1, (100, 1)) * (b - a).reshape(-1, 3)[c]
+                    + f64.cap_r_flat[c] * u)  # fmt: skip
+        cloud = np.concatenate([pts, on_robot])
+        k32, d32 = f32._filter(S, cloud)
+        k64, d64 = f64._filter(S, cloud)
+        assert d32.dtype == np.float32 and d64.dtype == np.float64
+        np.testing.assert_array_equal(k32, k64)
+        np.testing.assert_allclose(d32, d64, rtol=0, atol=1e-5)
+        kept_any += k64.shape[0]
+        np.testing.assert_allclose(f32.step(q, cloud, (tp, tr))[0],
+                                   f64.step(q, cloud, (tp, tr))[0], rtol=0, atol=1e-12)  # fmt: skip
+    assert kept_any > 100
+    with pytest.raises(ValueError, match="filter_dtype"):
+        Controller.from_bundle(bundle, filter_dtype="float16")
+
+
 def test_env_gate_skips_far_links(bundle, robot):
     """Links farther than env_gate from the cloud (exact distance) give no row and no network
     run; with every link inside the gate the rows are the ungated ones."""
@@ -562,7 +594,8 @@ def test_parity_with_the_jax_controller(request, kind, robot):
     q, tp, tr, pts = states
     dq_jax, status_jax = (np.asarray(x) for x in jax.jit(jax.vmap(jstep))(q, pts, tp, tr))
     # A generous deadline: a loaded CI machine must not turn a slow step into a hold here.
-    exact = {"candidates": None, "env_gate": None, "self_gate": None, "deadline_s": 10.0}
+    exact = {"candidates": None, "env_gate": None, "self_gate": None, "filter_dtype": "float64",
+             "deadline_s": 10.0}  # fmt: skip
     rt64 = Controller.from_bundle(bundle, net_dtype="float64", **exact)
     rt32 = Controller.from_bundle(bundle, net_dtype="float32", **exact)
     err64, err32, agree = [], [], []
@@ -586,7 +619,8 @@ def test_env_rows_match_the_jax_model(kin_bundle, kin_checkpoints, robot):
     rows9 = b.controller | {"env_rows": 9}
     b = dataclasses.replace(b, manifest={**b.manifest, "controller": rows9})
     model = LearnedDistance.from_checkpoints(robot, *kin_checkpoints)
-    rt = Controller(b, net_dtype="float64", candidates=None, env_gate=None, self_gate=None)
+    rt = Controller(b, net_dtype="float64", candidates=None, env_gate=None, self_gate=None,
+                    filter_dtype="float64")  # fmt: skip
     assert rt.env_net.link_heads == C.LINK_CAPSULES
     rows = jax.jit(lambda q, p, m: model.env_rows(q, p, m, 9))
     rng = np.random.default_rng(5)

@@ -11,15 +11,16 @@ whole pipeline of `gms_jax.sim.rollout`'s control step for one robot:
     gradients from the networks (numpy forward and backward);
  5. the QP of paper Eq. 4-5 solved by the dual Newton method of `gms_jax.control.solver`.
 
-With `candidates=None, env_gate=None, self_gate=None, self_margin=None, net_dtype="float64"`
-these are the JAX controller's numbers (`gms_jax.control.Controller` with a `LearnedDistance`)
-to ~1e-9 rad (tests/test_realtime.py). The defaults are faster: the env network runs only for
-links within `env_gate` of the cloud (0.2 m + the network's held-out max error) and only on the
-`candidates` (8) points nearest each such link by the exact capsule distance, in float32; the
-arm-arm rows from `self_gate` up (0.28 m with the paper's parameters), which cannot bind in
-one step, skip their backward pass; a pairwise self network runs only on the capsule pairs
-that bounds from the endpoint distances and `self_margin` (the network's held-out max error)
-leave in reach of a row (`_self_pairs`; bench_realtime.py measures the effect of each on dq).
+With `candidates=None, env_gate=None, self_gate=None, self_margin=None, net_dtype="float64",
+filter_dtype="float64"` these are the JAX controller's numbers (`gms_jax.control.Controller`
+with a `LearnedDistance`) to ~1e-9 rad (tests/test_realtime.py). The defaults are faster: the
+env network runs only for links within `env_gate` of the cloud (0.2 m + the network's held-out
+max error) and only on the `candidates` (8) points nearest each such link by the exact capsule
+distance, in float32; the arm-arm rows from `self_gate` up (0.28 m with the paper's parameters),
+which cannot bind in one step, skip their backward pass; a pairwise self network runs only on
+the capsule pairs that bounds from the endpoint distances and `self_margin` (the network's
+held-out max error) leave in reach of a row (`_self_pairs`); the filter's distances are float32
+(about 1 um; bench_realtime.py measures the effect of each on dq).
 
 `step` never raises: invalid input (NaN, wrong shape), stale input, a missed deadline or an
 internal error return the hold command dq = 0 with a status (`STATUS_NAMES`).
@@ -28,6 +29,7 @@ internal error return the hold command dq = 0 with a status (`STATUS_NAMES`).
 from __future__ import annotations
 
 import functools
+import numbers
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -157,6 +159,10 @@ class Controller:
             control period).
         max_age_s: an observation older than this (by its `stamp`) is stale.
         params: override QP parameters (name -> value), e.g. for another control rate.
+        filter_dtype: the point filter's distance arithmetic (robot-point removal, the r_cap
+            test, the exact capsule distances of the env gate and the candidates): `float32`
+            (default: ~1 um of rounding on these distances, and the passes over the cloud
+            ~1.4x faster) or `float64` (the JAX controller's); the kept points stay float64.
         net_dtype: the networks' arithmetic (the rest is float64): `float64` (the JAX
             controller's numbers to ~1e-9 rad) or `float32` (the weights' own precision, ~2x
             faster networks; near a discontinuity, e.g. two links tied for the nearest row, it
@@ -171,7 +177,7 @@ class Controller:
                  env_gate: float | str | None = "bundle", self_gate: float | str | None = "auto",
                  self_margin: float | str | None = "bundle", deadline_s: float | None = None,
                  max_age_s: float | None = None, params: dict | None = None,
-                 net_dtype: str = "bundle",
+                 net_dtype: str = "bundle", filter_dtype: str = "float32",
                  qp_solver: str = "dual_newton", slsqp_maxiter: int = 2):  # fmt: skip
         c = bundle.controller
         self.bundle = bundle
@@ -180,6 +186,9 @@ class Controller:
             net_dtype = c.get("net_dtype", "float64")
         if net_dtype not in ("float32", "float64"):
             raise ValueError(f"net_dtype must be float32 or float64, got {net_dtype!r}")
+        if filter_dtype not in ("float32", "float64"):
+            raise ValueError(f"filter_dtype must be float32 or float64, got {filter_dtype!r}")
+        self.filter_dtype = np.dtype(filter_dtype)
         self.env_net = bundle.env_net.astype(net_dtype)
         self.self_net = bundle.self_net.astype(net_dtype)
         self.method, self.barrier, self.mode = c["method"], c["barrier"], c["mode"]
@@ -205,18 +214,18 @@ class Controller:
         self.candidates = candidates
         if env_gate == "bundle":
             env_gate = c.get("env_gate")
-        if env_gate is not None and not (isinstance(env_gate, int | float) and env_gate > 0):
+        if env_gate is not None and not (isinstance(env_gate, numbers.Real) and env_gate > 0):
             raise ValueError(f"env_gate must be None or > 0 [m], got {env_gate!r}")
         self.env_gate = None if env_gate is None else float(env_gate)
         if self_gate == "auto":
             self_gate = self._self_gate()
-        if self_gate is not None and not (isinstance(self_gate, int | float) and self_gate > 0):
+        if self_gate is not None and not (isinstance(self_gate, numbers.Real) and self_gate > 0):
             raise ValueError(f"self_gate must be 'auto', None or > 0 [m], got {self_gate!r}")
         self.self_gate = None if self_gate is None else float(self_gate)
         if self_margin == "bundle":
             self_margin = c.get("self_margin") if self.self_net.pairwise else None
         if self_margin is not None:
-            if not (isinstance(self_margin, int | float) and self_margin >= 0):
+            if not (isinstance(self_margin, numbers.Real) and self_margin >= 0):
                 raise ValueError(f"self_margin must be None or >= 0 [m], got {self_margin!r}")
             if not (self.self_net.pairwise and self.self_net.kinematic):
                 raise ValueError("self_margin is for a pairwise self network")
@@ -235,6 +244,7 @@ class Controller:
         self.cap_a = np.einsum("akxy,aky->akx", fa[..., :3, :3], r["capsule_a"]) + fa[..., :3, 3]
         self.cap_b = np.einsum("akxy,aky->akx", fa[..., :3, :3], r["capsule_b"]) + fa[..., :3, 3]
         self.cap_r_flat = r["capsule_radius"].reshape(-1, 1)
+        self._cap_r_filter = self.cap_r_flat.astype(self.filter_dtype)
         self.cap_radius = r["capsule_radius"]  # (2, 12)
         self.cap_half = 0.5 * np.linalg.norm(r["capsule_b"] - r["capsule_a"], axis=-1)  # (2, 12)
         counts = np.bincount(frames, minlength=HAND + 1)
@@ -377,7 +387,8 @@ class Controller:
         """The paper's point filter at joint frames S.
 
         Returns the kept points (K, 3) and their exact signed distances (24, K) [m] to the
-        capsules (left 12, right 12), which the candidate selection reuses."""
+        capsules (left 12, right 12; in `filter_dtype`), which the candidate selection
+        reuses."""
         seg_a, seg_b = self.chain.vicinity_segments(S, self.chain.tcp_pose(S))
         # Zero-length segments (coinciding anchors) lie inside their neighbours' capsules.
         seg = np.linalg.norm(seg_b - seg_a, axis=-1).reshape(-1) > 0
@@ -385,14 +396,15 @@ class Controller:
         lo, hi = bounding_box(seg_a, seg_b, self.r_cap)
         P = pts.T
         P = P[:, in_box(P, lo, hi)]  # NaN compares False: non-finite points go here
-        X = point_features(P)
+        dtype = self.filter_dtype
+        X = point_features(P, dtype)
         # Robot points first (the cloud's points on the arms lie in the box and within r_cap
         # of the segments): the vicinity test then runs on fewer points; the same set.
         a, b = self._capsules(S)
-        d = np.sqrt(Segments.of(a, b).sq_distances(X)) - self.cap_r_flat
+        d = np.sqrt(Segments.of(a, b).astype(dtype).sq_distances(X)) - self._cap_r_filter
         off = d.min(axis=0, initial=np.inf) >= self.margin
         P, X, d = P[:, off], X[:, off], d[:, off]
-        near = Segments.of(seg_a, seg_b).sq_distances(X).min(axis=0, initial=np.inf)
+        near = Segments.of(seg_a, seg_b).astype(dtype).sq_distances(X).min(axis=0, initial=np.inf)
         keep = near <= self.r_cap**2
         return P[:, keep].T, d[:, keep]
 

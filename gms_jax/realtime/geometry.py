@@ -9,7 +9,9 @@ with the point features X = [p, |p|^2, 1] (5,),
     |p - a - t d|^2 = |p - a|^2 - t (2 (p - a) . d - t |d|^2).
 
 Arrays are laid out (segments, points) so reductions over the segments run along the leading
-axis (contiguous, vectorised). In float64 the expansion costs ~1e-16 m^2 of cancellation.
+axis (contiguous, vectorised). In float64 the expansion costs ~1e-16 m^2 of cancellation, in
+float32 (`Segments.astype`, the real-time filter's default) ~1e-7 m^2 for points within ~1 m
+of the origin: ~1 um on a distance of a few cm.
 
 `capsule_pair_bounds` bounds the distance of every left-right capsule pair from the squared
 distances between their endpoints alone (which the self network's features already hold).
@@ -24,9 +26,9 @@ import numpy as np
 _FLOOR = np.sqrt(np.finfo(np.float64).tiny)  # zero-length threshold of the JAX primitive
 
 
-def point_features(points_t: np.ndarray) -> np.ndarray:
-    """(5, N) features [p, |p|^2, 1] of points given transposed, (3, N)."""
-    X = np.empty((5, points_t.shape[1]))
+def point_features(points_t: np.ndarray, dtype=np.float64) -> np.ndarray:
+    """(5, N) features [p, |p|^2, 1] of points given transposed, (3, N), in `dtype`."""
+    X = np.empty((5, points_t.shape[1]), dtype)
     X[:3] = points_t
     x, y, z = points_t
     X[3] = x * x + y * y + z * z
@@ -58,6 +60,11 @@ class Segments:
         ok = dd > _FLOOR
         inv = np.where(ok, 1.0 / np.where(ok, dd, 1.0), 0.0)
         return cls(coeffs, dd[:, None], inv[:, None])
+
+    def astype(self, dtype) -> Segments:
+        """The same segments in `dtype` (float32 halves the passes' memory traffic)."""
+        return Segments(self.coeffs.astype(dtype), self.dd.astype(dtype),
+                        self.inv_dd.astype(dtype))  # fmt: skip
 
     def sq_distances(self, X: np.ndarray) -> np.ndarray:
         """Squared distances (S, N) [m^2] to the points with features X (5, N)."""
