@@ -31,13 +31,14 @@ IK, filter, d_self and the QP), and the effect of the shortcuts on dq against `f
 ours together (`shortcuts_*`) and each alone (`shortcut_effects`: the env gate, the self gate,
 the self margin's pair pruning, the candidates, half as many candidates, float32 networks, the
 float32 filter), as the largest |ddq| and the shares of steps where it exceeds 1e-6 and 1e-4
-rad. Pinned to one core with one BLAS thread; after one replay of `ours` per N with the default
-allocator (`default_allocator`: its latencies, not taken in turn with the others, and its minor
-page faults per step), the real-time setup of `gms_jax.realtime.process` (`keep_memory`: glibc
-keeps what a step frees), under which every variant is timed (`minor_faults_per_step`, each
-variant's last round). Prints one JSON object and writes results/bench_realtime.json, and beside
-it bench_realtime.png (the latency distributions of ours, the exact step and the paper's step
-per N).
+rad. Pinned to one core with one BLAS thread. `default_allocator`: `ours` with glibc's default
+allocator in a fresh process that only loads the bundle and the clouds (`fresh_process`, as the
+robot's controller process), two replays per N: its latencies (not interleaved with the others)
+and its minor page faults per step in the second; then this process is set up as the real-time
+loop (`gms_jax.realtime.process`, `keep_memory`: glibc keeps what a step frees), and every
+variant is timed so (`minor_faults_per_step`, each variant's last round). Prints one JSON object
+and writes results/bench_realtime.json, and beside it bench_realtime.png (the latency
+distributions of ours, the exact step and the paper's step per N).
 """
 
 import os
@@ -113,6 +114,54 @@ def controller_at(rev: str) -> type:
         (package / Path(path).name).write_text(text)
     sys.path.insert(0, str(root))
     return importlib.import_module(f"{name}.realtime").Controller
+
+
+_FRESH = """
+import json, os, sys
+for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ[v] = "1"
+import numpy as np
+from gms_jax.realtime import Controller, configure_process, minor_faults
+bundle, data, core = sys.argv[1], np.load(sys.argv[2]), sys.argv[4]
+options = json.loads(sys.argv[3])
+configure_process(core=None if core == "None" else int(core), keep_memory=False)
+rt = Controller.from_bundle(bundle, **options)
+out = {}
+for n in json.loads(sys.argv[5]):
+    clouds = np.split(data[f"points_{n}"], data[f"offsets_{n}"])
+    lat = []
+    for r in range(2):
+        rt.reset()
+        start = minor_faults()
+        for q, pose, cloud in zip(data["q"], data["poses"], clouds):
+            lat.append(rt.step(q, cloud, pose)[1].latency_s * 1e6)
+    out[n] = {"latency_us": lat, "faults_per_step": (minor_faults() - start) / len(clouds)}
+print(json.dumps(out))
+"""
+
+
+def fresh_process(bundle: Path, options: dict, states, clouds_n: dict, core) -> dict:
+    """`ours` with glibc's default allocator in a fresh process that only loads the bundle
+    and the clouds (as the robot's controller process; numpy only), two replays per N: the
+    latencies of both and the minor page faults per step of the second. (In this process
+    JAX's large blocks, once freed, have already raised glibc's dynamic mmap threshold.)"""
+    import subprocess
+    import sys
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        arrays = {"q": states["q"], "poses": states["poses"]}
+        for n, clouds in clouds_n.items():
+            arrays[f"points_{n}"] = np.concatenate(clouds)
+            arrays[f"offsets_{n}"] = np.cumsum([len(c) for c in clouds])[:-1]
+        path = Path(tmp) / "states.npz"
+        np.savez(path, **arrays)
+        args = [str(bundle), str(path), json.dumps(options), str(core), json.dumps(list(clouds_n))]
+        out = subprocess.run([sys.executable, "-c", _FRESH, *args], capture_output=True, text=True,
+                             check=True)  # fmt: skip
+    return {int(n): stats(np.asarray(r["latency_us"]))
+            | {"minor_faults_per_step": r["faults_per_step"]}
+            for n, r in json.loads(out.stdout).items()}  # fmt: skip
 
 
 def replay(rt: Controller, states, clouds):
@@ -257,10 +306,7 @@ def main():
     clouds_n = {n: clouds_for(ours, states, n, args.seed) for n in args.points}
     gc.collect()
     gc.freeze()  # as the real-time loop: the collector never scans JAX's objects mid-step
-    default_allocator = {}
-    for n, clouds in clouds_n.items():
-        lat, *_, faults = replay(ours, states, clouds)
-        default_allocator[n] = stats(lat) | {"minor_faults_per_step": faults}
+    default_allocator = fresh_process(args.bundle, mine, states, clouds_n, pinned.core)
     setup = configure_process(core=None, keep_memory=True)
     result["process"] = setup.to_dict() | {"core": pinned.core}
     for n, clouds in clouds_n.items():
