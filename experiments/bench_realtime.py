@@ -31,14 +31,15 @@ IK, filter, d_self and the QP), and the effect of the shortcuts on dq against `f
 ours together (`shortcuts_*`) and each alone (`shortcut_effects`: the env gate, the self gate,
 the self margin's pair pruning, the candidates, half as many candidates, float32 networks, the
 float32 filter), as the largest |ddq| and the shares of steps where it exceeds 1e-6 and 1e-4
-rad. Pinned to one core with one BLAS thread. `default_allocator`: `ours` with glibc's default
-allocator in a fresh process that only loads the bundle and the clouds (`fresh_process`, as the
-robot's controller process), two replays per N: its latencies (not interleaved with the others)
-and its minor page faults per step in the second; then this process is set up as the real-time
-loop (`gms_jax.realtime.process`, `keep_memory`: glibc keeps what a step frees), and every
-variant is timed so (`minor_faults_per_step`, each variant's last round). Prints one JSON object
-and writes results/bench_realtime.json, and beside it bench_realtime.png (the latency
-distributions of ours, the exact step and the paper's step per N).
+rad. Pinned to one core with one BLAS thread. `alone`: `ours` by itself in fresh processes that
+only load the bundle and the clouds (`solo_runs`, as the robot's controller process: the other
+variants' steps do not evict its weights from the caches between its steps), with glibc's
+default allocator and set up as the real-time loop (`keep_memory`: glibc keeps what a step
+frees, `gms_jax.realtime.process`), taken in turn twice, with their minor page faults per step;
+this process is then set up so, and every variant is timed so (`minor_faults_per_step`, each
+variant's last round). Prints one JSON object and writes results/bench_realtime.json, and beside
+it bench_realtime.png (the latency distributions of ours, the exact step and the paper's step
+per N).
 """
 
 import os
@@ -124,7 +125,7 @@ import numpy as np
 from gms_jax.realtime import Controller, configure_process, minor_faults
 bundle, data, core = sys.argv[1], np.load(sys.argv[2]), sys.argv[4]
 options = json.loads(sys.argv[3])
-configure_process(core=None if core == "None" else int(core), keep_memory=False)
+configure_process(core=None if core == "None" else int(core), keep_memory=sys.argv[6] == "keep")
 rt = Controller.from_bundle(bundle, **options)
 out = {}
 for n in json.loads(sys.argv[5]):
@@ -140,11 +141,13 @@ print(json.dumps(out))
 """
 
 
-def fresh_process(bundle: Path, options: dict, states, clouds_n: dict, core) -> dict:
-    """`ours` with glibc's default allocator in a fresh process that only loads the bundle
-    and the clouds (as the robot's controller process; numpy only), two replays per N: the
-    latencies of both and the minor page faults per step of the second. (In this process
-    JAX's large blocks, once freed, have already raised glibc's dynamic mmap threshold.)"""
+def solo_runs(bundle: Path, options: dict, states, clouds_n: dict, core, runs: int = 2) -> dict:
+    """`ours` alone in fresh processes that only load the bundle and the clouds, as the
+    robot's controller process (numpy only, one core): one with glibc's default allocator
+    and one set up as the real-time loop (`keep_memory`), taken in turn `runs` times, two
+    replays of the states per N each. Per mode and N: the latencies of all replays and the
+    minor page faults per step in the last one. (In this benchmark's own process JAX's
+    large blocks, once freed, have already raised glibc's dynamic mmap threshold.)"""
     import subprocess
     import sys
     import tempfile
@@ -157,11 +160,18 @@ def fresh_process(bundle: Path, options: dict, states, clouds_n: dict, core) -> 
         path = Path(tmp) / "states.npz"
         np.savez(path, **arrays)
         args = [str(bundle), str(path), json.dumps(options), str(core), json.dumps(list(clouds_n))]
-        out = subprocess.run([sys.executable, "-c", _FRESH, *args], capture_output=True, text=True,
-                             check=True)  # fmt: skip
-    return {int(n): stats(np.asarray(r["latency_us"]))
-            | {"minor_faults_per_step": r["faults_per_step"]}
-            for n, r in json.loads(out.stdout).items()}  # fmt: skip
+        out: dict[str, dict] = {"default_allocator": {}, "keep_memory": {}}
+        for _ in range(runs):
+            for mode, flag in (("default_allocator", "default"), ("keep_memory", "keep")):
+                run = subprocess.run([sys.executable, "-c", _FRESH, *args, flag],
+                                     capture_output=True, text=True, check=True)  # fmt: skip
+                for n, r in json.loads(run.stdout).items():
+                    seen = out[mode].setdefault(int(n), {"latency_us": []})
+                    seen["latency_us"] += r["latency_us"]
+                    seen["faults"] = r["faults_per_step"]
+    return {mode: {n: stats(np.asarray(r["latency_us"])) | {"minor_faults_per_step": r["faults"]}
+                   for n, r in by_n.items()}
+            for mode, by_n in out.items()}  # fmt: skip
 
 
 def replay(rt: Controller, states, clouds):
@@ -306,7 +316,7 @@ def main():
     clouds_n = {n: clouds_for(ours, states, n, args.seed) for n in args.points}
     gc.collect()
     gc.freeze()  # as the real-time loop: the collector never scans JAX's objects mid-step
-    default_allocator = fresh_process(args.bundle, mine, states, clouds_n, pinned.core)
+    solo = solo_runs(args.bundle, mine, states, clouds_n, pinned.core)
     setup = configure_process(core=None, keep_memory=True)
     result["process"] = setup.to_dict() | {"core": pinned.core}
     for n, clouds in clouds_n.items():
@@ -341,7 +351,7 @@ def main():
                                                 / np.percentile(lat, 50)),
             "stages_mean_us": stages,
             "minor_faults_per_step": {"ours": faults, **{k: r[4] for k, r in runs.items()}},
-            "default_allocator": default_allocator[n],
+            "alone": {mode: by_n[n] for mode, by_n in solo.items()},
             "obstacle_near": vicinity,
             "stages_mean_us_slsqp_paper": runs["slsqp_paper"][2],
             **({"stages_mean_us_versus": runs["versus"][2]} if "versus" in runs else {}),
