@@ -6,5 +6,9 @@ duration_s: 18.0
 candidates: bundle
 points_per_obstacle: 128
 seed: 0
-rerun: true
+rerun: false
 progress: false
+process:
+  core: null
+  keep_memory: true
+  lock_memory: false

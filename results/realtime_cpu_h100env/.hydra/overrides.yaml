@@ -1,0 +1,2 @@
+- rerun=false
+- progress=false
