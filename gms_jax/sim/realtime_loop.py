@@ -26,7 +26,7 @@ import numpy as np
 
 from gms_jax import constants as C
 from gms_jax.perception.cloud import sample_obstacle_cloud
-from gms_jax.provenance import atomic_write_text
+from gms_jax.provenance import atomic_write_text, cpu_name, git_revision
 from gms_jax.sim.metrics import trajectory_metrics
 from gms_jax.sim.scenario import Scenario, obstacles_at, targets_at
 from gms_jax.sim.scene import SimConfig, make_scene
@@ -191,7 +191,8 @@ def run_rates(bundle: Path, rates, duration_s: float, candidates, points_per_obs
 
     robot = load_dual_arm()
     scenario = paper_scenario(robot, duration_s=duration_s)
-    summary = {"bundle": str(bundle), "duration_s": duration_s, "candidates": candidates,
+    summary = {"bundle": str(bundle), "git_revision": git_revision(), "cpu": cpu_name(),
+               "duration_s": duration_s, "candidates": candidates,
                **({} if process is None else {"process": process}), "rates": {}}  # fmt: skip
     out_dir.mkdir(parents=True, exist_ok=True)
     fig, ax = plt.subplots(figsize=(6, 3.5))
