@@ -1,0 +1,27 @@
+methods:
+- log_barrier_qp
+- cbf_qp
+- dawn_ik
+- collision_ik
+- unfiltered
+n_random: 1000
+seed: 0
+mode: kinematic
+control_dt: 0.025
+physics_dt: 0.005
+duration_s: 18.0
+tracking: interpolated
+barrier: log
+env_rows: 4
+self_rows: 4
+paper_form: true
+opposed_rows: false
+points_per_obstacle: 128
+ik_iters: 5
+distance: exact
+env_checkpoint: null
+self_checkpoint: null
+rerun: false
+chunk: null
+randomized: {}
+settle_s: 2.0
