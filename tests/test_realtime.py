@@ -448,6 +448,16 @@ def test_float32_filter_keeps_the_same_points(bundle, robot):
     assert kept_any > 100
     with pytest.raises(ValueError, match="filter_dtype"):
         Controller.from_bundle(bundle, filter_dtype="float16")
+    # Coinciding anchors up to rounding: a segment with |d|^2 ~ 1e-50 m^2 overflows 1 / |d|^2 in
+    # float32; it must count as a point there (finite, the float64 distances), not give NaN.
+    from gms_jax.realtime.geometry import Segments, point_features
+
+    a = np.array([[0.1, 0.2, 0.3], [0.0, 0.0, 0.5]])
+    seg = Segments.of(a, a + np.array([[1e-25, 0.0, 0.0], [0.0, 0.1, 0.0]]))
+    X = point_features(np.random.default_rng(0).normal(size=(3, 50)))
+    with np.errstate(all="raise"):
+        sq32 = seg.astype(np.float32).sq_distances(X.astype(np.float32))
+    np.testing.assert_allclose(sq32, seg.sq_distances(X), rtol=1e-5, atol=1e-6)
 
 
 def test_env_gate_skips_far_links(bundle, robot):

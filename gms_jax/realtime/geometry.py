@@ -62,9 +62,14 @@ class Segments:
         return cls(coeffs, dd[:, None], inv[:, None])
 
     def astype(self, dtype) -> Segments:
-        """The same segments in `dtype` (float32 halves the passes' memory traffic)."""
+        """The same segments in `dtype` (float32 halves the passes' memory traffic). A segment
+        too short for 1 / |d|^2 in `dtype` (|d|^2 at most the square root of its smallest
+        normal number: ~1e-19 m^2 in float32) counts as zero-length there (t = 0), off by at
+        most its length (~3e-10 m)."""
+        ok = self.dd > np.sqrt(np.finfo(dtype).tiny)
+        inv = np.where(ok, self.inv_dd, 0.0)
         return Segments(self.coeffs.astype(dtype), self.dd.astype(dtype),
-                        self.inv_dd.astype(dtype))  # fmt: skip
+                        inv.astype(dtype))  # fmt: skip
 
     def sq_distances(self, X: np.ndarray) -> np.ndarray:
         """Squared distances (S, N) [m^2] to the points with features X (5, N)."""
