@@ -10,7 +10,8 @@ The usual recipe for a real-time process on Linux:
   step's temporaries fault their pages in again (a minor fault costs microseconds on a VM).
   mallopt(M_MMAP_MAX, 0) serves every block from the heap and mallopt(M_TRIM_THRESHOLD, -1)
   never trims it: after the first steps no step faults (bench_realtime.py counts the faults
-  per step: at 10,000 points ~270 a step by default, none so);
+  per step; by default how many depends on what the process allocated before: 150-300 a step
+  at 10,000 points in one that had replayed smaller clouds first, ~0 in others; none so);
 - `lock_memory`: mlockall(MCL_CURRENT | MCL_FUTURE), so that no page of the process is paged
   out (needs CAP_IPC_LOCK or a large enough RLIMIT_MEMLOCK; refused otherwise, said in the
   notes, never raised).
