@@ -1,2 +1,0 @@
-- rerun=false
-- progress=false
