@@ -118,25 +118,19 @@ def controller_at(rev: str) -> type:
 
 
 _FRESH = """
-import json, os, sys
-for v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
-    os.environ[v] = "1"
-import numpy as np
-from gms_jax.realtime import Controller, configure_process, minor_faults
-bundle, data, core = sys.argv[1], np.load(sys.argv[2]), sys.argv[4]
-options = json.loads(sys.argv[3])
-configure_process(core=None if core == "None" else int(core), keep_memory=sys.argv[6] == "keep")
+import json, sys
+sys.path.insert(0, sys.argv[1])
+from bench_realtime import Controller, configure_process, np, replay  # one BLAS thread
+bundle, data, core = sys.argv[2], np.load(sys.argv[3]), sys.argv[5]
+options = json.loads(sys.argv[4])
+configure_process(core=None if core == "None" else int(core), keep_memory=sys.argv[7] == "keep")
 rt = Controller.from_bundle(bundle, **options)
+states = {"q": data["q"], "poses": data["poses"]}
 out = {}
-for n in json.loads(sys.argv[5]):
+for n in json.loads(sys.argv[6]):
     clouds = np.split(data[f"points_{n}"], data[f"offsets_{n}"])
-    lat = []
-    for r in range(2):
-        rt.reset()
-        start = minor_faults()
-        for q, pose, cloud in zip(data["q"], data["poses"], clouds):
-            lat.append(rt.step(q, cloud, pose)[1].latency_s * 1e6)
-    out[n] = {"latency_us": lat, "faults_per_step": (minor_faults() - start) / len(clouds)}
+    first, second = replay(rt, states, clouds), replay(rt, states, clouds)
+    out[n] = {"latency_us": [*first[0], *second[0]], "faults_per_step": second[4]}
 print(json.dumps(out))
 """
 
@@ -159,7 +153,9 @@ def solo_runs(bundle: Path, options: dict, states, clouds_n: dict, core, runs: i
             arrays[f"offsets_{n}"] = np.cumsum([len(c) for c in clouds])[:-1]
         path = Path(tmp) / "states.npz"
         np.savez(path, **arrays)
-        args = [str(bundle), str(path), json.dumps(options), str(core), json.dumps(list(clouds_n))]
+        here = str(Path(__file__).resolve().parent)
+        args = [here, str(bundle), str(path), json.dumps(options), str(core),
+                json.dumps(list(clouds_n))]  # fmt: skip
         out: dict[str, dict] = {"default_allocator": {}, "keep_memory": {}}
         for _ in range(runs):
             for mode, flag in (("default_allocator", "default"), ("keep_memory", "keep")):
