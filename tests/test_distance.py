@@ -307,6 +307,45 @@ def _obs_for(robot):
                        points=jnp.zeros((4, 3), robot.dtype), mask=jnp.zeros(4, bool))  # fmt: skip
 
 
+def test_sampled_pairs_are_the_nearest_and_a_fair_draw_of_the_rest(robot32):
+    """Pair sampling (train.pairs_nearest / pairs_random): the nearest pairs by label, then
+    others without repeats; a pairwise network's `pairs` outputs are its all-pairs outputs at
+    those indices; averaged over draws, the sampled pair term is the all-pairs one."""
+    from gms_jax.distance.kinematic import KinematicChain
+    from gms_jax.distance.train import _weights, make_loss, sample_pairs
+
+    cfg = NetConfig(kind="self", hidden=(16, 16), features="kinematic", pair_heads=True,
+                    pairwise=True)  # fmt: skip
+    net = make_net(cfg, robot32.q_min, robot32.q_max, KinematicChain.from_robot(robot32))
+    params = net.init(jax.random.PRNGKey(1), jnp.zeros(14))
+    batch = self_batch(jax.random.PRNGKey(2), robot32, 8)
+    labels = np.asarray(batch.pairs)
+    idx, scale = sample_pairs(jax.random.PRNGKey(3), batch.pairs, 4, 6)
+    idx = np.asarray(idx)
+    assert idx.shape == (8, 10)
+    np.testing.assert_allclose(scale, [1.0] * 4 + [140 / 6] * 6, rtol=1e-6)
+    for row, lab in zip(idx, labels, strict=True):
+        assert len(set(row.tolist())) == 10  # no pair twice
+        np.testing.assert_array_equal(np.sort(lab[row[:4]]), np.sort(lab)[:4])
+    full = np.asarray(net.apply(params, batch.q))
+    part = np.asarray(net.apply(params, batch.q, pairs=jnp.asarray(idx)))
+    np.testing.assert_allclose(part, np.take_along_axis(full, idx, -1), rtol=1e-6, atol=1e-7)
+    cfg = TrainConfig()
+    w = np.asarray(_weights(batch.pairs, cfg))
+    pair_term = np.mean(w * np.abs(full - labels))
+    draws = []
+    for k in range(400):
+        i, sc = sample_pairs(jax.random.PRNGKey(k), batch.pairs, 4, 6)
+        i = np.asarray(i)
+        lab, pr = np.take_along_axis(labels, i, -1), np.take_along_axis(full, i, -1)
+        draws.append(np.sum(np.asarray(sc) * np.asarray(_weights(lab, cfg)) * np.abs(pr - lab))
+                     / labels.size)  # fmt: skip
+    assert abs(np.mean(draws) - pair_term) < 4 * np.std(draws) / np.sqrt(len(draws))
+    assert np.std(draws) > 0  # the draws differ
+    sampled = make_loss(net, "self", robot32, TrainConfig(pairs_nearest=4, pairs_random=6))
+    assert np.isfinite(float(sampled(params, batch, jax.random.PRNGKey(4))))
+
+
 def test_bad_configs_name_the_field():
     with pytest.raises(ValueError, match=r"net\.kind"):
         NetConfig(kind="both")
@@ -329,6 +368,18 @@ def test_bad_configs_name_the_field():
     with pytest.raises(ValueError, match=r"train\.nearest_weight"):  # no pairs to weigh
         make_loss(make_net(NetConfig(kind="self"), jnp.zeros(14), jnp.ones(14)), "self", None,
                   TrainConfig(nearest_weight=1.0))  # fmt: skip
+    with pytest.raises(ValueError, match=r"train\.pairs_nearest"):
+        TrainConfig(pairs_nearest=100, pairs_random=50)
+    with pytest.raises(ValueError, match=r"train\.pairs_nearest"):
+        TrainConfig(pairs_random=8)
+    with pytest.raises(ValueError, match=r"train\.grad_weight"):
+        TrainConfig(pairs_nearest=8, grad_weight=1.0)
+    with pytest.raises(ValueError, match=r"not pairwise"):
+        make_loss(make_net(NetConfig(kind="self"), jnp.zeros(14), jnp.ones(14)), "self", None,
+                  TrainConfig(pairs_nearest=8))  # fmt: skip
+    with pytest.raises(ValueError, match=r"pairwise"):
+        net = make_net(NetConfig(kind="self"), jnp.zeros(14), jnp.ones(14))
+        net.init(jax.random.PRNGKey(0), jnp.zeros(14), pairs=jnp.zeros(3, int))
 
 
 def test_time_budget_fits_the_plan():

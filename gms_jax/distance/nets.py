@@ -173,12 +173,19 @@ class DistanceMLP(nn.Module):
 
     @nn.compact
     def __call__(
-        self, q: jax.Array, point: jax.Array | None = None, per_capsule: bool = False
+        self,
+        q: jax.Array,
+        point: jax.Array | None = None,
+        per_capsule: bool = False,
+        pairs: jax.Array | None = None,
     ) -> jax.Array:
         """q (..., n_joints) [rad], point (..., 3) [m] for `env` -> (..., n_outputs) [m], or
-        with `per_capsule` (a `capsule_heads` network) the heads (..., 12) [m]."""
+        with `per_capsule` (a `capsule_heads` network) the heads (..., 12) [m]; a `pairwise`
+        network with `pairs` (..., m) (int, pair indices) only those pairs' outputs (..., m)."""
         if per_capsule and not self.cfg.capsule_heads:
             raise ValueError("per_capsule needs a network with net.capsule_heads")
+        if pairs is not None and not self.cfg.pairwise:
+            raise ValueError("pairs selects outputs of a net.pairwise network")
         lo = jnp.asarray(self.q_lo, q.dtype)
         hi = jnp.asarray(self.q_hi, q.dtype)
         x = joint_features(q, lo, hi, self.cfg.features)
@@ -199,6 +206,8 @@ class DistanceMLP(nn.Module):
         elif self.cfg.pairwise:
             assert chain is not None  # kinematic features (NetConfig checks)
             x = pair_inputs(self_features(chain, q))  # (..., 144, 4)
+            if pairs is not None:
+                x = jnp.take_along_axis(x, pairs[..., None], axis=-2)  # (..., m, 4)
         elif chain is not None:
             x = jnp.concatenate([x, self_features(chain, q)], axis=-1)
         act = ACTIVATIONS[self.cfg.activation]
@@ -209,7 +218,7 @@ class DistanceMLP(nn.Module):
             width, *rest = self.cfg.hidden
             embed = self.param("pair_embedding", nn.initializers.normal(PAIR_EMBED_STD),
                                (C.N_CAPSULES**2, width), x.dtype)  # fmt: skip
-            x = act(dense(width)(x) + embed)
+            x = act(dense(width)(x) + (embed if pairs is None else embed[pairs]))
             for width in rest:
                 x = act(dense(width)(x))
             return dense(1)(x)[..., 0]

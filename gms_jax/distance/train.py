@@ -8,7 +8,10 @@ on the pairs within nearest_margin of the sample's minimum); optionally + grad_w
 error of the directional derivative along a random joint direction v (one JVP of the network
 and one of the exact geometry per sample: gradient matching at the cost of a forward pass;
 env: each link's derivative, self: the minimum's, or with pair heads every pair's, weighted as
-their values).
+their values). A pairwise self network can train each sample on a subset of its 144 pairs
+(`pairs_nearest` nearest by label plus `pairs_random` drawn from the rest, the latter weighted
+by (144 - pairs_nearest) / pairs_random so that the loss is the all-pairs loss in expectation):
+the network's work per sample falls by 144 / (pairs_nearest + pairs_random).
 Schedule: linear warm-up then cosine decay from lr to lr_end (Adam), over `steps` or over what
 fits `time_budget_s`. The random stream of step k is fold_in(seed, k) (with `data_reuse` > 1,
 its pick from the pool of fold_in(fold_in(seed, POOL_STREAM), k // refresh)), so a resumed run
@@ -55,6 +58,10 @@ class TrainConfig:
         nearest_weight, nearest_margin: self network with pair heads: extra loss weight on the
             pairs within nearest_margin [m] of the configuration's minimum (the heads that
             decide d_self and its gradient; 0: off).
+        pairs_nearest, pairs_random: pairwise self network: per sample, the loss on its
+            pairs_nearest pairs of smallest label (the exact minimum's among them; the minimum
+            term over these) and pairs_random others at random (module docstring); 0, 0: all
+            144 pairs.
         eval_every, checkpoint_every: in steps.
         val_size: validation configurations (env) or samples (self), fixed from seed + 1.
         seed: data and initialisation seed.
@@ -80,6 +87,8 @@ class TrainConfig:
     grad_weight: float = 0.0
     nearest_weight: float = 0.0
     nearest_margin: float = 0.02
+    pairs_nearest: int = 0
+    pairs_random: int = 0
     eval_every: int = 250
     checkpoint_every: int = 1000
     val_size: int = 16
@@ -106,6 +115,16 @@ class TrainConfig:
                self.nearest_margin) < 0 or self.band <= 0:  # fmt: skip
             raise ValueError("train.warmup, band_weight, grad_weight, nearest_weight, "
                              "nearest_margin must be >= 0 and band > 0")  # fmt: skip
+        n_pairs = C.N_CAPSULES**2
+        if self.pairs_nearest or self.pairs_random:
+            if not (1 <= self.pairs_nearest and 0 <= self.pairs_random
+                    and self.pairs_nearest + self.pairs_random <= n_pairs):  # fmt: skip
+                raise ValueError(f"train.pairs_nearest >= 1 and pairs_random >= 0 with their sum "
+                                 f"<= {n_pairs} (or both 0: every pair), got "
+                                 f"{self.pairs_nearest}, {self.pairs_random}")  # fmt: skip
+            if self.grad_weight > 0:
+                raise ValueError("train.grad_weight runs on every pair: set pairs_nearest and "
+                                 "pairs_random to 0")  # fmt: skip
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -158,6 +177,11 @@ def make_loss(net, kind: str, robot: DualArm, cfg: TrainConfig):
         raise ValueError(f"train.nearest_weight weighs the self network's capsule pairs; this "
                          f"{kind} network has none (pair_heads: {net.cfg.pair_heads})")  # fmt: skip
 
+    sampled = bool(cfg.pairs_nearest)
+    if sampled and not (kind == "self" and net.cfg.pairwise):
+        raise ValueError(f"train.pairs_nearest / pairs_random sample a pairwise self network's "
+                         f"pairs; this {kind} network is not pairwise")  # fmt: skip
+
     def loss(params, batch, key):
         if kind == "env" and net.cfg.capsule_heads:
             pred = net.apply(params, batch.q[:, None, :], batch.points, per_capsule=True)
@@ -165,6 +189,11 @@ def make_loss(net, kind: str, robot: DualArm, cfg: TrainConfig):
         elif kind == "env":
             pred = net.apply(params, batch.q[:, None, :], batch.points)  # (B, P, 9)
             label = batch.labels
+        elif sampled:
+            pairs, scale = sample_pairs(jax.random.fold_in(key, 1), batch.pairs,
+                                        cfg.pairs_nearest, cfg.pairs_random)  # fmt: skip
+            pred = net.apply(params, batch.q, pairs=pairs)  # (B, m)
+            label = jnp.take_along_axis(batch.pairs, pairs, axis=-1)
         elif net.cfg.pair_heads:
             pred, label = net.apply(params, batch.q), batch.pairs  # (B, 144)
         else:
@@ -172,7 +201,10 @@ def make_loss(net, kind: str, robot: DualArm, cfg: TrainConfig):
         w = _weights(label, cfg)
         if cfg.nearest_weight > 0:  # pair heads (checked above)
             w = w + cfg.nearest_weight * (label < batch.d[:, None] + cfg.nearest_margin)
-        value = jnp.mean(w * jnp.abs(pred - label))
+        if sampled:  # the all-pairs mean, in expectation
+            value = jnp.sum(scale * w * jnp.abs(pred - label)) / (label.shape[0] * C.N_CAPSULES**2)
+        else:
+            value = jnp.mean(w * jnp.abs(pred - label))
         if kind == "self":
             w = _weights(batch.d, cfg)  # the minimum's weights (and the gradient term's)
             if net.cfg.pair_heads:
@@ -199,6 +231,23 @@ def make_loss(net, kind: str, robot: DualArm, cfg: TrainConfig):
         return value
 
     return loss
+
+
+def sample_pairs(key, labels, nearest: int, random: int):
+    """Per sample, the pair indices (B, nearest + random) a sampled step trains on: the
+    `nearest` pairs of smallest label (B, 144), then `random` of the others drawn uniformly
+    without replacement; and their loss scale (nearest + random,): 1 for the nearest,
+    (144 - nearest) / random for the drawn (each stands for that many)."""
+    n = labels.shape[-1]
+    _, near = jax.lax.top_k(-labels, nearest)
+    idx = near
+    if random:
+        rows = jnp.arange(labels.shape[0])[:, None]
+        taken = jnp.zeros(labels.shape, bool).at[rows, near].set(True)
+        score = jnp.where(taken, -1.0, jax.random.uniform(key, labels.shape))
+        idx = jnp.concatenate([near, jax.lax.top_k(score, random)[1]], axis=-1)
+    scale = jnp.concatenate([jnp.ones(nearest), jnp.full(random, (n - nearest) / max(random, 1))])
+    return idx, scale.astype(labels.dtype)
 
 
 def _validation_fn(net, kind: str, cfg: TrainConfig):
