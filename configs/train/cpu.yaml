@@ -24,6 +24,11 @@ train:
   # mm, band cosine 0.890 / 0.877 vs 0.875 / 0.856, false-safe 0.031 / 0.024 vs 0.071 / 0.165 %
   # (4,096: no better; results/self_nearest_weight_pairwise_cpu.json). On the one MLP 64 beside
   # 0 (results/self_nearest_weight_cpu.json): 15.08 vs 16.01 mm.
-  self: {steps: 3000, batch: 256, lr: 3.0e-3, eval_every: 250, checkpoint_every: 1000, val_size: 2048,
-         grad_weight: 0.0, data_reuse: 4, nearest_weight: 1024.0}
+  # pairs_nearest / pairs_random: each sample's loss on its 16 nearest pairs and 16 of the other
+  # 128 (weighted 8): 3,000 steps in 54 s (5.61 mm, band cosine 0.891, false-safe 0.031 %), all
+  # 144 pairs ~250 s for the same figures (5.59 mm, 0.890, 0.031 %); so 6,000 steps in 109 s:
+  # 4.57 mm, 0.909, 0.016 % (results/self_pairs_sampled_cpu.json)
+  self: {steps: 6000, batch: 256, lr: 3.0e-3, eval_every: 250, checkpoint_every: 1000, val_size: 2048,
+         grad_weight: 0.0, data_reuse: 4, nearest_weight: 1024.0,
+         pairs_nearest: 16, pairs_random: 16}
 eval_size: {env: 48, self: 20000}

@@ -8,11 +8,11 @@
 # command line still win).
 arch:
   env: {hidden: [256, 256, 256, 256], capsule_heads: true}
-  # self: pairwise (one MLP shared by the capsule pairs, 3 x 128) with nearest_weight 1,024 (below),
-  # on one NVIDIA H100 for 440 s beside the env run: 2.60 mm, band cosine 0.930, false-safe 0
-  # (results/networks/h100_shared_440/self), against the 4 x 256 one MLP's 4.36 mm, 0.888,
-  # 0.008 % in 591 s (results/networks/h100_kinematic/self); on the CPU too (5.44 vs 15.08 mm,
-  # results/self_pairwise_cpu.json)
+  # self: pairwise (one MLP shared by the capsule pairs, 3 x 128) with nearest_weight 1,024 and
+  # 16 + 16 sampled pairs per sample (below), alone on one NVIDIA H100 for 485 s: 230,035 steps,
+  # 0.44 mm, band cosine 0.987, false-safe 0 (results/networks/h100_self_sampled/self), against
+  # every pair's 30,944 steps, 1.57 mm, 0.960 (results/networks/h100_self_alone/self) and the
+  # 4 x 256 one MLP's 4.36 mm, 0.888 in 591 s (results/networks/h100_kinematic/self)
   self: {hidden: [128, 128, 128], pairwise: true}
 net:
   hidden: ${arch.${net.kind}.hidden}
@@ -31,5 +31,8 @@ train:
   self: {steps: 1000000, batch: 8192, lr: 2.0e-3, warmup: 500, eval_every: 2000,
          checkpoint_every: 10000, val_size: 20000, time_budget_s: 520,
          grad_weight: 0.0, data_reuse: 4,
-         nearest_weight: 1024.0}  # as the CPU profile (configs/train/cpu.yaml)
+         nearest_weight: 1024.0,  # as the CPU profile (configs/train/cpu.yaml)
+         # each sample's 16 nearest pairs and 16 of the other 128 at random (weighted 8): 7.4x
+         # the steps of all 144 in the same 485 s on one H100 (docs/results.md)
+         pairs_nearest: 16, pairs_random: 16}
 eval_size: {env: 256, self: 100000}

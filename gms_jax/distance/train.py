@@ -180,7 +180,8 @@ def make_loss(net, kind: str, robot: DualArm, cfg: TrainConfig):
     sampled = bool(cfg.pairs_nearest)
     if sampled and not (kind == "self" and net.cfg.pairwise):
         raise ValueError(f"train.pairs_nearest / pairs_random sample a pairwise self network's "
-                         f"pairs; this {kind} network is not pairwise")  # fmt: skip
+                         f"pairs; this {kind} network is not pairwise (set "
+                         f"train.{kind}.pairs_nearest=0 train.{kind}.pairs_random=0)")  # fmt: skip
 
     def loss(params, batch, key):
         if kind == "env" and net.cfg.capsule_heads:
