@@ -1,0 +1,23 @@
+methods:
+- log_barrier_qp
+n_random: 256
+seed: 0
+mode: kinematic
+control_dt: 0.025
+physics_dt: 0.005
+duration_s: 18.0
+tracking: interpolated
+barrier: log
+env_rows: 4
+self_rows: 4
+paper_form: false
+opposed_rows: false
+points_per_obstacle: 128
+ik_iters: 5
+distance: both
+env_checkpoint: results/networks/h100_env_alone/env
+self_checkpoint: results/networks/h100_self_sampled/self
+rerun: false
+chunk: null
+randomized: {}
+settle_s: 2.0
