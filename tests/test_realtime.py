@@ -16,9 +16,9 @@ import pytest
 from gms_jax import constants as C
 from gms_jax.control import Controller as JaxController
 from gms_jax.control import Observation, QPParams
-from gms_jax.distance import LearnedDistance, NetConfig, make_net, save_checkpoint
+from gms_jax.distance import LearnedDistance, NetConfig, make_net
 from gms_jax.distance.kinematic import KinematicChain
-from gms_jax.export import ExportConfig, export_bundle
+from gms_jax.export import ExportConfig
 from gms_jax.perception.cloud import remove_robot_points, vicinity_mask
 from gms_jax.realtime import (
     DEADLINE_MISSED,
@@ -33,72 +33,6 @@ from gms_jax.robot import geometry_hash, jacobian, rotation_error, tcp_pose
 from gms_jax.robot.ik import ik_dls
 
 N_POINTS = 128
-
-
-def _checkpoint(path, robot, kind, hidden, activation, seed, features="sincos", pairwise=False):
-    # The kinematic env network has capsule heads (each link the minimum of two heads).
-    cfg = NetConfig(kind=kind, hidden=hidden, activation=activation, pair_heads=kind == "self",
-                    features=features, pairwise=pairwise,
-                    capsule_heads=kind == "env" and features == "kinematic")  # fmt: skip
-    lo, hi = np.asarray(robot.q_min), np.asarray(robot.q_max)
-    net = make_net(cfg, lo[:7] if kind == "env" else lo, hi[:7] if kind == "env" else hi,
-                   KinematicChain.from_robot(robot))  # fmt: skip
-    q = jnp.zeros(cfg.n_joints, jnp.float32)
-    params = net.init(
-        jax.random.PRNGKey(seed), q, jnp.zeros(3, jnp.float32) if kind == "env" else None
-    )
-    # Outputs of 0.3 m +- a few cm, as a trained network's near the robot (raw, the minimum
-    # over many outputs is < 0: every row infeasible), so the parity states mix free, binding
-    # and infeasible rows.
-    last = params["params"][f"Dense_{len(hidden)}"]
-    last["kernel"], last["bias"] = 0.25 * last["kernel"], last["bias"] + 0.3
-    save_checkpoint(path, net, params, geometry_hash=geometry_hash(robot))
-    return path
-
-
-def _networks(root, robot, features, seed):
-    env = _checkpoint(root / "env", robot, "env", (32, 32), "silu", seed, features)
-    self_ = _checkpoint(root / "self", robot, "self", (32, 32), "silu", seed + 1, features)
-    # An evaluation beside the env checkpoint: the export's `auto` gate is 0.2 m + its max error.
-    (env / "eval.json").write_text(json.dumps({"metrics": {"max_abs_error": 0.1}}))
-    return env, self_
-
-
-def _export(tmp_path_factory, name, checkpoints):
-    out = tmp_path_factory.mktemp(name) / "b"
-    export_bundle(out, *checkpoints, QPParams.create(), ExportConfig())
-    return out
-
-
-@pytest.fixture(scope="session")
-def checkpoints(tmp_path_factory, robot):
-    return _networks(tmp_path_factory.mktemp("ckpt"), robot, "sincos", 1)
-
-
-@pytest.fixture(scope="session")
-def bundle(tmp_path_factory, checkpoints):
-    return _export(tmp_path_factory, "bundle", checkpoints)
-
-
-@pytest.fixture(scope="session")
-def kin_checkpoints(tmp_path_factory, robot):
-    """Both networks with `features="kinematic"` (forward kinematics inside the network)."""
-    return _networks(tmp_path_factory.mktemp("kin"), robot, "kinematic", 3)
-
-
-@pytest.fixture(scope="session")
-def kin_bundle(tmp_path_factory, kin_checkpoints):
-    return _export(tmp_path_factory, "kin_bundle", kin_checkpoints)
-
-
-@pytest.fixture(scope="session")
-def pairwise_bundle(tmp_path_factory, kin_checkpoints, robot):
-    """The kinematic env network and a pairwise self network with an evaluation beside it
-    (max error 0.02 m: the export's `auto` self margin)."""
-    root = tmp_path_factory.mktemp("pairwise")
-    self_ = _checkpoint(root / "self", robot, "self", (16, 16), "silu", 4, "kinematic", True)
-    (self_ / "eval.json").write_text(json.dumps({"metrics": {"max_abs_error": 0.01999}}))
-    return _export(tmp_path_factory, "pairwise_bundle", (kin_checkpoints[0], self_))
 
 
 BUNDLES = pytest.mark.parametrize("kind", ["sincos", "kinematic"])

@@ -1,0 +1,33 @@
+"""The real-time controller's C kernels, built with the package (setup.py; plain C11 against
+Python.h, arrays through the buffer protocol: `common.h`).
+
+Each kernel is an optional extension module: `None` here where it was not built (e.g. the
+source tree on a machine that only sets PYTHONPATH), and the controller then takes the numpy
+path of the same stage (`Controller(kernels="numpy")` forces it). The numpy modules of
+gms_jax.realtime stay the reference the kernels are tested against (tests/test_native.py).
+"""
+
+from __future__ import annotations
+
+import importlib
+from types import ModuleType
+
+
+def _load(name: str) -> ModuleType | None:
+    try:
+        return importlib.import_module(f"gms_jax.realtime.native._{name}")
+    except ImportError:
+        return None
+
+
+qp = _load("qp")  # the dual Newton QP (realtime.qp.solve_box_qp)
+kin = _load("kin")  # joint frames and the IK (realtime.kinematics)
+filter = _load("filter")  # noqa: A001  the point filter and the env candidates
+selfdist = _load("selfdist")  # the arm-arm rows of a pairwise self network
+
+KERNELS = {"qp": qp, "kin": kin, "filter": filter, "selfdist": selfdist}
+
+
+def available() -> dict[str, bool]:
+    """Which kernels were built."""
+    return {name: module is not None for name, module in KERNELS.items()}
