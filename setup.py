@@ -4,7 +4,7 @@ pyproject.toml's."""
 
 from setuptools import Extension, setup
 
-KERNELS = ("qp", "kin", "filter", "selfdist")
+KERNELS: tuple[str, ...] = ()  # grows as the kernels land: ("qp", "kin", "filter", "selfdist")
 
 setup(
     ext_modules=[
