@@ -1,10 +1,17 @@
 """The real-time controller's C kernels (gms_jax/realtime/native): plain C11 against Python.h,
 no numpy headers (the arrays come through the buffer protocol). The rest of the build is
-pyproject.toml's."""
+pyproject.toml's.
+
+Flags: -O3 (the loops over points, capsules and hidden units vectorise), -fno-math-errno and
+-fno-trapping-math (the compiler may treat math functions and comparisons as free of side
+effects: if-converted and vectorised; no value changes, and the kernels never enable floating-
+point traps). No -ffast-math (NaN tests must hold) and no -march (the wheel runs on any
+x86-64; envnet.c compiles its hot loops a second time for x86-64-v3 and picks at load)."""
 
 from setuptools import Extension, setup
 
-KERNELS: tuple[str, ...] = ()  # grows as the kernels land: ("qp", "kin", "filter", "selfdist")
+KERNELS = ("qp", "kin", "filter", "selfdist", "envnet")
+FLAGS = ["-O3", "-std=c11", "-fno-math-errno", "-fno-trapping-math", "-Wall", "-Wextra"]
 
 setup(
     ext_modules=[
@@ -12,7 +19,7 @@ setup(
             f"gms_jax.realtime.native._{name}",
             sources=[f"gms_jax/realtime/native/{name}.c"],
             depends=["gms_jax/realtime/native/common.h"],
-            extra_compile_args=["-O3", "-std=c11", "-fno-math-errno", "-Wall"],
+            extra_compile_args=FLAGS,
         )
         for name in KERNELS
     ]

@@ -11,15 +11,18 @@ walls of the room, outside the arms' vicinity). Per N, over the replayed steps:
   of the cloud, on the `candidates` points nearest each, float32 networks; arm-arm rows at or
   above `self_gate` dropped before their backward pass; a pairwise self network only on the
   capsule pairs `self_margin` leaves in reach of a row; dual Newton QP);
+- `ours_numpy`: the same controller with every stage in numpy (`kernels="numpy"`: none of
+  the C kernels of gms_jax/realtime/native), for `speedup_kernels_p50` / `_p99`;
 - `full`: the env network on every filtered point, every link, float64 (the JAX controller);
 - `slsqp_paper`: the paper's step: the env network on every filtered point (float32, as the
   reference's torch networks), the QP's nonlinear rows solved by SciPy SLSQP from dq = 0 with
   maxiter 2 (the reference code), every evaluation running the networks at q + dq;
 - `slsqp_same_points`: SLSQP as above on our points (candidates, gate): the solver alone;
 - `versus_rev` (with `--versus-rev R`): the controller of git revision R (its
-  gms_jax/realtime, imported under another name: `controller_at`) with this bundle as it
-  ships, to time a change of the code against the code before it in one run (with its dq's
-  largest difference from ours, `versus_rev_max_abs_ddq`);
+  gms_jax/realtime, imported under another name: `controller_at`; its C kernels are not built
+  there, so their stages take its numpy code) with this bundle as it ships, to time a change
+  of the code against the code before it in one run (with its dq's largest difference from
+  ours, `versus_rev_max_abs_ddq`);
 - `versus` (with `--versus B`): bundle B's controller as it ships, on the same states and
   clouds, to compare two bundles' networks on this machine in one run;
 latency p50 / p99 / max [us] over `--rounds` replays, the variants interleaved step by step
@@ -55,7 +58,7 @@ from pathlib import Path  # noqa: E402
 import numpy as np  # noqa: E402
 
 from gms_jax.provenance import atomic_write_text, cpu_name, git_revision  # noqa: E402
-from gms_jax.realtime import Controller  # noqa: E402
+from gms_jax.realtime import Controller, native  # noqa: E402
 from gms_jax.realtime.process import configure_process, minor_faults  # noqa: E402
 
 
@@ -110,9 +113,13 @@ def controller_at(rev: str) -> type:
     package = root / name / "realtime"
     package.mkdir(parents=True)
     (root / name / "__init__.py").write_text("")
-    for path in git("ls-tree", "--name-only", rev, "gms_jax/realtime/").split():
+    for path in git("ls-tree", "-r", "--name-only", rev, "gms_jax/realtime/").split():
+        if not path.endswith(".py"):
+            continue  # C sources: the kernels are not built here (native.py's None)
         text = git("show", f"{rev}:{path}").replace("gms_jax.realtime", f"{name}.realtime")
-        (package / Path(path).name).write_text(text)
+        target = package / Path(path).relative_to("gms_jax/realtime")
+        target.parent.mkdir(parents=True, exist_ok=True)
+        target.write_text(text)
     sys.path.insert(0, str(root))
     return importlib.import_module(f"{name}.realtime").Controller
 
@@ -263,6 +270,7 @@ def main():
     exact = every | {"net_dtype": "float64"}  # the JAX controller's step
     ours = Controller.from_bundle(args.bundle, **mine)
     variants = {
+        "ours_numpy": Controller.from_bundle(args.bundle, kernels="numpy", **mine),
         "full": Controller.from_bundle(args.bundle, **exact),
         "slsqp_paper": Controller.from_bundle(args.bundle, net_dtype="float32", **every, **slsqp),
         "slsqp_same_points": Controller.from_bundle(args.bundle, **mine, **slsqp),
@@ -304,6 +312,7 @@ def main():
         "ours": {"candidates": ours.candidates, "env_gate": ours.env_gate,
                  "self_gate": ours.self_gate, "self_margin": ours.self_margin,
                  "net_dtype": str(ours.env_net.dtype), "filter_dtype": str(ours.filter_dtype)},
+        "kernels": native.available(),
         "states": len(pick), "rounds": args.rounds,
         "cloud": "1/4 obstacle surfaces, 1/4 robot surface, 1/2 room",
         "points": {},
@@ -345,11 +354,16 @@ def main():
             "ratio_vs_slsqp": float(p50["slsqp_paper"] / np.percentile(lat, 50)),
             "ratio_vs_slsqp_same_points": float(p50["slsqp_same_points"]
                                                 / np.percentile(lat, 50)),
+            "speedup_kernels_p50": float(p50["ours_numpy"] / np.percentile(lat, 50)),
+            "speedup_kernels_p99": float(np.percentile(runs["ours_numpy"][0], 99)
+                                         / np.percentile(lat, 99)),
+            "kernels_max_abs_ddq": float(np.abs(runs["ours_numpy"][1] - dq).max()),
             "stages_mean_us": stages,
             "minor_faults_per_step": {"ours": faults, **{k: r[4] for k, r in runs.items()}},
             "alone": {mode: by_n[n] for mode, by_n in solo.items()},
             "obstacle_near": vicinity,
             "stages_mean_us_slsqp_paper": runs["slsqp_paper"][2],
+            "stages_mean_us_ours_numpy": runs["ours_numpy"][2],
             **({"stages_mean_us_versus": runs["versus"][2]} if "versus" in runs else {}),
             **by_rev,
             **{f"shortcuts_{k}": v for k, v in together.items()},

@@ -353,11 +353,13 @@ def test_invalid_input_gives_hold(bundle, robot):
 
 
 def test_float32_filter_keeps_the_same_points(bundle, robot):
-    """The float32 filter (the default) against float64 on random states with points placed
-    on the robot's capsules and in the cloud around the hands: the same points kept, their
-    capsule distances within 1e-5 m, and the same dq."""
-    f32 = Controller.from_bundle(bundle, deadline_s=10.0)
-    f64 = Controller.from_bundle(bundle, filter_dtype="float64", deadline_s=10.0)
+    """The numpy float32 filter (its default) against float64, and the kernel's (float64, the
+    direct formula) against both, on random states with points placed on the robot's capsules
+    and in the cloud around the hands: the same points kept, their capsule distances within
+    1e-5 m (1e-12 m for the kernel), and the same dq."""
+    f32 = Controller.from_bundle(bundle, deadline_s=10.0, kernels="numpy")
+    f64 = Controller.from_bundle(bundle, filter_dtype="float64", deadline_s=10.0, kernels="numpy")
+    fc = Controller.from_bundle(bundle, deadline_s=10.0)  # the kernel where built
     assert f32.filter_dtype == np.float32 and f64.filter_dtype == np.float64
     rng = np.random.default_rng(11)
     kept_any = 0
@@ -377,8 +379,12 @@ def test_float32_filter_keeps_the_same_points(bundle, robot):
         np.testing.assert_array_equal(k32, k64)
         np.testing.assert_allclose(d32, d64, rtol=0, atol=1e-5)
         kept_any += k64.shape[0]
-        np.testing.assert_allclose(f32.step(q, cloud, (tp, tr))[0],
-                                   f64.step(q, cloud, (tp, tr))[0], rtol=0, atol=1e-12)  # fmt: skip
+        kc, dc = fc._filter(S, cloud)
+        np.testing.assert_array_equal(kc, k64)
+        np.testing.assert_allclose(dc, d64, rtol=0, atol=1e-12)
+        dq64 = f64.step(q, cloud, (tp, tr))[0]
+        np.testing.assert_allclose(f32.step(q, cloud, (tp, tr))[0], dq64, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(fc.step(q, cloud, (tp, tr))[0], dq64, rtol=0, atol=1e-12)
     assert kept_any > 100
     with pytest.raises(ValueError, match="filter_dtype"):
         Controller.from_bundle(bundle, filter_dtype="float16")
@@ -542,15 +548,19 @@ def test_parity_with_the_jax_controller(request, kind, robot):
              "deadline_s": 10.0}  # fmt: skip
     rt64 = Controller.from_bundle(bundle, net_dtype="float64", **exact)
     rt32 = Controller.from_bundle(bundle, net_dtype="float32", **exact)
-    err64, err32, agree = [], [], []
+    numpy64 = Controller.from_bundle(bundle, net_dtype="float64", kernels="numpy", **exact)
+    err64, err32, agree, kernels = [], [], [], []
     for i, (q, tp, tr, pts) in enumerate(zip(*states, strict=True)):
-        for rt in (rt64, rt32):
+        for rt in (rt64, rt32, numpy64):
             rt.reset()
         dq, info = rt64.step(q, pts, (tp, tr))
         err64.append(np.abs(dq_jax[i] - dq).max())
+        kernels.append(np.abs(numpy64.step(q, pts, (tp, tr))[0] - dq).max())
         err32.append(np.abs(dq_jax[i] - rt32.step(q, pts, (tp, tr))[0]).max())
         agree.append(info.status == status_jax[i])
     assert max(err64) <= 1e-5 and np.median(err64) <= 1e-12, (max(err64), np.median(err64))
+    # the C kernels (where built) and the numpy stages: the same step to rounding
+    assert np.median(kernels) <= 1e-14 and np.mean(np.asarray(kernels) <= 1e-9) >= 0.99
     assert np.mean(np.asarray(err32) <= 1e-5) >= 0.98, sorted(err32)[-10:]
     assert np.mean(agree) >= 0.98, np.mean(agree)
 

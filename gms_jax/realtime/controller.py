@@ -36,7 +36,8 @@ from pathlib import Path
 
 import numpy as np
 
-from gms_jax.realtime import qp
+from gms_jax.constants import PAIR_KEYPOINTS
+from gms_jax.realtime import native, qp
 from gms_jax.realtime.bundle import Bundle, read_bundle
 from gms_jax.realtime.features import KinematicFeatures
 from gms_jax.realtime.geometry import (
@@ -47,6 +48,7 @@ from gms_jax.realtime.geometry import (
     point_features,
 )
 from gms_jax.realtime.kinematics import HAND, ArmChain, damped_pinv_apply, ik_dls, pose_error
+from gms_jax.realtime.mlp import _padded
 
 SOLVED, INFEASIBLE, MAX_ITER, INVALID_INPUT = (
     qp.SOLVED,
@@ -159,10 +161,12 @@ class Controller:
             control period).
         max_age_s: an observation older than this (by its `stamp`) is stale.
         params: override QP parameters (name -> value), e.g. for another control rate.
-        filter_dtype: the point filter's distance arithmetic (robot-point removal, the r_cap
-            test, the exact capsule distances of the env gate and the candidates): `float32`
-            (default: ~1 um of rounding on these distances, and the passes over the cloud
-            ~1.4x faster) or `float64` (the JAX controller's); the kept points stay float64.
+        filter_dtype: the numpy point filter's distance arithmetic (robot-point removal, the
+            r_cap test, the exact capsule distances of the env gate and the candidates):
+            `float32` (default: ~1 um of rounding on these distances, and the passes over the
+            cloud ~1.4x faster) or `float64` (the JAX controller's); the kept points stay
+            float64. The filter's kernel computes in float64 either way (the direct formula,
+            as accurate as the JAX code's and faster than numpy's float32).
         net_dtype: the networks' arithmetic (the rest is float64): `float64` (the JAX
             controller's numbers to ~1e-9 rad) or `float32` (the weights' own precision, ~2x
             faster networks; near a discontinuity, e.g. two links tied for the nearest row, it
@@ -171,6 +175,9 @@ class Controller:
         qp_solver: `dual_newton` (the JAX code's solver) or `slsqp`: SciPy SLSQP from dq = 0
             with `slsqp_maxiter` iterations (the paper: 2) on the nonlinear barrier rows (see
             `_slsqp`), the baseline of bench_realtime.py (imports scipy).
+        kernels: `native` (default): each stage whose C kernel was built (`native.available()`)
+            runs it, the others their numpy code; `numpy`: every stage in numpy (the
+            reference the kernels are tested against).
     """
 
     def __init__(self, bundle: Bundle, *, candidates: int | str | None = "bundle",
@@ -178,8 +185,14 @@ class Controller:
                  self_margin: float | str | None = "bundle", deadline_s: float | None = None,
                  max_age_s: float | None = None, params: dict | None = None,
                  net_dtype: str = "bundle", filter_dtype: str = "float32",
-                 qp_solver: str = "dual_newton", slsqp_maxiter: int = 2):  # fmt: skip
+                 qp_solver: str = "dual_newton", slsqp_maxiter: int = 2,
+                 kernels: str = "native"):  # fmt: skip
         c = bundle.controller
+        if kernels not in ("native", "numpy"):
+            raise ValueError(f"kernels must be native or numpy, got {kernels!r}")
+        self.kernels = {name: (module if kernels == "native" else None)
+                        for name, module in native.KERNELS.items()}  # fmt: skip
+        self._native_qp = self.kernels["qp"] is not None
         self.bundle = bundle
         self.chain = ArmChain.from_arrays(bundle.robot)
         if net_dtype == "bundle":
@@ -241,6 +254,8 @@ class Controller:
         frames = np.asarray(bundle.capsule_frame)
         fa = self.chain.frame_in_joint[:, frames]  # (2, 12, 4, 4)
         self.cap_frame = frames
+        self._cap_frame64 = np.ascontiguousarray(frames, np.int64)
+        self._last_capsules: tuple = (None, None, None)
         self.cap_a = np.einsum("akxy,aky->akx", fa[..., :3, :3], r["capsule_a"]) + fa[..., :3, 3]
         self.cap_b = np.einsum("akxy,aky->akx", fa[..., :3, :3], r["capsule_b"]) + fa[..., :3, 3]
         self.cap_r_flat = r["capsule_radius"].reshape(-1, 1)
@@ -322,12 +337,12 @@ class Controller:
 
         t = clock()
         q_init = q if self._q_cmd is None else self._q_cmd
-        q_de = ik_dls(self.chain, q_init, target_pos, target_rot, **self.ik)
+        q_de = self._ik(q_init, target_pos, target_rot)
         info.q_de = q_de
         stages["ik"] = clock() - t
 
         t = clock()
-        S = self.chain.frames(q)
+        S = self._frames(q)
         kept, d_caps = self._filter(S, pts)
         info.n_kept = kept.shape[0]
         stages["filter"] = clock() - t
@@ -338,9 +353,8 @@ class Controller:
         stages["distance"] = clock() - t
 
         t = clock()
-        _, jac, err = pose_error(self.chain, S, target_pos, target_rot)
         p = self.p
-        dq_task = damped_pinv_apply(jac, float(p["pinv_damping"]), p["task_gain"] * err)
+        dq_task = self._task(S, target_pos, target_rot)
         dq_task = np.minimum(np.maximum(dq_task.reshape(-1), -p["task_clip"]), p["task_clip"])
         h = p["alpha"] + p["beta"] + 2.0 * p["q_diag"]
         g = -p["alpha"] * dq_task + p["beta"] * (q - q_de)
@@ -352,7 +366,7 @@ class Controller:
             sol = self._slsqp(h, g, A, b, lo, hi, on, q, kept, selection)
         else:
             sol = qp.solve_box_qp(h, g, A, b, lo, hi, on, max_iter=self.solver_iters,
-                                  y_init=self._y)  # fmt: skip
+                                  y_init=self._y, native=self._native_qp)  # fmt: skip
         iterations = sol.iterations
         if self.method == "log_barrier_qp" and self.mode == "sqp":
             for _ in range(self.sqp_iters - 1):
@@ -360,7 +374,7 @@ class Controller:
                 A_k, b_k, _ = self._rows(d_k, grad_k)
                 b_k = np.where(on, b_k + A_k @ sol.x, 0.0)
                 sol = qp.solve_box_qp(h, g, A_k, b_k, lo, hi, on, max_iter=self.solver_iters,
-                                      y_init=sol.y)  # fmt: skip
+                                      y_init=sol.y, native=self._native_qp)  # fmt: skip
                 iterations += sol.iterations
         stages["qp"] = clock() - t
         if not (np.isfinite(grad).all() and np.isfinite(dq_task).all()
@@ -375,8 +389,46 @@ class Controller:
 
     # ---- stages ------------------------------------------------------------------------------
 
+    def _frames(self, q):
+        """Joint frames S (2, 9, 4, 4) at q (`ArmChain.frames`)."""
+        if (kin := self.kernels["kin"]) is None:
+            return self.chain.frames(q)
+        S, ch = np.empty((2, 9, 4, 4)), self.chain
+        kin.frames(q, ch._template, ch._cols, ch._cols_turned, ch._q_ref, S)
+        return S
+
+    def _ik(self, q_init, target_pos, target_rot):
+        """q_de (14,): the damped-least-squares IK of the targets from q_init (`ik_dls`)."""
+        if (kin := self.kernels["kin"]) is None:
+            return ik_dls(self.chain, q_init, target_pos, target_rot, **self.ik)
+        q, ch, ik = np.empty(14), self.chain, self.ik
+        kin.ik(q_init, np.ascontiguousarray(target_pos), np.ascontiguousarray(target_rot),
+               ch._template, ch._cols, ch._cols_turned, ch._q_ref, ch.tcp, ch.q_min, ch.q_max,
+               int(ik["iters"]), float(ik["damping"]), float(ik["step_clip"]),
+               float(ik["rot_weight"]), q)  # fmt: skip
+        return q
+
+    def _task(self, S, target_pos, target_rot):
+        """The task term J^+ (task_gain err) (2, 7) at frames S, before its clip."""
+        p = self.p
+        if (kin := self.kernels["kin"]) is None or np.ndim(p["task_gain"]):
+            _, jac, err = pose_error(self.chain, S, target_pos, target_rot)
+            return damped_pinv_apply(jac, float(p["pinv_damping"]), p["task_gain"] * err)
+        dq = np.empty((2, 7))
+        kin.task(S, self.chain.tcp, np.ascontiguousarray(target_pos),
+                 np.ascontiguousarray(target_rot), float(p["pinv_damping"]),
+                 float(p["task_gain"]), dq)  # fmt: skip
+        return dq
+
     def _capsules(self, S):
-        """World capsule endpoints a, b (2, 12, 3) at joint frames S."""
+        """World capsule endpoints a, b (2, 12, 3) at joint frames S (the last S's kept: the
+        filter and the arm-arm rows of a step share them)."""
+        if (kin := self.kernels["kin"]) is not None:
+            if self._last_capsules[0] is not S:
+                a, b = np.empty((2, 12, 3)), np.empty((2, 12, 3))
+                kin.capsules(S, self._cap_frame64, self.cap_a, self.cap_b, a, b)
+                self._last_capsules = (S, a, b)
+            return self._last_capsules[1:]
         F = S[:, self.cap_frame]
         rot, pos = F[..., :3, :3], F[..., :3, 3]
         a = (rot @ self.cap_a[..., None])[..., 0] + pos
@@ -387,8 +439,21 @@ class Controller:
         """The paper's point filter at joint frames S.
 
         Returns the kept points (K, 3) and their exact signed distances (24, K) [m] to the
-        capsules (left 12, right 12; in `filter_dtype`), which the candidate selection
-        reuses."""
+        capsules (left 12, right 12; in `filter_dtype`, or float64 by the kernel: the
+        transposed view of its (K, 24)), which the candidate selection reuses."""
+        if (kernel := self.kernels["filter"]) is not None:
+            if (kin := self.kernels["kin"]) is not None:
+                seg_a, seg_b = np.empty((2, 8, 3)), np.empty((2, 8, 3))
+                kin.vicinity(S, self.chain.tcp, seg_a, seg_b)
+            else:
+                seg_a, seg_b = self.chain.vicinity_segments(S, self.chain.tcp_pose(S))
+            a, b = self._capsules(S)
+            pts = np.ascontiguousarray(pts)
+            kept, d = np.empty(pts.shape[0], np.int64), np.empty((pts.shape[0], 24))
+            n = kernel.filter_points(pts, seg_a.reshape(-1, 3), seg_b.reshape(-1, 3),
+                                     a.reshape(-1, 3), b.reshape(-1, 3), self.cap_r_flat,
+                                     self.r_cap, self.margin, kept, d)  # fmt: skip
+            return pts[kept[:n]], d[:n].T
         seg_a, seg_b = self.chain.vicinity_segments(S, self.chain.tcp_pose(S))
         # Zero-length segments (coinciding anchors) lie inside their neighbours' capsules.
         seg = np.linalg.norm(seg_b - seg_a, axis=-1).reshape(-1) > 0
@@ -421,6 +486,17 @@ class Controller:
         could place in that range (bench_realtime.py measures the effect on dq). With
         `candidates` only the c points nearest each gated-in link are kept (exact capsule
         distance)."""
+        if (kernel := self.kernels["filter"]) is not None:
+            n = d_caps.shape[1]
+            links, left, right = (
+                np.empty(18, np.uint8),
+                np.empty(n, np.int64),
+                np.empty(n, np.int64),
+            )
+            sides = kernel.link_points(d_caps.T, self.link_first, self.link_second,
+                                       np.inf if self.env_gate is None else self.env_gate,
+                                       self.candidates or 0, links, left, right)  # fmt: skip
+            return [left[: sides[0]], right[: sides[1]]], links.view(bool)
         per_link = d_caps[self.link_first]  # (18, K): links of the left arm, then the right
         np.minimum(per_link, d_caps[self.link_second], out=per_link)
         n = per_link.shape[1]
@@ -458,8 +534,10 @@ class Controller:
         owner = np.repeat([0, 1], [len(i) for i in index])
         kinematic = self.env_net.kinematic or self.self_net.kinematic
         if kinematic and S is None:
-            S = self.chain.frames(q)
-        if owner.size:
+            S = self._frames(q)
+        if owner.size and self._env_kernel is not None:
+            self._env_rows_native(q, S, kept, index, links, d, grad)
+        elif owner.size:
             if self.env_net.kinematic:
                 L = self.features.links(S)
                 world = np.concatenate([kept[i] for i in index])
@@ -493,7 +571,9 @@ class Controller:
             for arm, m in slots:
                 grad[k * arm : k * arm + m, 7 * arm : 7 * arm + 7] = g[j : j + m]
                 j += m
-        if self.self_net.kinematic:
+        if self._self_kernel is not None:
+            d[2 * k :], grad[2 * k :] = self._self_rows_native(S)
+        elif self.self_net.kinematic:
             x, x_cache = self.features.self_(*self._capsules(S))
             d[2 * k :], grad[2 * k :] = self.self_net.smallest(
                 q,
@@ -505,6 +585,83 @@ class Controller:
             )
         else:
             d[2 * k :], grad[2 * k :] = self.self_net.smallest(q, ks, gate=self.self_gate)
+        return d, grad
+
+    @functools.cached_property
+    def _env_kernel(self):
+        """The env rows' kernel and the env network's arrays, where it applies (a kinematic
+        float32 silu network; else None: the numpy code)."""
+        net, kernel = self.env_net, self.kernels["envnet"]
+        if kernel is None or not (net.kinematic and net.activation == "silu"
+                                  and net.dtype == np.float32 and net.n_joints == 7
+                                  and net.kernels[0].shape[1] <= 2048):  # fmt: skip
+            return None
+        c = np.ascontiguousarray
+        heads = net._link_heads or (np.arange(9), np.arange(9))
+        return kernel, {
+            "first": c(heads[0], np.int64), "second": c(heads[1], np.int64),
+            "kernels": tuple(map(c, net.kernels)), "biases": tuple(map(c, net.biases)),
+            "q_lo": c(net.q_lo, np.float64), "q_hi": c(net.q_hi, np.float64),
+            "zero_bias": np.zeros(net.kernels[0].shape[1], np.float32),
+        }  # fmt: skip
+
+    def _env_rows_native(self, q, S, kept, index, links, d, grad):
+        """The env rows of `_distances` by the kernel around numpy's matrix products: fills
+        d[:2k] and grad[:2k] (the numpy code's numbers to float32 rounding)."""
+        kernel, net = self._env_kernel
+        k, W, b = self.env_rows, net["kernels"], net["biases"]
+        fij = self.chain.frame_in_joint
+        world = kept[np.concatenate(index)]
+        pre = np.empty((world.shape[0], W[0].shape[1]), np.float32)
+        kernel.inputs(q, net["q_lo"], net["q_hi"], S, fij, world, len(index[0]), W[0], b[0], pre)
+        pres, sigmoids = [], []
+        for i in range(1, len(W)):  # the hidden layers' activations, then the next products
+            s, h = np.empty_like(pre), np.empty_like(pre)
+            kernel.silu(pre, b[i - 1] if i > 1 else net["zero_bias"], s, h)
+            pres.append(pre)
+            sigmoids.append(s)
+            pre = h @ W[i]
+        pre += b[-1]
+        rows, heads = np.empty(2 * k, np.int64), np.empty(2 * k, np.int64)
+        kernel.select(pre, net["first"], net["second"], len(index[0]), links.view(np.uint8), k,
+                      d[: 2 * k], rows, heads)  # fmt: skip
+        slot = np.flatnonzero(rows >= 0)
+        padded = _padded(slot.size)  # OpenBLAS takes 8 columns faster than 3 to 6
+        rows_p = rows[slot][padded]
+        g = np.ascontiguousarray(W[-1][:, heads[slot][padded]].T)
+        for i in range(len(pres) - 1, -1, -1):
+            kernel.silu_grad(g, pres[i], sigmoids[i], rows_p, g)
+            g = np.ascontiguousarray((W[i] @ g.T).T)
+        kernel.grad(q, net["q_lo"], net["q_hi"], S, fij, world[rows_p[: slot.size]], slot, k, g,
+                    grad)  # fmt: skip
+
+    @functools.cached_property
+    def _self_kernel(self):
+        """The arm-arm rows' kernel and the self network's arrays it takes, where it applies
+        (a pairwise kinematic float32 silu network; else None: the numpy code)."""
+        net, kernel = self.self_net, self.kernels["selfdist"]
+        if kernel is None or not (net.pairwise and net.kinematic and net.activation == "silu"
+                                  and net.dtype == np.float32):  # fmt: skip
+            return None
+        c = np.ascontiguousarray
+        arrays = (c(PAIR_KEYPOINTS, np.int64), c(net.kernels[0]), c(net._pair_bias),
+                  tuple(map(c, net.kernels[1:-1])), tuple(map(c, net.biases[1:-1])),
+                  c(net.kernels[-1][:, 0]), float(net.biases[-1][0]))  # fmt: skip
+        return kernel, arrays
+
+    def _self_rows_native(self, S):
+        """The `self_rows` arm-arm rows (k,) and gradients (k, 14) at frames S by the kernel:
+        the numpy code's numbers (`_self_pairs`, `NumpyMLP.smallest`) to float32 rounding."""
+        kernel, net = self._self_kernel
+        a, b = self._capsules(S)
+        hinge = S[:, 1:8, :3, 2:]
+        d, grad = np.empty(self.self_rows), np.empty((self.self_rows, 14))
+        kernel.self_rows(a, b, np.ascontiguousarray(hinge[..., 0]),
+                         np.ascontiguousarray(hinge[..., 1]), self.features.moved_by,
+                         self.cap_half, self.cap_radius,
+                         np.inf if self.self_margin is None else self.self_margin,
+                         np.inf if self.self_gate is None else self.self_gate, self.self_rows,
+                         *net, d, grad)  # fmt: skip
         return d, grad
 
     def _self_pairs(self, sq: np.ndarray) -> np.ndarray:

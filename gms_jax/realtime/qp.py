@@ -6,6 +6,10 @@ Same algorithm, tolerances, L1-penalty semantics and statuses as `solve_box_qp` 
 docstring): projected Newton on the multipliers of the rows, the box in closed form, an exact
 line search over the 2n breakpoints. Written for one problem on a CPU: masked rows are dropped
 before the loop (they never bind) and the m x m systems go to LAPACK.
+
+`solve_box_qp` runs the C kernel `native.qp` (native/qp.c: this algorithm step for step, the
+same results to float rounding) where it was built, else this module's numpy code
+(`native=False` forces it), which stays the reference the kernel is tested against.
 """
 
 from __future__ import annotations
@@ -14,6 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from gms_jax.realtime import native as kernels
 from gms_jax.realtime.linalg import solve
 
 SOLVED, INFEASIBLE, MAX_ITER, INVALID_INPUT = 0, 1, 2, 3
@@ -117,9 +122,32 @@ def _line_search(s: _Dual, d, h, A, b, lo, hi, rho):
 
 
 def solve_box_qp(h, g, A, b, lo, hi, mask=None, *, max_iter=20, tol=DEFAULT_TOL,
-                 penalty=DEFAULT_PENALTY, y_init=None) -> QPResult:  # fmt: skip
+                 penalty=DEFAULT_PENALTY, y_init=None, native=True) -> QPResult:  # fmt: skip
     """Solves one QP in float64; never raises for bad numbers (status INVALID_INPUT, the hold
-    command clip(0, lo, hi)). Arguments and results as `gms_jax.control.solver.solve_box_qp`."""
+    command clip(0, lo, hi)). Arguments and results as `gms_jax.control.solver.solve_box_qp`;
+    native: the C kernel where it was built (else, and with False, the numpy code)."""
+    kernel = kernels.qp if native else None
+    if kernel is not None:
+        return _solve_native(kernel, h, g, A, b, lo, hi, mask, max_iter, tol, penalty, y_init)
+    return _solve_numpy(h, g, A, b, lo, hi, mask, max_iter, tol, penalty, y_init)
+
+
+def _solve_native(kernel, h, g, A, b, lo, hi, mask, max_iter, tol, penalty, y_init) -> QPResult:
+    """`kernel.solve` (native/qp.c) on C-contiguous float64 arrays (no copy where the caller's
+    already are) and freshly allocated x, y."""
+    h, g, A, b, lo, hi = [np.ascontiguousarray(v, np.float64) for v in (h, g, A, b, lo, hi)]
+    m = b.shape[0]
+    mask = np.ones(m, bool) if mask is None else np.ascontiguousarray(mask, bool)
+    y_init = np.zeros(m) if y_init is None else np.ascontiguousarray(y_init, np.float64)
+    x, y = np.empty(h.shape[0]), np.empty(m)
+    status, k, kkt, viol = kernel.solve(
+        h, g, A, b, lo, hi, mask, y_init, x, y, int(max_iter), float(tol), float(penalty)
+    )
+    return QPResult(x, y, status, k, kkt, viol)
+
+
+def _solve_numpy(h, g, A, b, lo, hi, mask, max_iter, tol, penalty, y_init) -> QPResult:
+    """The reference: `solve_box_qp` in numpy."""
     h, g, A, b, lo, hi = (np.asarray(v, np.float64) for v in (h, g, A, b, lo, hi))
     m = b.shape[0]
     mask = np.ones(m, bool) if mask is None else np.asarray(mask, bool)

@@ -22,10 +22,11 @@ def _load(name: str) -> ModuleType | None:
 
 qp = _load("qp")  # the dual Newton QP (realtime.qp.solve_box_qp)
 kin = _load("kin")  # joint frames and the IK (realtime.kinematics)
-filter = _load("filter")  # noqa: A001  the point filter and the env candidates
+filter = _load("filter")  # the point filter and the env candidates
 selfdist = _load("selfdist")  # the arm-arm rows of a pairwise self network
+envnet = _load("envnet")  # the env rows around the env network's matrix products
 
-KERNELS = {"qp": qp, "kin": kin, "filter": filter, "selfdist": selfdist}
+KERNELS = {"qp": qp, "kin": kin, "filter": filter, "selfdist": selfdist, "envnet": envnet}
 
 
 def available() -> dict[str, bool]:

@@ -22,7 +22,7 @@ typedef struct {
 /* Gets `obj` as a C-contiguous buffer of `count` elements of `kind` ('d' float64, 'f'
  * float32, 'q' int64, 'B' uint8 / bool); count < 0 accepts any count (returned through
  * view.len / itemsize). Returns the data pointer, or NULL with ValueError set. */
-static void *arg_array(PyObject *obj, Arg *arg, char kind, Py_ssize_t count, int writable,
+static inline void *arg_array(PyObject *obj, Arg *arg, char kind, Py_ssize_t count, int writable,
                        const char *name) {
     int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
     arg->held = 0;
@@ -51,9 +51,9 @@ static void *arg_array(PyObject *obj, Arg *arg, char kind, Py_ssize_t count, int
     return arg->view.buf;
 }
 
-static Py_ssize_t arg_count(const Arg *arg) { return arg->view.len / arg->view.itemsize; }
+static inline Py_ssize_t arg_count(const Arg *arg) { return arg->view.len / arg->view.itemsize; }
 
-static void arrays_release(Arg *args, int n) {
+static inline void arrays_release(Arg *args, int n) {
     for (int i = 0; i < n; i++)
         if (args[i].held) PyBuffer_Release(&args[i].view);
 }

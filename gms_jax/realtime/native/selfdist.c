@@ -1,0 +1,644 @@
+/* The arm-arm rows (d_self) of a pairwise self network: the C kernel of the self part of
+ * `Controller._distances` (gms_jax/realtime/controller.py) for a kinematic pairwise network
+ * with the silu activation, computing in float32 (`Controller(net_dtype="float32")`).
+ *
+ *   self_rows(cap_a, cap_b, hinge_z, hinge_a, moved_by, cap_half, cap_radius, self_margin,
+ *             self_gate, k, pair_keypoints, W0, pair_bias, hidden_W, hidden_b, w_out, b_out,
+ *             d_out, grad_out) -> the number of pairs evaluated
+ *
+ * In one call, from the world capsule endpoints of both arms (12 capsules each; an arm's 24
+ * keypoints are the 12 starts a, then the 12 ends b):
+ *  1. the squared keypoint distances sq (24 x 24: left keypoints by right keypoints) and the
+ *     capsule pairs whose bounds leave them in reach of a row (`Controller._self_pairs`,
+ *     `geometry.capsule_pair_bounds`);
+ *  2. the network on those pairs (`NumpyMLP._pairwise_forward`): the pair's four smoothed
+ *     keypoint distances sqrt(sq + eps^2) through the first layer W0 plus the pair's bias (the
+ *     first bias + its embedding), silu hidden layers and a linear output;
+ *  3. the k smallest outputs ascending (`NumpyMLP.smallest`), those at or above the gate taken
+ *     as +inf; for each other the backward pass through the network (float32) to its four
+ *     distances, and the chain rule through the joints' hinges to the 14 joint angles (float64,
+ *     `KinematicFeatures.self_grad`).
+ *
+ * The network's loops exist twice (`Net.avx2`): AVX2 + FMA intrinsics, taken where the CPU has
+ * both and H is a multiple of 8 (a register's 8 lanes), and portable C for the rest. gcc's
+ * own vectorisation of such loops proved fragile (register-blocked sums kept in memory, the
+ * dot products' partial sums too, the silu not vectorised where its clamps and exp share a
+ * loop); with the intrinsics the whole call is ~3.3x faster than with the portable loops on
+ * the bundle's 3 x 128 network. There a dense layer runs on blocks of ROWS pairs by 16
+ * outputs whose sums stay in registers over the layer's inputs, the weights read as stored
+ * ((in, out) row-major), each weight row loaded once for the ROWS pairs.
+ */
+#include <stdint.h>
+#include <stdlib.h>
+
+#include "common.h"
+
+#define N_CAPS 12                    /* capsules per arm */
+#define N_KP (2 * N_CAPS)            /* keypoints per arm: a of every capsule, then b */
+#define N_PAIRS (N_CAPS * N_CAPS)    /* capsule pairs (left i, right j), row-major */
+#define N_ARM 7                      /* joints per arm */
+#define KEYPOINT_EPS 1e-3            /* [m], features.KEYPOINT_EPS */
+#define MAX_HIDDEN 16                /* the most middle (H x H) layers */
+#define MAX_WIDTH 4096               /* the widest hidden layer H */
+#define ROWS 4                       /* pairs (forward) or rows (backward) per block */
+#define LANES 8                      /* partial sums of a portable dot product */
+
+/* ---- geometry (float64) ------------------------------------------------------------------- */
+
+/* Squared distances sq (24, 24) between the left arm's keypoints kp[0] (rows) and the right
+ * arm's kp[1] (columns), kp (2, 24, 3). */
+static void keypoint_sq(const double *kp, double *sq) {
+    for (int l = 0; l < N_KP; l++)
+        for (int r = 0; r < N_KP; r++) {
+            const double *p = kp + 3 * l, *o = kp + 3 * (N_KP + r);
+            const double dx = p[0] - o[0], dy = p[1] - o[1], dz = p[2] - o[2];
+            sq[N_KP * l + r] = dx * dx + dy * dy + dz * dz;
+        }
+}
+
+/* max(x, 0) and min(a, b) as numpy's maximum / minimum: NaN propagates. */
+static double clamp0(double x) { return x < 0.0 ? 0.0 : x; }
+static double nan_min(double a, double b) { return b < a || isnan(b) ? b : a; }
+
+/* a before b in numpy's ascending sort: NaN after every number. */
+static int sorts_before(double a, double b) { return a < b || (isnan(b) && !isnan(a)); }
+
+/* Bounds lower, upper (144,) [m] on each capsule pair's distance from sq
+ * (`geometry.capsule_pair_bounds`): the midpoints' distance minus both half-lengths and radii
+ * below (the four squared endpoint distances sum to 4 (|m - m'|^2 + |u|^2 + |v|^2) for
+ * endpoints m +- u, m' +- v), the nearest endpoints' distance minus both radii above. */
+static void pair_bounds(const double *sq, const double *half, const double *radius,
+                        double *lower, double *upper) {
+    for (int i = 0; i < N_CAPS; i++)
+        for (int j = 0; j < N_CAPS; j++) {
+            const double aa = sq[N_KP * i + j], ab = sq[N_KP * i + N_CAPS + j];
+            const double ba = sq[N_KP * (N_CAPS + i) + j];
+            const double bb = sq[N_KP * (N_CAPS + i) + N_CAPS + j];
+            const double hl = half[i], hr = half[N_CAPS + j];
+            const double radii = radius[i] + radius[N_CAPS + j];
+            const double mid_sq = 0.25 * (aa + ab + ba + bb) - hl * hl - hr * hr;
+            lower[N_CAPS * i + j] = sqrt(clamp0(mid_sq)) - hl - hr - radii;
+            const double nearest = nan_min(nan_min(aa, ab), nan_min(ba, bb));
+            upper[N_CAPS * i + j] = sqrt(clamp0(nearest)) - radii;
+        }
+}
+
+/* The indices (ascending) of the k smallest of v (n,) in numpy's stable ascending order, by
+ * insertion; returns min(k, n). */
+static int smallest_k(const double *v, int n, int k, int *out) {
+    int kept = 0;
+    for (int p = 0; p < n; p++) {
+        int at = kept;
+        while (at > 0 && sorts_before(v[p], v[out[at - 1]])) at--;
+        if (at >= k) continue;
+        if (kept < k) kept++;
+        for (int t = kept - 1; t > at; t--) out[t] = out[t - 1];
+        out[at] = p;
+    }
+    return kept;
+}
+
+/* The pairs (ascending) the network runs on (`Controller._self_pairs`): those whose lower
+ * bound minus the margin is below the k-th smallest upper bound plus the margin (at least k
+ * outputs lie below that) and below the gate; every pair for an infinite margin. Returns
+ * their count. */
+static int self_pairs(const double *sq, const double *half, const double *radius, double margin,
+                      double gate, int k, int *pairs) {
+    if (isinf(margin) && margin > 0) {
+        for (int p = 0; p < N_PAIRS; p++) pairs[p] = p;
+        return N_PAIRS;
+    }
+    double lower[N_PAIRS], upper[N_PAIRS];
+    int order[N_PAIRS];
+    pair_bounds(sq, half, radius, lower, upper);
+    smallest_k(upper, N_PAIRS, k, order);
+    double cutoff = upper[order[k - 1]] + margin;
+    if (gate < cutoff) cutoff = gate;
+    int m = 0;
+    for (int p = 0; p < N_PAIRS; p++)
+        if (lower[p] - margin < cutoff) pairs[m++] = p;
+    return m;
+}
+
+/* ---- the network (float32) ---------------------------------------------------------------- */
+
+/* out (rows, n) += x (rows, n_in) @ W (n_in, n) (out holds the bias). */
+static void dense_c(const float *x, size_t rows, size_t n_in, const float *W, size_t n,
+                    float *out) {
+    for (size_t p = 0; p < rows; p++)
+        for (size_t i = 0; i < n_in; i++) {
+            const float xi = x[p * n_in + i], *w = W + i * n;
+            float *o = out + p * n;
+            for (size_t j = 0; j < n; j++) o[j] += xi * w[j];
+        }
+}
+
+/* out (rows, n_in) = g (rows, n) @ W^T for W (n_in, n): the backward pass of `dense_c`, each
+ * entry the dot product of a row of W with a row of g, in LANES partial sums. */
+static void dense_back_c(const float *g, size_t rows, size_t n, const float *W, size_t n_in,
+                         float *out) {
+    for (size_t p = 0; p < rows; p++)
+        for (size_t a = 0; a < n_in; a++) {
+            const float *w = W + a * n, *gp = g + p * n;
+            float part[LANES] = {0.0f};
+            size_t j = 0;
+            for (; j + LANES <= n; j += LANES)
+                for (int l = 0; l < LANES; l++) part[l] += w[j + l] * gp[j + l];
+            for (; j < n; j++) part[0] += w[j] * gp[j];
+            float sum = 0.0f;
+            for (int l = 0; l < LANES; l++) sum += part[l];
+            out[p * n_in + a] = sum;
+        }
+}
+
+/* exp(t) in float32 for t in [-87, 80]: t = n ln 2 + f with n = round(t / ln 2) (adding
+ * 1.5 2^23 rounds; n ln 2 in two parts, Cody-Waite), exp(f) by Cephes' degree-7 polynomial
+ * (~1 ulp on |f| <= ln 2 / 2), 2^n built in the exponent bits (n + 127 in 1 .. 243). */
+static inline float exp_c(float t) {
+    const float shift = 12582912.0f; /* 1.5 2^23: t / ln 2 + shift holds n in its low bits */
+    const float rounded = t * 1.44269504f + shift;
+    const float n = rounded - shift;
+    const float f = (t - n * 0.693359375f) + n * 2.12194440e-4f;
+    float p = 1.9875691500e-4f;
+    p = p * f + 1.3981999507e-3f;
+    p = p * f + 8.3334519073e-3f;
+    p = p * f + 4.1665795894e-2f;
+    p = p * f + 1.6666665459e-1f;
+    p = p * f + 5.0000001201e-1f;
+    const float e = p * f * f + f + 1.0f;
+    uint32_t bits;
+    memcpy(&bits, &rounded, sizeof bits);
+    bits = (bits - 0x4B400000u + 127u) << 23; /* rounded's bits are shift's plus n */
+    float scale;
+    memcpy(&scale, &bits, sizeof scale);
+    return e * scale;
+}
+
+/* In place, x (n,) -> silu(x) = x s with s = 1 / (1 + exp(-x)), and dact (n,) = silu'(x) =
+ * s (1 + x (1 - s)) (`mlp._act`, `_act_grad`). exp's argument is capped at 80 as in
+ * `mlp._sigmoid`, and at -87 (s = 1 to float32's resolution); a NaN x gives exp(80) but stays
+ * NaN in both outputs. Two passes (the clamped argument first, in dact), each vectorised. */
+static void silu_c(float *restrict x, float *restrict dact, size_t n) {
+    for (size_t i = 0; i < n; i++) {
+        const float t = -x[i] < 80.0f ? -x[i] : 80.0f;
+        dact[i] = t > -87.0f ? t : -87.0f;
+    }
+    for (size_t i = 0; i < n; i++) {
+        const float s = 1.0f / (1.0f + exp_c(dact[i]));
+        dact[i] = s * (1.0f + x[i] * (1.0f - s));
+        x[i] *= s;
+    }
+}
+
+#if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))
+#include <immintrin.h>
+#define HAVE_AVX2 1
+#define AVX2 __attribute__((target("avx2,fma")))
+
+/* `dense_c` on a ROWS x 8 nv block (nv = 1 or 2 registers of columns): the sums stay in
+ * registers over the n_in inputs (8 independent FMA chains for nv = 2), each weight row
+ * loaded once for the ROWS rows. */
+AVX2 static inline __attribute__((always_inline)) void dense_block_avx2(
+    const float *x, size_t n_in, const float *W, size_t n, float *out, int nv) {
+    __m256 acc[ROWS][2];
+    for (int r = 0; r < ROWS; r++)
+        for (int v = 0; v < nv; v++) acc[r][v] = _mm256_loadu_ps(out + r * n + 8 * v);
+    for (size_t i = 0; i < n_in; i++) {
+        __m256 w[2];
+        for (int v = 0; v < nv; v++) w[v] = _mm256_loadu_ps(W + i * n + 8 * v);
+        for (int r = 0; r < ROWS; r++) {
+            const __m256 xr = _mm256_broadcast_ss(x + r * n_in + i);
+            for (int v = 0; v < nv; v++) acc[r][v] = _mm256_fmadd_ps(xr, w[v], acc[r][v]);
+        }
+    }
+    for (int r = 0; r < ROWS; r++)
+        for (int v = 0; v < nv; v++) _mm256_storeu_ps(out + r * n + 8 * v, acc[r][v]);
+}
+
+/* `dense_c` for rows a multiple of ROWS and n of 8. */
+AVX2 static void dense_avx2(const float *x, size_t rows, size_t n_in, const float *W, size_t n,
+                            float *out) {
+    for (size_t p = 0; p < rows; p += ROWS) {
+        const float *xp = x + p * n_in;
+        float *op = out + p * n;
+        size_t j = 0;
+        for (; j + 16 <= n; j += 16) dense_block_avx2(xp, n_in, W + j, n, op + j, 2);
+        if (j < n) dense_block_avx2(xp, n_in, W + j, n, op + j, 1);
+    }
+}
+
+/* The sum of v's 8 lanes. */
+AVX2 static inline float hsum_avx2(__m256 v) {
+    __m128 s = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
+    s = _mm_add_ps(s, _mm_movehl_ps(s, s));
+    return _mm_cvtss_f32(_mm_add_ss(s, _mm_movehdup_ps(s)));
+}
+
+/* `dense_back_c` for rows a multiple of ROWS and n of 8: ROWS rows at a time, each weight row
+ * loaded once for them, two registers of partial sums per row (16 columns a step) to hide the
+ * FMA latency. */
+AVX2 static void dense_back_avx2(const float *g, size_t rows, size_t n, const float *W,
+                                 size_t n_in, float *out) {
+    for (size_t p = 0; p < rows; p += ROWS)
+        for (size_t a = 0; a < n_in; a++) {
+            const float *w = W + a * n, *gp = g + p * n;
+            __m256 part[ROWS][2];
+            for (int r = 0; r < ROWS; r++) part[r][0] = part[r][1] = _mm256_setzero_ps();
+            size_t j = 0;
+            for (; j + 16 <= n; j += 16) {
+                const __m256 w0 = _mm256_loadu_ps(w + j), w1 = _mm256_loadu_ps(w + j + 8);
+                for (int r = 0; r < ROWS; r++) {
+                    part[r][0] = _mm256_fmadd_ps(w0, _mm256_loadu_ps(gp + r * n + j), part[r][0]);
+                    part[r][1] =
+                        _mm256_fmadd_ps(w1, _mm256_loadu_ps(gp + r * n + j + 8), part[r][1]);
+                }
+            }
+            if (j < n) {
+                const __m256 w0 = _mm256_loadu_ps(w + j);
+                for (int r = 0; r < ROWS; r++)
+                    part[r][0] = _mm256_fmadd_ps(w0, _mm256_loadu_ps(gp + r * n + j), part[r][0]);
+            }
+            for (int r = 0; r < ROWS; r++)
+                out[(p + r) * n_in + a] = hsum_avx2(_mm256_add_ps(part[r][0], part[r][1]));
+        }
+}
+
+/* `exp_c` on 8 lanes (the same reduction and polynomial, by FMAs). */
+AVX2 static inline __m256 exp_avx2(__m256 t) {
+    const __m256 n = _mm256_round_ps(_mm256_mul_ps(t, _mm256_set1_ps(1.44269504f)),
+                                     _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+    __m256 f = _mm256_fnmadd_ps(n, _mm256_set1_ps(0.693359375f), t);
+    f = _mm256_fmadd_ps(n, _mm256_set1_ps(2.12194440e-4f), f);
+    __m256 p = _mm256_set1_ps(1.9875691500e-4f);
+    p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(1.3981999507e-3f));
+    p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(8.3334519073e-3f));
+    p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(4.1665795894e-2f));
+    p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(1.6666665459e-1f));
+    p = _mm256_fmadd_ps(p, f, _mm256_set1_ps(5.0000001201e-1f));
+    const __m256 e =
+        _mm256_add_ps(_mm256_fmadd_ps(_mm256_mul_ps(p, f), f, f), _mm256_set1_ps(1.0f));
+    const __m256i bits = _mm256_slli_epi32(
+        _mm256_add_epi32(_mm256_cvtps_epi32(n), _mm256_set1_epi32(127)), 23);
+    return _mm256_mul_ps(e, _mm256_castsi256_ps(bits));
+}
+
+/* `silu_c` on 8 lanes, n a multiple of 8 (min / max take the bound for a NaN, as there). */
+AVX2 static void silu_avx2(float *x, float *dact, size_t n) {
+    const __m256 one = _mm256_set1_ps(1.0f);
+    for (size_t i = 0; i < n; i += 8) {
+        const __m256 xi = _mm256_loadu_ps(x + i);
+        __m256 t = _mm256_min_ps(_mm256_sub_ps(_mm256_setzero_ps(), xi), _mm256_set1_ps(80.0f));
+        t = _mm256_max_ps(t, _mm256_set1_ps(-87.0f));
+        const __m256 s = _mm256_div_ps(one, _mm256_add_ps(one, exp_avx2(t)));
+        const __m256 d = _mm256_mul_ps(s, _mm256_fmadd_ps(xi, _mm256_sub_ps(one, s), one));
+        _mm256_storeu_ps(dact + i, d);
+        _mm256_storeu_ps(x + i, _mm256_mul_ps(xi, s));
+    }
+}
+#endif
+
+/* The network's float32 arrays (views into the caller's buffers): H wide, `hidden` middle
+ * layers; avx2: the AVX2 loops run (`avx2_for`), else the portable ones. */
+typedef struct {
+    size_t H, hidden;
+    int avx2;
+    const float *W0;            /* (4, H) first layer */
+    const float *pair_bias;     /* (144, H) first bias + pair embedding */
+    const float *W[MAX_HIDDEN]; /* (H, H) middle layers */
+    const float *b[MAX_HIDDEN]; /* (H,) */
+    const float *w_out;         /* (H,) output layer */
+    float b_out;
+} Net;
+
+/* Whether the AVX2 loops run for width H: the CPU (and OS) have AVX2 and FMA, and H is a
+ * multiple of their 8 lanes. */
+static int avx2_for(size_t H) {
+#ifdef HAVE_AVX2
+    return H % 8 == 0 && __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma");
+#else
+    (void)H;
+    return 0;
+#endif
+}
+
+/* The layers' loops, AVX2 or portable (`Net.avx2`); rows a multiple of ROWS. */
+static void dense(const Net *net, const float *x, size_t rows, size_t n_in, const float *W,
+                  size_t n, float *out) {
+#ifdef HAVE_AVX2
+    if (net->avx2) {
+        dense_avx2(x, rows, n_in, W, n, out);
+        return;
+    }
+#endif
+    dense_c(x, rows, n_in, W, n, out);
+}
+
+static void dense_back(const Net *net, const float *g, size_t rows, size_t n, const float *W,
+                       size_t n_in, float *out) {
+#ifdef HAVE_AVX2
+    if (net->avx2) {
+        dense_back_avx2(g, rows, n, W, n_in, out);
+        return;
+    }
+#endif
+    dense_back_c(g, rows, n, W, n_in, out);
+}
+
+static void silu(const Net *net, float *x, float *dact, size_t n) {
+#ifdef HAVE_AVX2
+    if (net->avx2) {
+        silu_avx2(x, dact, n);
+        return;
+    }
+#endif
+    silu_c(x, dact, n);
+}
+
+/* Each of the rows (H,) of h set to b + stride * index[row] (index NULL: to b). */
+static void fill_rows(float *h, size_t rows, size_t H, const float *b, size_t stride,
+                      const int *index) {
+    for (size_t p = 0; p < rows; p++)
+        memcpy(h + p * H, b + (index ? stride * (size_t)index[p] : 0), H * sizeof(float));
+}
+
+/* The network on rows (a multiple of ROWS) pairs with inputs x (rows, 4): outputs out (rows,),
+ * and each layer's activation derivative dact[layer] (rows, H) for `backward`; h0, h1
+ * (rows, H) scratch. */
+static void forward(const Net *net, const int *pairs, const float *x, size_t rows, float *h0,
+                    float *h1, float *const *dact, float *out) {
+    const size_t H = net->H;
+    fill_rows(h0, rows, H, net->pair_bias, H, pairs);
+    dense(net, x, rows, 4, net->W0, H, h0);
+    silu(net, h0, dact[0], rows * H);
+    for (size_t layer = 0; layer < net->hidden; layer++) {
+        fill_rows(h1, rows, H, net->b[layer], 0, NULL);
+        dense(net, h0, rows, H, net->W[layer], H, h1);
+        silu(net, h1, dact[layer + 1], rows * H);
+        float *swap = h0;
+        h0 = h1;
+        h1 = swap;
+    }
+    dense_back(net, h0, rows, H, net->w_out, 1, out); /* h w_out: one dot product per row */
+    for (size_t p = 0; p < rows; p++) out[p] += net->b_out;
+}
+
+/* a (n,) *= b (n,) */
+static void scale_by(float *a, const float *b, size_t n) {
+    for (size_t i = 0; i < n; i++) a[i] *= b[i];
+}
+
+/* The gradients gx (rows, 4) of the outputs at `which` (rows, a multiple of ROWS; indices into
+ * the forward pass's pairs) w.r.t. their inputs, from the forward pass's dact; g0, g1
+ * (rows, H) scratch. */
+static void backward(const Net *net, const int *which, size_t rows, float *const *dact,
+                     float *g0, float *g1, float *gx) {
+    const size_t H = net->H;
+    fill_rows(g0, rows, H, net->w_out, 0, NULL);
+    for (size_t layer = net->hidden; layer > 0; layer--) {
+        for (size_t r = 0; r < rows; r++)
+            scale_by(g0 + r * H, dact[layer] + (size_t)which[r] * H, H);
+        dense_back(net, g0, rows, H, net->W[layer - 1], H, g1);
+        float *swap = g0;
+        g0 = g1;
+        g1 = swap;
+    }
+    for (size_t r = 0; r < rows; r++) scale_by(g0 + r * H, dact[0] + (size_t)which[r] * H, H);
+    dense_back(net, g0, rows, H, net->W0, 4, gx);
+}
+
+/* ---- the chain rule to the joints (float64) ----------------------------------------------- */
+
+/* grad (14,) of one row from its gradients gx (4,) w.r.t. the distances at keypoint pairs
+ * keypoints (4,) (flat l * 24 + r), `KinematicFeatures.self_grad`: the distance of left
+ * keypoint k_l and right k_r moves with k_l by (k_l - k_r) / dist, and joint j turns the
+ * keypoints it moves (moved_by) about its axis z_j through a_j, d k / d q_j = z_j x (k - a_j),
+ * so its gradient is the sum of f . (z_j x (k - a_j)) over the forces f on its keypoints. */
+static void joint_grad(const double *kp, const double *dist, const float *gx,
+                       const int64_t *keypoints, const double *hinge_z, const double *hinge_a,
+                       const double *moved_by, double *grad) {
+    for (int j = 0; j < 2 * N_ARM; j++) grad[j] = 0.0;
+    for (int c = 0; c < 4; c++) {
+        const int64_t flat = keypoints[c];
+        const int kpt[2] = {(int)(flat / N_KP), (int)(flat % N_KP)}; /* left l, right r */
+        const double w = (double)gx[c] / dist[flat];
+        const double *kl = kp + 3 * kpt[0], *kr = kp + 3 * (N_KP + kpt[1]);
+        for (int arm = 0; arm < 2; arm++) {
+            const double *k = arm ? kr : kl, *other = arm ? kl : kr;
+            const double f[3] = {w * (k[0] - other[0]), w * (k[1] - other[1]),
+                                 w * (k[2] - other[2])};
+            for (int j = 0; j < N_ARM; j++) {
+                const double moved = moved_by[N_KP * j + kpt[arm]];
+                const double *z = hinge_z + 3 * (N_ARM * arm + j);
+                const double *a = hinge_a + 3 * (N_ARM * arm + j);
+                const double v[3] = {k[0] - a[0], k[1] - a[1], k[2] - a[2]};
+                const double zxv[3] = {z[1] * v[2] - z[2] * v[1], z[2] * v[0] - z[0] * v[2],
+                                       z[0] * v[1] - z[1] * v[0]};
+                grad[N_ARM * arm + j] += moved * (f[0] * zxv[0] + f[1] * zxv[1] + f[2] * zxv[2]);
+            }
+        }
+    }
+}
+
+/* ---- the call ----------------------------------------------------------------------------- */
+
+/* Scratch of one call (one allocation): the forward pass on `rows` pairs, the backward pass on
+ * `back_rows` rows, H wide with `layers` activations. */
+typedef struct {
+    float *block, *x, *h0, *h1, *out, *g0, *g1, *gx;
+    float *dact[MAX_HIDDEN + 1];
+} Scratch;
+
+static int scratch_alloc(Scratch *s, size_t rows, size_t back_rows, size_t H, size_t layers) {
+    const size_t size = rows * (4 + 1 + (2 + layers) * H) + back_rows * (4 + 2 * H);
+    s->block = malloc(size * sizeof(float));
+    if (!s->block) {
+        PyErr_NoMemory();
+        return 0;
+    }
+    float *at = s->block;
+    s->x = at, at += 4 * rows;
+    s->out = at, at += rows;
+    s->h0 = at, at += rows * H;
+    s->h1 = at, at += rows * H;
+    for (size_t i = 0; i < layers; i++) s->dact[i] = at, at += rows * H;
+    s->g0 = at, at += back_rows * H;
+    s->g1 = at, at += back_rows * H;
+    s->gx = at;
+    return 1;
+}
+
+static size_t round_up(size_t n) { return (n + ROWS - 1) / ROWS * ROWS; }
+
+/* The rows: d (k,), grad (k, 14); returns the number of pairs evaluated, or -1 with an
+ * exception set (out of memory). */
+static int rows_of(const double *cap_a, const double *cap_b, const double *hinge_z,
+                   const double *hinge_a, const double *moved_by, const double *half,
+                   const double *radius, double margin, double gate, int k,
+                   const int64_t *pair_keypoints, const Net *net, double *d, double *grad) {
+    double kp[2 * N_KP * 3], sq[N_KP * N_KP]; /* keypoints (2, 24, 3): a, then b */
+    for (int arm = 0; arm < 2; arm++) {
+        memcpy(kp + 3 * N_KP * arm, cap_a + 3 * N_CAPS * arm, 3 * N_CAPS * sizeof(double));
+        memcpy(kp + 3 * (N_KP * arm + N_CAPS), cap_b + 3 * N_CAPS * arm,
+               3 * N_CAPS * sizeof(double));
+    }
+    keypoint_sq(kp, sq);
+    int pairs[N_PAIRS + ROWS];
+    const int m = self_pairs(sq, half, radius, margin, gate, k, pairs);
+    for (int i = 0; i < k; i++) d[i] = INFINITY;
+    memset(grad, 0, (size_t)k * 2 * N_ARM * sizeof(double));
+    if (m == 0) return 0;
+    const size_t rows = round_up((size_t)m); /* padded with copies of the last pair */
+    for (size_t p = (size_t)m; p < rows; p++) pairs[p] = pairs[m - 1];
+    Scratch s;
+    if (!scratch_alloc(&s, rows, round_up((size_t)k), net->H, net->hidden + 1)) return -1;
+    double dist[N_KP * N_KP]; /* sqrt(sq + eps^2), where the pairs read it */
+    for (size_t p = 0; p < rows; p++)
+        for (int c = 0; c < 4; c++) {
+            const int64_t flat = pair_keypoints[4 * pairs[p] + c];
+            dist[flat] = sqrt(sq[flat] + KEYPOINT_EPS * KEYPOINT_EPS);
+            s.x[4 * p + c] = (float)dist[flat];
+        }
+    forward(net, pairs, s.x, rows, s.h0, s.h1, s.dact, s.out);
+    double out[N_PAIRS];
+    for (int p = 0; p < m; p++) out[p] = s.out[p];
+    int which[N_PAIRS + ROWS];
+    const int n = smallest_k(out, m, k, which);
+    int kept = 0; /* below the gate (the order keeps them first); +inf for gate None */
+    for (int t = 0; t < n; t++) {
+        d[t] = out[which[t]];
+        if (isinf(gate) && gate > 0) kept++;
+        else if (d[t] < gate) kept++;
+        else d[t] = INFINITY;
+    }
+    if (kept) {
+        const size_t back_rows = round_up((size_t)kept);
+        for (size_t t = (size_t)kept; t < back_rows; t++) which[t] = which[kept - 1];
+        backward(net, which, back_rows, s.dact, s.g0, s.g1, s.gx);
+        for (int t = 0; t < kept; t++)
+            joint_grad(kp, dist, s.gx + 4 * t, pair_keypoints + 4 * pairs[which[t]], hinge_z,
+                       hinge_a, moved_by, grad + 2 * N_ARM * t);
+    }
+    free(s.block);
+    return m;
+}
+
+/* pair_keypoints (144, 4): entries in [0, 576), distinct within a pair (their gradients are
+ * assigned, not summed, by the numpy code). */
+static int check_pair_keypoints(const int64_t *pk) {
+    for (int p = 0; p < N_PAIRS; p++)
+        for (int c = 0; c < 4; c++) {
+            const int64_t v = pk[4 * p + c];
+            int ok = v >= 0 && v < N_KP * N_KP;
+            for (int e = 0; e < c; e++) ok = ok && pk[4 * p + e] != v;
+            if (!ok) {
+                PyErr_Format(PyExc_ValueError,
+                             "pair_keypoints: pair %d needs distinct entries in [0, %d)", p,
+                             N_KP * N_KP);
+                return 0;
+            }
+        }
+    return 1;
+}
+
+enum { A_CAP_A, A_CAP_B, A_HINGE_Z, A_HINGE_A, A_MOVED, A_HALF, A_RADIUS, A_PK, A_W0, A_BIAS,
+       A_WOUT, A_D, A_GRAD, N_FIXED };
+
+static PyObject *py_self_rows(PyObject *self, PyObject *a) {
+    (void)self;
+    PyObject *o[N_FIXED], *hidden_W, *hidden_b;
+    Arg args[N_FIXED + 2 * MAX_HIDDEN] = {0};
+    int n_args = N_FIXED;
+    PyObject *result = NULL;
+    double margin, gate, b_out;
+    Py_ssize_t k;
+    if (!PyArg_ParseTuple(a, "OOOOOOOddnOOOOOOdOO", &o[A_CAP_A], &o[A_CAP_B], &o[A_HINGE_Z],
+                          &o[A_HINGE_A], &o[A_MOVED], &o[A_HALF], &o[A_RADIUS], &margin, &gate,
+                          &k, &o[A_PK], &o[A_W0], &o[A_BIAS], &hidden_W, &hidden_b, &o[A_WOUT],
+                          &b_out, &o[A_D], &o[A_GRAD]))
+        return NULL;
+    if (k < 1 || k > N_PAIRS) {
+        PyErr_Format(PyExc_ValueError, "k: expected 1 .. %d rows, got %zd", N_PAIRS, k);
+        return NULL;
+    }
+    if (!(margin >= 0.0)) {
+        PyErr_SetString(PyExc_ValueError, "self_margin: expected >= 0 (+inf: every pair)");
+        return NULL;
+    }
+    if (!PyTuple_Check(hidden_W) || !PyTuple_Check(hidden_b) ||
+        PyTuple_GET_SIZE(hidden_W) != PyTuple_GET_SIZE(hidden_b) ||
+        PyTuple_GET_SIZE(hidden_W) > MAX_HIDDEN) {
+        PyErr_Format(PyExc_ValueError,
+                     "hidden_W, hidden_b: expected two tuples of at most %d layers each",
+                     MAX_HIDDEN);
+        return NULL;
+    }
+    const double *cap_a = arg_array(o[A_CAP_A], &args[A_CAP_A], 'd', 6 * N_CAPS, 0, "cap_a");
+    const double *cap_b =
+        cap_a ? arg_array(o[A_CAP_B], &args[A_CAP_B], 'd', 6 * N_CAPS, 0, "cap_b") : NULL;
+    const double *hz =
+        cap_b ? arg_array(o[A_HINGE_Z], &args[A_HINGE_Z], 'd', 6 * N_ARM, 0, "hinge_z") : NULL;
+    const double *ha =
+        hz ? arg_array(o[A_HINGE_A], &args[A_HINGE_A], 'd', 6 * N_ARM, 0, "hinge_a") : NULL;
+    const double *moved =
+        ha ? arg_array(o[A_MOVED], &args[A_MOVED], 'd', N_ARM * N_KP, 0, "moved_by") : NULL;
+    const double *half =
+        moved ? arg_array(o[A_HALF], &args[A_HALF], 'd', 2 * N_CAPS, 0, "cap_half") : NULL;
+    const double *radius =
+        half ? arg_array(o[A_RADIUS], &args[A_RADIUS], 'd', 2 * N_CAPS, 0, "cap_radius") : NULL;
+    const int64_t *pk =
+        radius ? arg_array(o[A_PK], &args[A_PK], 'q', 4 * N_PAIRS, 0, "pair_keypoints") : NULL;
+    const float *bias =
+        pk ? arg_array(o[A_BIAS], &args[A_BIAS], 'f', -1, 0, "pair_bias") : NULL;
+    if (!bias || !check_pair_keypoints(pk)) goto done;
+    Net net = {.H = (size_t)(arg_count(&args[A_BIAS]) / N_PAIRS),
+               .hidden = (size_t)PyTuple_GET_SIZE(hidden_W), .pair_bias = bias,
+               .b_out = (float)b_out};
+    net.avx2 = avx2_for(net.H);
+    const Py_ssize_t H = (Py_ssize_t)net.H;
+    if (H < 1 || H > MAX_WIDTH || arg_count(&args[A_BIAS]) != N_PAIRS * H) {
+        PyErr_Format(PyExc_ValueError, "pair_bias: expected (144, H) with 1 <= H <= %d",
+                     MAX_WIDTH);
+        goto done;
+    }
+    net.W0 = arg_array(o[A_W0], &args[A_W0], 'f', 4 * H, 0, "W0");
+    net.w_out = net.W0 ? arg_array(o[A_WOUT], &args[A_WOUT], 'f', H, 0, "w_out") : NULL;
+    if (!net.w_out) goto done;
+    for (size_t i = 0; i < net.hidden; i++) {
+        net.W[i] = arg_array(PyTuple_GET_ITEM(hidden_W, i), &args[n_args++], 'f', H * H, 0,
+                             "hidden_W");
+        if (!net.W[i]) goto done;
+        net.b[i] = arg_array(PyTuple_GET_ITEM(hidden_b, i), &args[n_args++], 'f', H, 0,
+                             "hidden_b");
+        if (!net.b[i]) goto done;
+    }
+    double *d = arg_array(o[A_D], &args[A_D], 'd', k, 1, "d_out");
+    double *grad = d ? arg_array(o[A_GRAD], &args[A_GRAD], 'd', 2 * N_ARM * k, 1, "grad_out")
+                     : NULL;
+    if (!grad) goto done;
+    const int m = rows_of(cap_a, cap_b, hz, ha, moved, half, radius, margin, gate, (int)k, pk,
+                          &net, d, grad);
+    if (m >= 0) result = PyLong_FromLong(m);
+done:
+    arrays_release(args, n_args);
+    return result;
+}
+
+static PyMethodDef methods[] = {
+    {"self_rows", py_self_rows, METH_VARARGS,
+     "self_rows(cap_a, cap_b, hinge_z, hinge_a, moved_by, cap_half, cap_radius, self_margin, "
+     "self_gate, k, pair_keypoints, W0, pair_bias, hidden_W, hidden_b, w_out, b_out, d_out, "
+     "grad_out) -> pairs evaluated: the k arm-arm rows d_out (k,), grad_out (k, 14) of a "
+     "pairwise self network (float32, silu)."},
+    {NULL, NULL, 0, NULL},
+};
+
+static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "gms_jax.realtime.native._selfdist",
+                                    "The arm-arm rows of a pairwise self network (selfdist.c).",
+                                    -1, methods, NULL, NULL, NULL, NULL};
+
+PyMODINIT_FUNC PyInit__selfdist(void) {
+#ifdef HAVE_AVX2
+    __builtin_cpu_init(); /* for __builtin_cpu_supports (idempotent) */
+#endif
+    return PyModule_Create(&module);
+}

@@ -1,0 +1,81 @@
+"""The C kernel of the env rows around the env network's products (native/envnet.c) against
+the numpy env part of `Controller._distances` for a kinematic float32 env network."""
+
+import numpy as np
+import pytest
+
+from gms_jax import constants as C
+from gms_jax.realtime import Controller, native
+
+pytestmark = pytest.mark.skipif(native.envnet is None, reason="the envnet kernel is not built")
+
+
+def _cloud(rt, q, rng, n=300):
+    """Points around both arms' capsules (within ~0.25 m, some on them) and far away."""
+    a, b = rt._capsules(rt._frames(q))
+    a, b = a.reshape(-1, 3), b.reshape(-1, 3)
+    c = rng.integers(0, a.shape[0], n)
+    around = a[c] + rng.uniform(0, 1, (n, 1)) * (b[c] - a[c]) + rng.normal(0, 0.12, (n, 3))
+    far = rng.uniform(-2, 2, (n // 4, 3)) + np.array([0.0, 0.0, 3.0])
+    return np.concatenate([around, far])
+
+
+@pytest.mark.parametrize("candidates", [8, None])
+def test_env_rows_match_numpy(pairwise_bundle, robot, candidates):
+    """60 states, both arms with points near (rows free and gated out): the kernel's env rows
+    (distances and joint gradients, both arms' columns) equal the numpy code's to float32
+    rounding, on the same kept points and selection."""
+    opts = {"net_dtype": "float32", "deadline_s": 10.0, "candidates": candidates}
+    ours = Controller.from_bundle(pairwise_bundle, **opts)
+    ref = Controller.from_bundle(pairwise_bundle, kernels="numpy", **opts)
+    assert ours._env_kernel is not None and ref._env_kernel is None
+    rng = np.random.default_rng(11)
+    lo, hi = np.asarray(robot.q_min), np.asarray(robot.q_max)
+    k2, rows = 2 * ours.env_rows, 0
+    for i in range(60):
+        q = np.clip(C.Q_HOME + rng.normal(0, 0.4, 14), lo, hi) if i % 2 else rng.uniform(lo, hi)
+        S = ref._frames(q)
+        kept, d_caps = ref._filter(S, _cloud(ref, q, rng))
+        selection = ref._link_points(d_caps)
+        d, grad = ours._distances(q, kept, selection, S)
+        d_ref, grad_ref = ref._distances(q, kept, selection, S)
+        finite = np.isfinite(d_ref[:k2])
+        np.testing.assert_array_equal(np.isfinite(d[:k2]), finite)
+        np.testing.assert_allclose(d[:k2][finite], d_ref[:k2][finite], rtol=1e-5, atol=1e-6)
+        scale = np.abs(grad_ref[:k2]).max(axis=1, keepdims=True) + 1e-9
+        np.testing.assert_allclose(grad[:k2] / scale, grad_ref[:k2] / scale, atol=1e-4)
+        np.testing.assert_array_equal(grad[:k2][~finite], 0.0)
+        rows += finite.sum()
+    assert rows >= 60 * 4, rows  # most states give rows on both arms
+
+
+def test_silu_matches_the_float64_sigmoid():
+    """The kernel's silu (its own vectorised exp) against float64, with e^-x capped at e^80
+    as `mlp._sigmoid`: ~1 float32 ulp; NaN stays NaN; the bias is added in place."""
+    x = np.concatenate(
+        [
+            np.linspace(-120, 120, 20001),
+            [0.0, -0.0, 1e-30, -1e-30, 87.0, -80.0, -88.0, 200.0, -200.0],
+        ]
+    )
+    x = np.tile(x.astype(np.float32), (2, 1))
+    bias = np.full(x.shape[1], 0.5, np.float32)
+    pre, s, h = x.copy(), np.empty_like(x), np.empty_like(x)
+    native.envnet.silu(pre, bias, s, h)
+    np.testing.assert_array_equal(pre, x + bias)
+    x64 = pre.astype(np.float64)
+    exact = 1.0 / (1.0 + np.exp(np.minimum(-x64, 80.0)))
+    np.testing.assert_allclose(s, exact, rtol=3e-7)
+    np.testing.assert_allclose(h, x64 * exact, rtol=4e-7, atol=1e-40)
+    nan = np.full((1, 4), np.nan, np.float32)
+    s4, h4 = np.empty_like(nan), np.empty_like(nan)
+    native.envnet.silu(nan, np.zeros(4, np.float32), s4, h4)
+    assert np.isnan(s4).all() and np.isnan(h4).all()
+
+
+def test_bad_arguments_raise():
+    pre = np.zeros((3, 8), np.float32)
+    with pytest.raises(ValueError, match="pre must be"):
+        native.envnet.silu(pre, np.zeros(5, np.float32), np.empty_like(pre), np.empty_like(pre))
+    with pytest.raises(ValueError, match="expected dtype"):
+        native.envnet.silu(pre.astype(np.float64), np.zeros(8, np.float32), pre, pre)
