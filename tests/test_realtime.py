@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import os
 import shutil
 import subprocess
 import sys
@@ -612,6 +613,15 @@ print('ok')
         cwd=Path(__file__).resolve().parent.parent,
     )
     assert out.returncode == 0 and "ok" in out.stdout, out.stderr
+
+
+@pytest.mark.skipif(not os.environ.get("CI"), reason="on CI, where the install builds them")
+def test_the_c_kernels_are_built():
+    """`pip install` builds every kernel of gms_jax/realtime/native (setup.py): on CI a kernel
+    that failed to build must fail here, not leave its stage on the numpy path unnoticed."""
+    from gms_jax.realtime import native
+
+    assert all(native.available().values()), native.available()
 
 
 _FAULTS = """
