@@ -10,7 +10,7 @@ x86-64; envnet.c compiles its hot loops a second time for x86-64-v3 and picks at
 
 from setuptools import Extension, setup
 
-KERNELS = ("qp", "kin", "filter", "selfdist", "envnet")
+KERNELS = ("qp", "kin", "filter", "selfdist", "envnet", "problem")
 FLAGS = ["-O3", "-std=c11", "-fno-math-errno", "-fno-trapping-math", "-Wall", "-Wextra"]
 
 setup(

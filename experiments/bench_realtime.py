@@ -39,7 +39,9 @@ only load the bundle and the clouds (`solo_runs`, as the robot's controller proc
 variants' steps do not evict its weights from the caches between its steps), with glibc's
 default allocator and set up as the real-time loop (`keep_memory`: glibc keeps what a step
 frees, `gms_jax.realtime.process`), taken in turn twice, with their minor page faults per step;
-this process is then set up so, and every variant is timed so (`minor_faults_per_step`, each
+`slsqp_paper_alone` the paper's step so (`keep_memory`), and `ratio_vs_slsqp_alone` = its p50 /
+ours' alone p50 (the interleaved `ratio_vs_slsqp` gives the shorter step the colder caches:
+the other variants' steps run between two of its steps); this process is then set up so, and every variant is timed so (`minor_faults_per_step`, each
 variant's last round). Prints one JSON object and writes results/bench_realtime.json, and beside
 it bench_realtime.png (the latency distributions of ours, the exact step and the paper's step
 per N).
@@ -142,7 +144,11 @@ print(json.dumps(out))
 """
 
 
-def solo_runs(bundle: Path, options: dict, states, clouds_n: dict, core, runs: int = 2) -> dict:
+MODES = {"default_allocator": "default", "keep_memory": "keep"}
+
+
+def solo_runs(bundle: Path, options: dict, states, clouds_n: dict, core, runs: int = 2,
+              modes=tuple(MODES)) -> dict:  # fmt: skip
     """`ours` alone in fresh processes that only load the bundle and the clouds, as the
     robot's controller process (numpy only, one core): one with glibc's default allocator
     and one set up as the real-time loop (`keep_memory`), taken in turn `runs` times, two
@@ -163,9 +169,10 @@ def solo_runs(bundle: Path, options: dict, states, clouds_n: dict, core, runs: i
         here = str(Path(__file__).resolve().parent)
         args = [here, str(bundle), str(path), json.dumps(options), str(core),
                 json.dumps(list(clouds_n))]  # fmt: skip
-        out: dict[str, dict] = {"default_allocator": {}, "keep_memory": {}}
+        out: dict[str, dict] = {mode: {} for mode in modes}
         for _ in range(runs):
-            for mode, flag in (("default_allocator", "default"), ("keep_memory", "keep")):
+            for mode in modes:
+                flag = MODES[mode]
                 run = subprocess.run([sys.executable, "-c", _FRESH, *args, flag],
                                      capture_output=True, text=True, check=True)  # fmt: skip
                 for n, r in json.loads(run.stdout).items():
@@ -322,6 +329,9 @@ def main():
     gc.collect()
     gc.freeze()  # as the real-time loop: the collector never scans JAX's objects mid-step
     solo = solo_runs(args.bundle, mine, states, clouds_n, pinned.core)
+    paper_step = {"net_dtype": "float32", **every, **slsqp}
+    solo_paper = solo_runs(args.bundle, paper_step, states, clouds_n, pinned.core,
+                           modes=("keep_memory",))["keep_memory"]  # fmt: skip
     setup = configure_process(core=None, keep_memory=True)
     result["process"] = setup.to_dict() | {"core": pinned.core}
     for n, clouds in clouds_n.items():
@@ -361,6 +371,9 @@ def main():
             "stages_mean_us": stages,
             "minor_faults_per_step": {"ours": faults, **{k: r[4] for k, r in runs.items()}},
             "alone": {mode: by_n[n] for mode, by_n in solo.items()},
+            "slsqp_paper_alone": solo_paper[n],
+            "ratio_vs_slsqp_alone": float(solo_paper[n]["p50_us"]
+                                          / solo["keep_memory"][n]["p50_us"]),
             "obstacle_near": vicinity,
             "stages_mean_us_slsqp_paper": runs["slsqp_paper"][2],
             "stages_mean_us_ours_numpy": runs["ours_numpy"][2],

@@ -111,8 +111,9 @@ class _Hold(Exception):
 
 
 def _array(x, name: str) -> np.ndarray:
+    """x as a C-contiguous float64 array (the kernels' layout), or a hold."""
     try:
-        return np.asarray(x, np.float64)
+        return np.ascontiguousarray(x, np.float64)
     except (TypeError, ValueError) as e:
         raise _Hold(INVALID_INPUT, f"{name} is not a float array ({e})") from None
 
@@ -353,15 +354,9 @@ class Controller:
         stages["distance"] = clock() - t
 
         t = clock()
-        p = self.p
-        dq_task = self._task(S, target_pos, target_rot)
-        dq_task = np.minimum(np.maximum(dq_task.reshape(-1), -p["task_clip"]), p["task_clip"])
-        h = p["alpha"] + p["beta"] + 2.0 * p["q_diag"]
-        g = -p["alpha"] * dq_task + p["beta"] * (q - q_de)
-        lo = np.maximum(self.chain.q_min - q, p["dq_min"])
-        hi = np.minimum(self.chain.q_max - q, p["dq_max"])
-        lo, hi = np.minimum(lo, p["dq_max"]), np.maximum(hi, p["dq_min"])
-        A, b, on = self._rows(d, grad)
+        h = self._h
+        dq_task = self._task(S, target_pos, target_rot).reshape(-1)
+        g, lo, hi, A, b, on, finite = self._problem(q, q_de, dq_task, d, grad)
         if self.qp_solver == "slsqp":
             sol = self._slsqp(h, g, A, b, lo, hi, on, q, kept, selection)
         else:
@@ -377,8 +372,7 @@ class Controller:
                                       y_init=sol.y, native=self._native_qp)  # fmt: skip
                 iterations += sol.iterations
         stages["qp"] = clock() - t
-        if not (np.isfinite(grad).all() and np.isfinite(dq_task).all()
-                and np.isfinite(q_de).all() and not np.isnan(d).any()):  # fmt: skip
+        if not finite:
             raise _Hold(INVALID_INPUT, "non-finite distance gradient or task term")
         info.status, info.iterations = sol.status, iterations
         info.kkt_residual, info.max_violation = sol.kkt_residual, sol.max_violation
@@ -754,6 +748,47 @@ class Controller:
     def _per_row(self, env, self_) -> np.ndarray:
         """(R,) row-order vector: `env` on the env rows, `self_` on the arm-arm rows."""
         return np.concatenate([np.full(2 * self.env_rows, env), np.full(self.self_rows, self_)])
+
+    @functools.cached_property
+    def _h(self) -> np.ndarray:
+        """(14,) the QP's diagonal Hessian alpha + beta + 2 Q."""
+        p = self.p
+        return np.ascontiguousarray(np.broadcast_to(p["alpha"] + p["beta"] + 2.0 * p["q_diag"],
+                                                    14), np.float64)  # fmt: skip
+
+    @functools.cached_property
+    def _box(self) -> dict[str, np.ndarray]:
+        """The per-joint parameters of `_problem` as (14,) float64 arrays."""
+        p = self.p
+        return {name: np.ascontiguousarray(np.broadcast_to(value, 14), np.float64)
+                for name, value in (("q_min", self.chain.q_min), ("q_max", self.chain.q_max),
+                                    ("dq_min", p["dq_min"]), ("dq_max", p["dq_max"]),
+                                    ("task_clip", p["task_clip"]))}  # fmt: skip
+
+    def _problem(self, q, q_de, dq_task, d, grad):
+        """The step's QP but h: the task term clipped (dq_task, in place), g, the box (lo, hi),
+        the rows (A, b, on), and whether the inputs were finite (grad, dq_task, q_de; no NaN
+        d). By the kernel where built, else in numpy (`_rows`)."""
+        p, box = self.p, self._box
+        if (kernel := self.kernels["problem"]) is not None and np.ndim(p["alpha"]) == 0:
+            g, lo, hi, b = np.empty(14), np.empty(14), np.empty(14), np.empty(d.shape[0])
+            A, on = np.empty_like(grad), np.empty(d.shape[0], bool)
+            kind = 2 if self.method == "cbf_qp" else 0 if self.barrier == "log" else 1
+            finite = kernel.problem(q, q_de, dq_task, d, grad, box["q_min"], box["q_max"],
+                                    box["dq_min"], box["dq_max"], box["task_clip"],
+                                    float(p["alpha"]), float(p["beta"]), self._thresholds,
+                                    self._activations, float(p["d_floor"]), kind,
+                                    float(p["cbf_k"]), g, lo, hi, A, b, on)  # fmt: skip
+            return g, lo, hi, A, b, on, finite
+        finite = bool(np.isfinite(grad).all() and np.isfinite(dq_task).all()
+                      and np.isfinite(q_de).all() and not np.isnan(d).any())  # fmt: skip
+        np.minimum(np.maximum(dq_task, -box["task_clip"], out=dq_task), box["task_clip"],
+                   out=dq_task)  # fmt: skip
+        g = -p["alpha"] * dq_task + p["beta"] * (q - q_de)
+        lo = np.maximum(box["q_min"] - q, box["dq_min"])
+        hi = np.minimum(box["q_max"] - q, box["dq_max"])
+        lo, hi = np.minimum(lo, box["dq_max"]), np.maximum(hi, box["dq_min"])
+        return g, lo, hi, *self._rows(d, grad), finite
 
     def _rows(self, d, grad):
         """Rows (A, b, on) of the method, as `control.problem.barrier_rows` / `cbf_rows`."""

@@ -25,8 +25,10 @@ kin = _load("kin")  # joint frames and the IK (realtime.kinematics)
 filter = _load("filter")  # the point filter and the env candidates
 selfdist = _load("selfdist")  # the arm-arm rows of a pairwise self network
 envnet = _load("envnet")  # the env rows around the env network's matrix products
+problem = _load("problem")  # the step's QP: the task term's clip, g, the box, the rows
 
-KERNELS = {"qp": qp, "kin": kin, "filter": filter, "selfdist": selfdist, "envnet": envnet}
+KERNELS = {"qp": qp, "kin": kin, "filter": filter, "selfdist": selfdist, "envnet": envnet,
+           "problem": problem}  # fmt: skip
 
 
 def available() -> dict[str, bool]:
