@@ -41,10 +41,10 @@ default allocator and set up as the real-time loop (`keep_memory`: glibc keeps w
 frees, `gms_jax.realtime.process`), taken in turn twice, with their minor page faults per step;
 `slsqp_paper_alone` the paper's step so (`keep_memory`), and `ratio_vs_slsqp_alone` = its p50 /
 ours' alone p50 (the interleaved `ratio_vs_slsqp` gives the shorter step the colder caches:
-the other variants' steps run between two of its steps); this process is then set up so, and every variant is timed so (`minor_faults_per_step`, each
-variant's last round). Prints one JSON object and writes results/bench_realtime.json, and beside
-it bench_realtime.png (the latency distributions of ours, the exact step and the paper's step
-per N).
+the other variants' steps run between two of its steps); this process is then set up so,
+and every variant is timed so (`minor_faults_per_step`, each variant's last round). Prints one
+JSON object and writes results/bench_realtime.json, and beside it bench_realtime.png (the
+latency distributions of ours, the exact step and the paper's step per N).
 """
 
 import os

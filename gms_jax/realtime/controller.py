@@ -29,6 +29,7 @@ internal error return the hold command dq = 0 with a status (`STATUS_NAMES`).
 from __future__ import annotations
 
 import functools
+import math
 import numbers
 import time
 from dataclasses import dataclass, field
@@ -74,7 +75,7 @@ class StepInfo:
         kkt_residual, max_violation: of the last QP (inf on a hold before the QP).
         d: (R,) row distances [m] (env left, env right, self).
         active: (R,) rows switched on.
-        slack: (R,) row values at dq (+inf if off).
+        slack: (R,) row values at dq (+inf if off; computed when read).
         n_points, n_kept: input points, and points left after the filter.
         q_de: (14,) the IK solution [rad].
         stages_s: wall time of each stage [s].
@@ -88,12 +89,19 @@ class StepInfo:
     max_violation: float = np.inf
     d: np.ndarray | None = None
     active: np.ndarray | None = None
-    slack: np.ndarray | None = None
+    rows: tuple | None = None  # (A, b, dq) of the QP, for `slack`
     n_points: int = 0
     n_kept: int = 0
     q_de: np.ndarray | None = None
     stages_s: dict[str, float] = field(default_factory=dict)
     message: str = ""
+
+    @property
+    def slack(self) -> np.ndarray | None:
+        if self.rows is None or self.active is None:
+            return None
+        A, b, x = self.rows
+        return np.where(self.active, A @ x - b, np.inf)
 
     @property
     def status_name(self) -> str:
@@ -108,6 +116,12 @@ class _Hold(Exception):
     def __init__(self, status: int, message: str):
         super().__init__(message)
         self.status = status
+
+
+def _finite(x: np.ndarray) -> bool:
+    """Whether every entry of x is finite, by its sum (NaN and inf propagate; a few us less
+    than np.isfinite(x).all() on a step's small arrays, whose entries are far from overflow)."""
+    return math.isfinite(x.sum())
 
 
 def _array(x, name: str) -> np.ndarray:
@@ -131,7 +145,7 @@ def _targets(targets) -> tuple[np.ndarray, np.ndarray]:
     if pos.shape != (2, 3) or rot.shape != (2, 3, 3):
         raise _Hold(INVALID_INPUT, f"targets must be (2, 3) and (2, 3, 3), got {pos.shape} "
                                    f"and {rot.shape}")  # fmt: skip
-    if not (np.isfinite(pos).all() and np.isfinite(rot).all()):
+    if not (_finite(pos) and _finite(rot)):
         raise _Hold(INVALID_INPUT, "targets are not finite")
     return pos, rot
 
@@ -315,15 +329,19 @@ class Controller:
             )
         if info.hold:
             self._y[:] = 0.0
-        q_arr = np.asarray(q, np.float64) if np.shape(q) == (14,) else None
-        if q_arr is not None and np.isfinite(q_arr).all():
-            self._q_cmd = q_arr + dq
+        if not info.hold:  # q was checked
+            self._q_cmd = self._q + dq
+        else:
+            q_arr = np.asarray(q, np.float64) if np.shape(q) == (14,) else None
+            if q_arr is not None and np.isfinite(q_arr).all():
+                self._q_cmd = q_arr + dq
         return dq, info
 
     def _step(self, q, points, targets, stamp, info: StepInfo, t0: float) -> np.ndarray:
         q = _array(q, "q")
-        if q.shape != (14,) or not np.isfinite(q).all():
+        if q.shape != (14,) or not _finite(q):
             raise _Hold(INVALID_INPUT, f"q must be 14 finite joint angles, got shape {q.shape}")
+        self._q = q
         if stamp is not None and self.max_age_s is not None:
             age = time.monotonic() - stamp
             if not age <= self.max_age_s:
@@ -377,7 +395,7 @@ class Controller:
         info.status, info.iterations = sol.status, iterations
         info.kkt_residual, info.max_violation = sol.kkt_residual, sol.max_violation
         info.d, info.active = d, on
-        info.slack = np.where(on, A @ sol.x - b, np.inf)
+        info.rows = (A, b, sol.x)
         self._y = sol.y
         return sol.x
 
@@ -395,12 +413,18 @@ class Controller:
         """q_de (14,): the damped-least-squares IK of the targets from q_init (`ik_dls`)."""
         if (kin := self.kernels["kin"]) is None:
             return ik_dls(self.chain, q_init, target_pos, target_rot, **self.ik)
-        q, ch, ik = np.empty(14), self.chain, self.ik
+        q = np.empty(14)
         kin.ik(q_init, np.ascontiguousarray(target_pos), np.ascontiguousarray(target_rot),
-               ch._template, ch._cols, ch._cols_turned, ch._q_ref, ch.tcp, ch.q_min, ch.q_max,
-               int(ik["iters"]), float(ik["damping"]), float(ik["step_clip"]),
-               float(ik["rot_weight"]), q)  # fmt: skip
+               *self._ik_args, q)  # fmt: skip
         return q
+
+    @functools.cached_property
+    def _ik_args(self) -> tuple:
+        """The chain's arrays and the IK parameters, as `kin.ik` takes them."""
+        ch, ik = self.chain, self.ik
+        return (ch._template, ch._cols, ch._cols_turned, ch._q_ref, ch.tcp, ch.q_min, ch.q_max,
+                int(ik["iters"]), float(ik["damping"]), float(ik["step_clip"]),
+                float(ik["rot_weight"]))  # fmt: skip
 
     def _task(self, S, target_pos, target_rot):
         """The task term J^+ (task_gain err) (2, 7) at frames S, before its clip."""
@@ -523,15 +547,16 @@ class Controller:
         selection."""
         k, ks = self.env_rows, self.self_rows
         grad = np.zeros((2 * k + ks, 14))
-        d = np.full(2 * k + ks, np.inf)
+        d = self._no_rows.copy()
         index, links = selection
-        owner = np.repeat([0, 1], [len(i) for i in index])
         kinematic = self.env_net.kinematic or self.self_net.kinematic
         if kinematic and S is None:
             S = self._frames(q)
-        if owner.size and self._env_kernel is not None:
+        near = len(index[0]) + len(index[1]) > 0
+        if near and self._env_kernel is not None:
             self._env_rows_native(q, S, kept, index, links, d, grad)
-        elif owner.size:
+        elif near:
+            owner = np.repeat([0, 1], [len(i) for i in index])
             if self.env_net.kinematic:
                 L = self.features.links(S)
                 world = np.concatenate([kept[i] for i in index])
@@ -748,6 +773,11 @@ class Controller:
     def _per_row(self, env, self_) -> np.ndarray:
         """(R,) row-order vector: `env` on the env rows, `self_` on the arm-arm rows."""
         return np.concatenate([np.full(2 * self.env_rows, env), np.full(self.self_rows, self_)])
+
+    @functools.cached_property
+    def _no_rows(self) -> np.ndarray:
+        """(R,) +inf: the row distances before any row is found."""
+        return np.full(2 * self.env_rows + self.self_rows, np.inf)
 
     @functools.cached_property
     def _h(self) -> np.ndarray:
