@@ -185,7 +185,7 @@ def run_rates(bundle: Path, rates, duration_s: float, candidates, points_per_obs
     import matplotlib.pyplot as plt
     from tqdm import tqdm
 
-    from gms_jax.realtime import Controller
+    from gms_jax.realtime import Controller, native
     from gms_jax.robot import load_dual_arm
     from gms_jax.sim.scenario import paper_scenario
 
@@ -193,6 +193,7 @@ def run_rates(bundle: Path, rates, duration_s: float, candidates, points_per_obs
     scenario = paper_scenario(robot, duration_s=duration_s)
     summary = {"bundle": str(bundle), "git_revision": git_revision(), "cpu": cpu_name(),
                "duration_s": duration_s, "candidates": candidates,
+               "kernels": native.available(),
                **({} if process is None else {"process": process}), "rates": {}}  # fmt: skip
     out_dir.mkdir(parents=True, exist_ok=True)
     fig, ax = plt.subplots(figsize=(6, 3.5))
