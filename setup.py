@@ -20,6 +20,9 @@ setup(
             sources=[f"gms_jax/realtime/native/{name}.c"],
             depends=["gms_jax/realtime/native/common.h"],
             extra_compile_args=FLAGS,
+            # without a C compiler the install still succeeds, and each stage takes its numpy
+            # code (`native.available()` says which; CI requires them all)
+            optional=True,
         )
         for name in KERNELS
     ]
