@@ -11,6 +11,7 @@
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
 #include <math.h>
+#include <stdint.h>
 #include <string.h>
 
 /* One array argument: the buffer view (released by `arrays_release`) and its data. */
@@ -56,6 +57,28 @@ static inline Py_ssize_t arg_count(const Arg *arg) { return arg->view.len / arg-
 static inline void arrays_release(Arg *args, int n) {
     for (int i = 0; i < n; i++)
         if (args[i].held) PyBuffer_Release(&args[i].view);
+}
+
+/* exp(t) in float32 for t in [-87, 80] (the caller clamps; n + 127 stays in 1 .. 243): t =
+ * n ln 2 + f (n by the 1.5 * 2^23 rounding trick, n ln 2 in two parts, Cody-Waite), exp(f) by
+ * Cephes's expf polynomial (~1 ulp on |f| <= ln 2 / 2), 2^n through the exponent bits. Plain
+ * arithmetic, so the loops that call it vectorise (libm's expf does not). */
+static inline float expf_poly(float t) {
+    const float shift = 12582912.0f;
+    const float n = (t * 1.44269504088896341f + shift) - shift;
+    const float f = (t - n * 0.693359375f) + n * 2.12194440e-4f;
+    float p = 1.9875691500e-4f;
+    p = p * f + 1.3981999507e-3f;
+    p = p * f + 8.3334519073e-3f;
+    p = p * f + 4.1665795894e-2f;
+    p = p * f + 1.6666665459e-1f;
+    p = p * f + 5.0000001201e-1f;
+    const float e = p * f * f + f + 1.0f;
+    const union {
+        int32_t bits;
+        float value;
+    } scale = {.bits = ((int32_t)n + 127) << 23};
+    return e * scale.value;
 }
 
 #endif

@@ -23,8 +23,8 @@
  *       network inputs: through the joint features, and through the link-frame coordinates
  *       by the hinges (d x / d q_j = z_j x (x - a_j), `KinematicFeatures.env_grad`).
  *
- * sigmoid uses its own exp (range reduction to 2^n e^r, |r| <= ln 2 / 2, and Cephes's degree-6
- * polynomial: ~1 ulp in float32, as numpy's) so that the loop vectorises; the functions are
+ * sigmoid uses `expf_poly` (common.h: ~1 ulp in float32, as numpy's exp) so that the loop
+ * vectorises; the functions are
  * compiled twice, for x86-64-v3 (AVX2) and for the x86-64 baseline, and the loader picks one
  * (the products are not contracted to FMA: -std=c11 keeps -ffp-contract=off).
  */
@@ -136,26 +136,6 @@ done:
 
 /* ---- silu ------------------------------------------------------------------------------- */
 
-/* exp(x) for x in [-87, 80] (the caller clamps): x = n ln 2 + r, e^r by Cephes's expf
- * polynomial, 2^n through the exponent bits. */
-static inline float exp_clamped(float x) {
-    const float shifter = 12582912.0f; /* 1.5 * 2^23: adding it rounds to an integer */
-    const float nf = (x * 1.44269504088896341f + shifter) - shifter;
-    const float r = (x - nf * 0.693359375f) - nf * -2.12194440e-4f;
-    float p = 1.9875691500e-4f;
-    p = p * r + 1.3981999507e-3f;
-    p = p * r + 8.3334519073e-3f;
-    p = p * r + 4.1665795894e-2f;
-    p = p * r + 1.6666665459e-1f;
-    p = p * r + 5.0000001201e-1f;
-    const float e = p * r * r + r + 1.0f;
-    const union {
-        int32_t bits;
-        float value;
-    } scale = {.bits = ((int32_t)nf + 127) << 23};
-    return e * scale.value;
-}
-
 MULTIVERSION
 static void silu_row(float *x, const float *bias, float *s, float *h, Py_ssize_t n) {
     for (Py_ssize_t i = 0; i < n; i++) {
@@ -165,7 +145,7 @@ static void silu_row(float *x, const float *bias, float *s, float *h, Py_ssize_t
         float v = -x[i]; /* (comparisons, not fminf / fmaxf: those do not vectorise) */
         v = v > 80.0f ? 80.0f : v;
         v = v < -87.0f ? -87.0f : v;
-        const float e = exp_clamped(v);
+        const float e = expf_poly(v);
         s[i] = 1.0f / (1.0f + e);
         h[i] = x[i] * s[i];
     }

@@ -151,28 +151,6 @@ static void dense_back_c(const float *g, size_t rows, size_t n, const float *W, 
         }
 }
 
-/* exp(t) in float32 for t in [-87, 80]: t = n ln 2 + f with n = round(t / ln 2) (adding
- * 1.5 2^23 rounds; n ln 2 in two parts, Cody-Waite), exp(f) by Cephes' degree-7 polynomial
- * (~1 ulp on |f| <= ln 2 / 2), 2^n built in the exponent bits (n + 127 in 1 .. 243). */
-static inline float exp_c(float t) {
-    const float shift = 12582912.0f; /* 1.5 2^23: t / ln 2 + shift holds n in its low bits */
-    const float rounded = t * 1.44269504f + shift;
-    const float n = rounded - shift;
-    const float f = (t - n * 0.693359375f) + n * 2.12194440e-4f;
-    float p = 1.9875691500e-4f;
-    p = p * f + 1.3981999507e-3f;
-    p = p * f + 8.3334519073e-3f;
-    p = p * f + 4.1665795894e-2f;
-    p = p * f + 1.6666665459e-1f;
-    p = p * f + 5.0000001201e-1f;
-    const float e = p * f * f + f + 1.0f;
-    uint32_t bits;
-    memcpy(&bits, &rounded, sizeof bits);
-    bits = (bits - 0x4B400000u + 127u) << 23; /* rounded's bits are shift's plus n */
-    float scale;
-    memcpy(&scale, &bits, sizeof scale);
-    return e * scale;
-}
 
 /* In place, x (n,) -> silu(x) = x s with s = 1 / (1 + exp(-x)), and dact (n,) = silu'(x) =
  * s (1 + x (1 - s)) (`mlp._act`, `_act_grad`). exp's argument is capped at 80 as in
@@ -184,7 +162,7 @@ static void silu_c(float *restrict x, float *restrict dact, size_t n) {
         dact[i] = t > -87.0f ? t : -87.0f;
     }
     for (size_t i = 0; i < n; i++) {
-        const float s = 1.0f / (1.0f + exp_c(dact[i]));
+        const float s = 1.0f / (1.0f + expf_poly(dact[i]));
         dact[i] = s * (1.0f + x[i] * (1.0f - s));
         x[i] *= s;
     }
@@ -263,7 +241,7 @@ AVX2 static void dense_back_avx2(const float *g, size_t rows, size_t n, const fl
         }
 }
 
-/* `exp_c` on 8 lanes (the same reduction and polynomial, by FMAs). */
+/* `expf_poly` (common.h) on 8 lanes (the same reduction and polynomial, by FMAs). */
 AVX2 static inline __m256 exp_avx2(__m256 t) {
     const __m256 n = _mm256_round_ps(_mm256_mul_ps(t, _mm256_set1_ps(1.44269504f)),
                                      _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
