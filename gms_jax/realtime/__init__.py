@@ -1,4 +1,5 @@
-"""The real-time controller for one physical robot: numpy only (no JAX import anywhere below).
+"""The real-time controller for one physical robot: numpy and its own C kernels (`native`), no
+JAX import anywhere below.
 
 `Controller.from_bundle(path)` loads a bundle written by `gms_jax.export`; `step(q, points,
 targets) -> (dq, StepInfo)` runs one control step (see `controller.py`); `configure_process`

@@ -1,4 +1,4 @@
-"""The real-time controller: one dual-arm robot, one control step at a time, numpy only.
+"""The real-time controller: one dual-arm robot, one control step at a time, without JAX.
 
 `Controller.from_bundle(path)` loads an exported bundle; `step(q, points, targets)` runs the
 whole pipeline of `gms_jax.sim.rollout`'s control step for one robot:
@@ -19,8 +19,13 @@ max error) and only on the `candidates` (8) points nearest each such link by the
 distance, in float32; the arm-arm rows from `self_gate` up (0.28 m with the paper's parameters),
 which cannot bind in one step, skip their backward pass; a pairwise self network runs only on
 the capsule pairs that bounds from the endpoint distances and `self_margin` (the network's
-held-out max error) leave in reach of a row (`_self_pairs`); the filter's distances are float32
-(about 1 um; bench_realtime.py measures the effect of each on dq).
+held-out max error) leave in reach of a row (`_self_pairs`); the numpy filter's distances are
+float32 (about 1 um; bench_realtime.py measures the effect of each on dq).
+
+Every stage but the env network's matrix products (numpy's BLAS) runs a C kernel of
+`gms_jax.realtime.native` where it was built (`kernels="native"`, the default; each kernel is
+tested against the numpy code of its stage, which `kernels="numpy"` runs instead): the same
+numbers to rounding (float32 rounding in the networks; the filter's distances in float64).
 
 `step` never raises: invalid input (NaN, wrong shape), stale input, a missed deadline or an
 internal error return the hold command dq = 0 with a status (`STATUS_NAMES`).
