@@ -80,7 +80,8 @@ class StepInfo:
         kkt_residual, max_violation: of the last QP (inf on a hold before the QP).
         d: (R,) row distances [m] (env left, env right, self).
         active: (R,) rows switched on.
-        slack: (R,) row values at dq (+inf if off; computed when read).
+        slack: (R,) row values at dq (+inf if off; computed when read, from `rows`).
+        rows: the QP's (A (R, 14), b (R,), dq (14,)) (None on a hold before the QP).
         n_points, n_kept: input points, and points left after the filter.
         q_de: (14,) the IK solution [rad].
         stages_s: wall time of each stage [s].
