@@ -4,7 +4,7 @@ Python.h, arrays through the buffer protocol: `common.h`).
 Each kernel is an optional extension module: `None` here where it was not built (e.g. the
 source tree on a machine that only sets PYTHONPATH), and the controller then takes the numpy
 path of the same stage (`Controller(kernels="numpy")` forces it). The numpy modules of
-gms_jax.realtime stay the reference the kernels are tested against (tests/test_native.py).
+gms_jax.realtime stay the reference the kernels are tested against (tests/test_native_*.py).
 """
 
 from __future__ import annotations
