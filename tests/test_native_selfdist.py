@@ -42,7 +42,7 @@ def _net_args(net) -> tuple:
 def _geometry(rt: Controller, S: np.ndarray) -> tuple:
     a, b = rt._capsules(S)
     z, anchor = np.ascontiguousarray(S[:, 1:8, :3, 2]), np.ascontiguousarray(S[:, 1:8, :3, 3])
-    return a, b, z, anchor, rt.features.moved_by, rt.cap_half, rt.cap_radius
+    return a, b, z, anchor, rt.features.moved_by, rt.cap_radius
 
 
 def _kernel(rt: Controller, S: np.ndarray):
@@ -59,7 +59,7 @@ def _kernel(rt: Controller, S: np.ndarray):
 def _reference(rt: Controller, q: np.ndarray, S: np.ndarray):
     """The same from the numpy code (`Controller._distances`' self part)."""
     x, cache = rt.features.self_(*rt._capsules(S))
-    pairs = None if rt.self_margin is None else rt._self_pairs(cache[2])
+    pairs = None if rt.self_margin is None else rt._self_pairs(*rt._capsules(S))
     d, grad = rt.self_net.smallest(q, rt.self_rows, x,
                                    lambda g_x: rt.features.self_grad(S, cache, g_x),
                                    rt.self_gate, pairs)  # fmt: skip

@@ -484,11 +484,11 @@ def test_self_gate_drops_only_far_arm_arm_rows(bundle, robot):
 
 
 def test_self_pairs_keep_every_pair_that_can_give_a_row(pairwise_bundle, robot):
-    """The capsule-pair bounds from the endpoint distances hold against the exact pair
-    distances, and for any outputs within the bundle's self margin of the exact distances the
-    4 smallest below the self gate are among the pairs the controller evaluates."""
+    """The numpy capsule-pair distances equal the JAX oracle's (float64), and for any outputs
+    within the bundle's self margin of the exact distances the 4 smallest below the self gate
+    are among the pairs the controller evaluates."""
     from gms_jax.geometry.oracle import self_distance_matrix
-    from gms_jax.realtime.geometry import capsule_pair_bounds
+    from gms_jax.realtime.geometry import capsule_pair_distances
 
     rt = Controller.from_bundle(pairwise_bundle, deadline_s=10.0)
     assert read_bundle(pairwise_bundle).controller["self_margin"] == rt.self_margin == 0.02
@@ -502,17 +502,39 @@ def test_self_pairs_keep_every_pair_that_can_give_a_row(pairwise_bundle, robot):
     kept_counts = []
     for i in range(40):
         q = _state(robot, rng)[0] if i % 2 else rng.uniform(rt.chain.q_min, rt.chain.q_max)
-        _, (_, _, sq) = rt.features.self_(*rt._capsules(rt.chain.frames(q)))
-        lower, upper = capsule_pair_bounds(sq, rt.cap_half, rt.cap_radius)
+        a, b = rt._capsules(rt.chain.frames(q))
         exact = np.asarray(pair_distances(jnp.asarray(q)))
-        assert np.all(lower <= exact + 1e-9) and np.all(exact <= upper + 1e-9)
-        kept = rt._self_pairs(sq)
+        np.testing.assert_allclose(capsule_pair_distances(a, b, rt.cap_radius), exact,
+                                   rtol=0, atol=1e-12)  # fmt: skip
+        kept = rt._self_pairs(a, b)
         for _ in range(50):
             out = (exact + rng.uniform(-rt.self_margin, rt.self_margin, exact.shape)).ravel()
             rows = np.argsort(out, kind="stable")[:4]
             assert np.isin(rows[out[rows] < rt.self_gate], kept).all()
         kept_counts.append(kept.size)
-    assert min(kept_counts) < 20 and max(kept_counts) > 4, kept_counts
+    assert min(kept_counts) < 10 and max(kept_counts) > 4, kept_counts
+
+
+def test_capsule_pair_distances_on_degenerate_segments():
+    """Parallel, collinear, crossing and zero-length segments: the numpy pair distances equal
+    the JAX primitive's (float64) minus the radii."""
+    from gms_jax.geometry.primitives import segment_segment_distance
+    from gms_jax.realtime.geometry import capsule_pair_distances
+
+    rng = np.random.default_rng(4)
+    a, b = rng.normal(size=(2, 12, 3)), rng.normal(size=(2, 12, 3))
+    b[0, 0] = a[0, 0]  # a point
+    b[1, 1] = a[1, 1] + 1e-30  # a point up to rounding
+    b[1, 2] = a[1, 2] + 2.0 * (b[0, 2] - a[0, 2])  # parallel to left 2
+    a[1, 3] = a[0, 3] + 0.3 * (b[0, 3] - a[0, 3])  # collinear, overlapping left 3
+    b[1, 3] = a[0, 3] + 1.7 * (b[0, 3] - a[0, 3])
+    a[1, 4], b[1, 4] = a[0, 4] - 0.1, a[0, 4] + 0.1  # crossing left 4 at its start
+    radius = rng.uniform(0.0, 0.1, (2, 12))
+    exact = jax.vmap(jax.vmap(segment_segment_distance, (None, None, 0, 0)), (0, 0, None, None))(
+        *map(jnp.asarray, (a[0], b[0], a[1], b[1])))
+    expected = np.asarray(exact) - radius[0][:, None] - radius[1][None, :]
+    np.testing.assert_allclose(capsule_pair_distances(a, b, radius), expected, rtol=0,
+                               atol=1e-12)  # fmt: skip
 
 
 @BUNDLES

@@ -18,8 +18,8 @@ env network runs only for links within `env_gate` of the cloud (0.2 m + the netw
 max error) and only on the `candidates` (8) points nearest each such link by the exact capsule
 distance, in float32; the arm-arm rows from `self_gate` up (0.28 m with the paper's parameters),
 which cannot bind in one step, skip their backward pass; a pairwise self network runs only on
-the capsule pairs that bounds from the endpoint distances and `self_margin` (the network's
-held-out max error) leave in reach of a row (`_self_pairs`); the numpy filter's distances are
+the capsule pairs whose exact distance `self_margin` (the network's held-out max error) leaves
+in reach of a row (`_self_pairs`); the numpy filter's distances are
 float32 (about 1 um; bench_realtime.py measures the effect of each on dq).
 
 Every stage but the env network's matrix products (numpy's BLAS) runs a C kernel of
@@ -49,7 +49,7 @@ from gms_jax.realtime.features import KinematicFeatures
 from gms_jax.realtime.geometry import (
     Segments,
     bounding_box,
-    capsule_pair_bounds,
+    capsule_pair_distances,
     in_box,
     point_features,
 )
@@ -64,6 +64,7 @@ SOLVED, INFEASIBLE, MAX_ITER, INVALID_INPUT = (
 )
 DEADLINE_MISSED, STALE_INPUT, INTERNAL_ERROR = 4, 5, 6
 SELF_GATE_GRAD_BOUND = 28.0  # [m] bound on |grad d_self|_1 for `Controller._self_gate`
+PAIR_SLACK = 1e-9  # [m] on the exact pair distances of `Controller._self_pairs`
 STATUS_NAMES = ("solved", "infeasible", "max_iter", "invalid_input", "deadline_missed",
                 "stale_input", "internal_error")  # fmt: skip
 HOLDS = (INVALID_INPUT, DEADLINE_MISSED, STALE_INPUT, INTERNAL_ERROR)
@@ -282,7 +283,6 @@ class Controller:
         self.cap_r_flat = r["capsule_radius"].reshape(-1, 1)
         self._cap_r_filter = self.cap_r_flat.astype(self.filter_dtype)
         self.cap_radius = r["capsule_radius"]  # (2, 12)
-        self.cap_half = 0.5 * np.linalg.norm(r["capsule_b"] - r["capsule_a"], axis=-1)  # (2, 12)
         counts = np.bincount(frames, minlength=HAND + 1)
         if np.any(np.diff(frames) < 0) or counts.min() < 1 or counts.max() > 2:
             raise ValueError("capsules must be listed by frame, one or two per frame")
@@ -606,7 +606,7 @@ class Controller:
                 x,
                 lambda g_x: self.features.self_grad(S, x_cache, g_x),
                 self.self_gate,
-                None if self.self_margin is None else self._self_pairs(x_cache[2]),
+                None if self.self_margin is None else self._self_pairs(*self._capsules(S)),
             )
         else:
             d[2 * k :], grad[2 * k :] = self.self_net.smallest(q, ks, gate=self.self_gate)
@@ -683,27 +683,28 @@ class Controller:
         d, grad = np.empty(self.self_rows), np.empty((self.self_rows, 14))
         kernel.self_rows(a, b, np.ascontiguousarray(hinge[..., 0]),
                          np.ascontiguousarray(hinge[..., 1]), self.features.moved_by,
-                         self.cap_half, self.cap_radius,
+                         self.cap_radius,
                          np.inf if self.self_margin is None else self.self_margin,
                          np.inf if self.self_gate is None else self.self_gate, self.self_rows,
                          *net, d, grad)  # fmt: skip
         return d, grad
 
-    def _self_pairs(self, sq: np.ndarray) -> np.ndarray:
-        """The pairs (ascending flat indices) a pairwise self network runs on, from the
-        squared keypoint distances sq (24, 24) of `KinematicFeatures.self_`.
+    def _self_pairs(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """The pairs (ascending flat indices) a pairwise self network runs on, at the world
+        capsule endpoints a, b (2, 12, 3).
 
-        With every output within m = `self_margin` of its pair's distance, bounded below and
-        above by L and U (`geometry.capsule_pair_bounds`), a pair's output is at least L - m,
-        and at least `self_rows` outputs are at most the k-th smallest U + m: a pair with L - m
-        at or above that, or at or above `self_gate` (where rows are dropped anyway), can give
-        no row, and is not evaluated."""
-        lower, upper = capsule_pair_bounds(sq, self.cap_half, self.cap_radius)
+        With every output within m = `self_margin` of its pair's exact distance D (the pair
+        labels the network learnt, `geometry.capsule_pair_distances`), a pair's output is at
+        least D - m, and at least `self_rows` outputs are at most the k-th smallest D + m: a
+        pair with D - m at or above that, or at or above `self_gate` (where rows are dropped
+        anyway), can give no row, and is not evaluated (`PAIR_SLACK` covers the rounding of D
+        against the JAX code's)."""
+        D = capsule_pair_distances(a, b, self.cap_radius).reshape(-1)
         m, k = self.self_margin, self.self_rows
-        cutoff = np.partition(upper.reshape(-1), k - 1)[k - 1] + m
+        cutoff = np.partition(D, k - 1)[k - 1] + m
         if self.self_gate is not None:
             cutoff = min(cutoff, self.self_gate)
-        return np.flatnonzero(lower.reshape(-1) - m < cutoff)
+        return np.flatnonzero(D - m < cutoff + PAIR_SLACK)
 
     def _slsqp(self, h, g, A, b, lo, hi, on, q, kept, selection) -> qp.QPResult:
         """The step's problem by SciPy SLSQP from dq = 0, as the paper solved it: for the

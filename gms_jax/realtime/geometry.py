@@ -13,8 +13,8 @@ axis (contiguous, vectorised). In float64 the expansion costs ~1e-16 m^2 of canc
 float32 (`Segments.astype`, the real-time filter's default) ~1e-7 m^2 for points within ~1 m
 of the origin: ~1 um on a distance of a few cm.
 
-`capsule_pair_bounds` bounds the distance of every left-right capsule pair from the squared
-distances between their endpoints alone (which the self network's features already hold).
+`capsule_pair_distances` gives the signed distance of every left-right capsule pair (the self
+network's pair labels), which decides the pairs a pairwise self network runs on.
 """
 
 from __future__ import annotations
@@ -93,25 +93,34 @@ def bounding_box(a: np.ndarray, b: np.ndarray, margin: float) -> tuple[np.ndarra
     return ends.min(axis=0) - margin, ends.max(axis=0) + margin
 
 
-def capsule_pair_bounds(sq: np.ndarray, half: np.ndarray, radius: np.ndarray):
-    """Lower and upper bounds (n, n) [m] on the signed distance of left capsule i and right
-    capsule j, from the squared distances sq (2n, 2n) [m^2] between their endpoints (rows: the
-    left arm's, columns: the right arm's; a of all n capsules, then b), the half-lengths
-    (2, n) [m] and radii (2, n) [m] of both arms' capsules.
+def capsule_pair_distances(a: np.ndarray, b: np.ndarray, radius: np.ndarray) -> np.ndarray:
+    """Signed distances (n, n) [m] of every left capsule i (rows) and right capsule j, from the
+    world endpoints a, b (2, n, 3) and radii (2, n): the distance of their segments minus both
+    radii, by the formula of `gms_jax.geometry.segment_segment_closest` (Ericson's: the lines'
+    closest parameter s, clamped; t from s, clamped; s again from t, clamped; a segment shorter
+    than eps times the problem's scale is a point, near-parallel lines start from s = 0)."""
+    eps2, floor = np.finfo(np.float64).eps ** 2, _FLOOR
+    a0, a1 = a[0][:, None], b[0][:, None]  # (n, 1, 3): left
+    b0, b1 = a[1][None], b[1][None]  # (1, n, 3): right
+    d1, d2, r = a1 - a0, b1 - b0, a0 - b0
 
-    Upper: the nearer endpoint pair's distance minus both radii (the segments are no farther
-    apart than any two of their points). Lower: the midpoints' distance minus both half-lengths
-    and radii (each segment lies within its half-length of its midpoint). With endpoints
-    m +- u and m' +- v, the four squared endpoint distances |m - m' +- u -+ v|^2 sum to
-    4 |m - m'|^2 + 4 |u|^2 + 4 |v|^2 (the cross terms cancel), so the midpoints' distance needs
-    no positions."""
-    n = half.shape[1]
-    aa, ab, ba, bb = sq[:n, :n], sq[:n, n:], sq[n:, :n], sq[n:, n:]
-    h2 = half * half
-    mid_sq = 0.25 * (aa + ab + ba + bb) - h2[0][:, None] - h2[1][None, :]
-    mid = np.sqrt(np.maximum(mid_sq, 0.0))
-    radii = radius[0][:, None] + radius[1][None, :]
-    lower = mid - half[0][:, None] - half[1][None, :] - radii
-    nearest = np.minimum(np.minimum(aa, ab), np.minimum(ba, bb))
-    upper = np.sqrt(np.maximum(nearest, 0.0)) - radii
-    return lower, upper
+    def dot(x, y):
+        return np.einsum("...i,...i->...", x, y)
+
+    aa, ee, bd, c, f = dot(d1, d1), dot(d2, d2), dot(d1, d2), dot(d1, r), dot(d2, r)
+    scale2 = aa + ee + dot(r, r)
+    ok1 = aa > np.maximum(eps2 * scale2, floor)
+    ok2 = ee > np.maximum(eps2 * scale2, floor)
+    n = np.cross(d1, d2)
+    nn = dot(n, n)
+    skew = ok1 & ok2 & (nn > np.maximum(eps2 * aa * ee, floor))
+
+    def unit_ratio(num, den, ok):
+        den = np.where(ok, den, 1.0)
+        return np.where(ok, np.clip(num, 0.0, den) / den, 0.0)
+
+    s = unit_ratio(dot(np.cross(d2, r), n), nn, skew)
+    t = unit_ratio(bd * s + f, ee, ok2)
+    s = unit_ratio(bd * t - c, aa, ok1)
+    gap = r + s[..., None] * d1 - t[..., None] * d2
+    return np.sqrt(dot(gap, gap)) - radius[0][:, None] - radius[1][None, :]

@@ -10,7 +10,6 @@ def self_rows(
     hinge_z: NDArray[np.float64],
     hinge_a: NDArray[np.float64],
     moved_by: NDArray[np.float64],
-    cap_half: NDArray[np.float64],
     cap_radius: NDArray[np.float64],
     self_margin: float,
     self_gate: float,
@@ -31,6 +30,6 @@ def self_rows(
     evaluated) and their joint gradients into grad_out (k, 14); returns the number of capsule
     pairs evaluated (`Controller._self_pairs`; all 144 for self_margin = +inf). cap_a, cap_b
     (2, 12, 3) world capsule endpoints, hinge_z, hinge_a (2, 7, 3) the joints' world axes and
-    anchors, moved_by (7, 24), cap_half, cap_radius (2, 12); self_gate +inf: none; W0 (4, H),
+    anchors, moved_by (7, 24), cap_radius (2, 12); self_gate +inf: none; W0 (4, H),
     pair_bias (144, H) (first bias + pair embedding), hidden_W (H, H) and hidden_b (H,) per
     middle layer, w_out (H,). Raises ValueError on a wrong dtype, size or value."""

@@ -2,15 +2,15 @@
  * `Controller._distances` (gms_jax/realtime/controller.py) for a kinematic pairwise network
  * with the silu activation, computing in float32 (`Controller(net_dtype="float32")`).
  *
- *   self_rows(cap_a, cap_b, hinge_z, hinge_a, moved_by, cap_half, cap_radius, self_margin,
- *             self_gate, k, pair_keypoints, W0, pair_bias, hidden_W, hidden_b, w_out, b_out,
+ *   self_rows(cap_a, cap_b, hinge_z, hinge_a, moved_by, cap_radius, self_margin, self_gate, k,
+ *             pair_keypoints, W0, pair_bias, hidden_W, hidden_b, w_out, b_out,
  *             d_out, grad_out) -> the number of pairs evaluated
  *
  * In one call, from the world capsule endpoints of both arms (12 capsules each; an arm's 24
  * keypoints are the 12 starts a, then the 12 ends b):
- *  1. the squared keypoint distances sq (24 x 24: left keypoints by right keypoints) and the
- *     capsule pairs whose bounds leave them in reach of a row (`Controller._self_pairs`,
- *     `geometry.capsule_pair_bounds`);
+ *  1. the capsule pairs whose exact distance leaves them in reach of a row
+ *     (`Controller._self_pairs`, `geometry.capsule_pair_distances`), and the squared keypoint
+ *     distances sq (24 x 24: left keypoints by right keypoints);
  *  2. the network on those pairs (`NumpyMLP._pairwise_forward`): the pair's four smoothed
  *     keypoint distances sqrt(sq + eps^2) through the first layer W0 plus the pair's bias (the
  *     first bias + its embedding), silu hidden layers and a linear output;
@@ -28,6 +28,7 @@
  * outputs whose sums stay in registers over the layer's inputs, the weights read as stored
  * ((in, out) row-major), each weight row loaded once for the ROWS pairs.
  */
+#include <float.h>
 #include <stdint.h>
 #include <stdlib.h>
 
@@ -38,6 +39,7 @@
 #define N_PAIRS (N_CAPS * N_CAPS)    /* capsule pairs (left i, right j), row-major */
 #define N_ARM 7                      /* joints per arm */
 #define KEYPOINT_EPS 1e-3            /* [m], features.KEYPOINT_EPS */
+#define PAIR_SLACK 1e-9              /* [m], controller.PAIR_SLACK */
 #define MAX_HIDDEN 16                /* the most middle (H x H) layers */
 #define MAX_WIDTH 4096               /* the widest hidden layer H */
 #define ROWS 4                       /* pairs (forward) or rows (backward) per block */
@@ -57,29 +59,62 @@ static void keypoint_sq(const double *kp, double *sq) {
 }
 
 /* max(x, 0) and min(a, b) as numpy's maximum / minimum: NaN propagates. */
-static double clamp0(double x) { return x < 0.0 ? 0.0 : x; }
-static double nan_min(double a, double b) { return b < a || isnan(b) ? b : a; }
 
 /* a before b in numpy's ascending sort: NaN after every number. */
 static int sorts_before(double a, double b) { return a < b || (isnan(b) && !isnan(a)); }
 
-/* Bounds lower, upper (144,) [m] on each capsule pair's distance from sq
- * (`geometry.capsule_pair_bounds`): the midpoints' distance minus both half-lengths and radii
- * below (the four squared endpoint distances sum to 4 (|m - m'|^2 + |u|^2 + |v|^2) for
- * endpoints m +- u, m' +- v), the nearest endpoints' distance minus both radii above. */
-static void pair_bounds(const double *sq, const double *half, const double *radius,
-                        double *lower, double *upper) {
+static double dot3(const double *x, const double *y) {
+    return x[0] * y[0] + x[1] * y[1] + x[2] * y[2];
+}
+
+static void cross3(const double *x, const double *y, double *out) {
+    out[0] = x[1] * y[2] - x[2] * y[1];
+    out[1] = x[2] * y[0] - x[0] * y[2];
+    out[2] = x[0] * y[1] - x[1] * y[0];
+}
+
+/* clip(num / den, 0, 1) where ok, else 0 (primitives._unit_ratio). */
+static double unit_ratio(double num, double den, int ok) {
+    if (!ok) return 0.0;
+    const double c = num < 0.0 ? 0.0 : (num > den ? den : num);
+    return c / den;
+}
+
+/* The signed distances D (144,) [m] of every left capsule i and right capsule j (row-major),
+ * from their world endpoints cap_a, cap_b (2, 12, 3) and radii (2, 12): the segments' distance
+ * by `geometry.capsule_pair_distances`' formula (Ericson's, as
+ * gms_jax.geometry.segment_segment_closest) minus both radii. */
+static void pair_distances(const double *cap_a, const double *cap_b, const double *radius,
+                           double *D) {
+    const double eps2 = DBL_EPSILON * DBL_EPSILON, floor = sqrt(DBL_MIN);
     for (int i = 0; i < N_CAPS; i++)
         for (int j = 0; j < N_CAPS; j++) {
-            const double aa = sq[N_KP * i + j], ab = sq[N_KP * i + N_CAPS + j];
-            const double ba = sq[N_KP * (N_CAPS + i) + j];
-            const double bb = sq[N_KP * (N_CAPS + i) + N_CAPS + j];
-            const double hl = half[i], hr = half[N_CAPS + j];
-            const double radii = radius[i] + radius[N_CAPS + j];
-            const double mid_sq = 0.25 * (aa + ab + ba + bb) - hl * hl - hr * hr;
-            lower[N_CAPS * i + j] = sqrt(clamp0(mid_sq)) - hl - hr - radii;
-            const double nearest = nan_min(nan_min(aa, ab), nan_min(ba, bb));
-            upper[N_CAPS * i + j] = sqrt(clamp0(nearest)) - radii;
+            const double *a0 = cap_a + 3 * i, *a1 = cap_b + 3 * i;
+            const double *b0 = cap_a + 3 * (N_CAPS + j), *b1 = cap_b + 3 * (N_CAPS + j);
+            double d1[3], d2[3], r[3], n[3], c2r[3];
+            for (int x = 0; x < 3; x++) {
+                d1[x] = a1[x] - a0[x];
+                d2[x] = b1[x] - b0[x];
+                r[x] = a0[x] - b0[x];
+            }
+            const double aa = dot3(d1, d1), ee = dot3(d2, d2), bd = dot3(d1, d2);
+            const double c = dot3(d1, r), f = dot3(d2, r);
+            const double scale2 = aa + ee + dot3(r, r);
+            const double lim = eps2 * scale2 > floor ? eps2 * scale2 : floor;
+            const int ok1 = aa > lim, ok2 = ee > lim;
+            cross3(d1, d2, n);
+            cross3(d2, r, c2r);
+            const double nn = dot3(n, n);
+            const int skew = ok1 && ok2 && nn > (eps2 * aa * ee > floor ? eps2 * aa * ee : floor);
+            double sp = unit_ratio(dot3(c2r, n), nn, skew);
+            const double tp = unit_ratio(bd * sp + f, ee, ok2);
+            sp = unit_ratio(bd * tp - c, aa, ok1);
+            double gap = 0.0;
+            for (int x = 0; x < 3; x++) {
+                const double e = r[x] + sp * d1[x] - tp * d2[x];
+                gap += e * e;
+            }
+            D[N_CAPS * i + j] = sqrt(gap) - radius[i] - radius[N_CAPS + j];
         }
 }
 
@@ -98,25 +133,26 @@ static int smallest_k(const double *v, int n, int k, int *out) {
     return kept;
 }
 
-/* The pairs (ascending) the network runs on (`Controller._self_pairs`): those whose lower
- * bound minus the margin is below the k-th smallest upper bound plus the margin (at least k
- * outputs lie below that) and below the gate; every pair for an infinite margin. Returns
- * their count. */
-static int self_pairs(const double *sq, const double *half, const double *radius, double margin,
-                      double gate, int k, int *pairs) {
+/* The pairs (ascending) the network runs on (`Controller._self_pairs`): those whose exact
+ * distance minus the margin is below the k-th smallest distance plus the margin (at least k
+ * outputs lie below that) and below the gate (both + PAIR_SLACK); every pair for an infinite
+ * margin. Returns their count. */
+static int self_pairs(const double *cap_a, const double *cap_b, const double *radius,
+                      double margin, double gate, int k, int *pairs) {
     if (isinf(margin) && margin > 0) {
         for (int p = 0; p < N_PAIRS; p++) pairs[p] = p;
         return N_PAIRS;
     }
-    double lower[N_PAIRS], upper[N_PAIRS];
+    double D[N_PAIRS];
     int order[N_PAIRS];
-    pair_bounds(sq, half, radius, lower, upper);
-    smallest_k(upper, N_PAIRS, k, order);
-    double cutoff = upper[order[k - 1]] + margin;
+    pair_distances(cap_a, cap_b, radius, D);
+    smallest_k(D, N_PAIRS, k, order);
+    double cutoff = D[order[k - 1]] + margin;
     if (gate < cutoff) cutoff = gate;
+    cutoff += PAIR_SLACK;
     int m = 0;
     for (int p = 0; p < N_PAIRS; p++)
-        if (lower[p] - margin < cutoff) pairs[m++] = p;
+        if (D[p] - margin < cutoff) pairs[m++] = p;
     return m;
 }
 
@@ -450,8 +486,7 @@ static size_t round_up(size_t n) { return (n + ROWS - 1) / ROWS * ROWS; }
 /* The rows: d (k,), grad (k, 14); returns the number of pairs evaluated, or -1 with an
  * exception set (out of memory). */
 static int rows_of(const double *cap_a, const double *cap_b, const double *hinge_z,
-                   const double *hinge_a, const double *moved_by, const double *half,
-                   const double *radius, double margin, double gate, int k,
+                   const double *hinge_a, const double *moved_by, const double *radius, double margin, double gate, int k,
                    const int64_t *pair_keypoints, const Net *net, double *d, double *grad) {
     double kp[2 * N_KP * 3], sq[N_KP * N_KP]; /* keypoints (2, 24, 3): a, then b */
     for (int arm = 0; arm < 2; arm++) {
@@ -461,7 +496,7 @@ static int rows_of(const double *cap_a, const double *cap_b, const double *hinge
     }
     keypoint_sq(kp, sq);
     int pairs[N_PAIRS + ROWS];
-    const int m = self_pairs(sq, half, radius, margin, gate, k, pairs);
+    const int m = self_pairs(cap_a, cap_b, radius, margin, gate, k, pairs);
     for (int i = 0; i < k; i++) d[i] = INFINITY;
     memset(grad, 0, (size_t)k * 2 * N_ARM * sizeof(double));
     if (m == 0) return 0;
@@ -518,7 +553,7 @@ static int check_pair_keypoints(const int64_t *pk) {
     return 1;
 }
 
-enum { A_CAP_A, A_CAP_B, A_HINGE_Z, A_HINGE_A, A_MOVED, A_HALF, A_RADIUS, A_PK, A_W0, A_BIAS,
+enum { A_CAP_A, A_CAP_B, A_HINGE_Z, A_HINGE_A, A_MOVED, A_RADIUS, A_PK, A_W0, A_BIAS,
        A_WOUT, A_D, A_GRAD, N_FIXED };
 
 static PyObject *py_self_rows(PyObject *self, PyObject *a) {
@@ -529,8 +564,8 @@ static PyObject *py_self_rows(PyObject *self, PyObject *a) {
     PyObject *result = NULL;
     double margin, gate, b_out;
     Py_ssize_t k;
-    if (!PyArg_ParseTuple(a, "OOOOOOOddnOOOOOOdOO", &o[A_CAP_A], &o[A_CAP_B], &o[A_HINGE_Z],
-                          &o[A_HINGE_A], &o[A_MOVED], &o[A_HALF], &o[A_RADIUS], &margin, &gate,
+    if (!PyArg_ParseTuple(a, "OOOOOOddnOOOOOOdOO", &o[A_CAP_A], &o[A_CAP_B], &o[A_HINGE_Z],
+                          &o[A_HINGE_A], &o[A_MOVED], &o[A_RADIUS], &margin, &gate,
                           &k, &o[A_PK], &o[A_W0], &o[A_BIAS], &hidden_W, &hidden_b, &o[A_WOUT],
                           &b_out, &o[A_D], &o[A_GRAD]))
         return NULL;
@@ -559,10 +594,8 @@ static PyObject *py_self_rows(PyObject *self, PyObject *a) {
         hz ? arg_array(o[A_HINGE_A], &args[A_HINGE_A], 'd', 6 * N_ARM, 0, "hinge_a") : NULL;
     const double *moved =
         ha ? arg_array(o[A_MOVED], &args[A_MOVED], 'd', N_ARM * N_KP, 0, "moved_by") : NULL;
-    const double *half =
-        moved ? arg_array(o[A_HALF], &args[A_HALF], 'd', 2 * N_CAPS, 0, "cap_half") : NULL;
     const double *radius =
-        half ? arg_array(o[A_RADIUS], &args[A_RADIUS], 'd', 2 * N_CAPS, 0, "cap_radius") : NULL;
+        moved ? arg_array(o[A_RADIUS], &args[A_RADIUS], 'd', 2 * N_CAPS, 0, "cap_radius") : NULL;
     const int64_t *pk =
         radius ? arg_array(o[A_PK], &args[A_PK], 'q', 4 * N_PAIRS, 0, "pair_keypoints") : NULL;
     const float *bias =
@@ -593,7 +626,7 @@ static PyObject *py_self_rows(PyObject *self, PyObject *a) {
     double *grad = d ? arg_array(o[A_GRAD], &args[A_GRAD], 'd', 2 * N_ARM * k, 1, "grad_out")
                      : NULL;
     if (!grad) goto done;
-    const int m = rows_of(cap_a, cap_b, hz, ha, moved, half, radius, margin, gate, (int)k, pk,
+    const int m = rows_of(cap_a, cap_b, hz, ha, moved, radius, margin, gate, (int)k, pk,
                           &net, d, grad);
     if (m >= 0) result = PyLong_FromLong(m);
 done:
@@ -603,7 +636,7 @@ done:
 
 static PyMethodDef methods[] = {
     {"self_rows", py_self_rows, METH_VARARGS,
-     "self_rows(cap_a, cap_b, hinge_z, hinge_a, moved_by, cap_half, cap_radius, self_margin, "
+     "self_rows(cap_a, cap_b, hinge_z, hinge_a, moved_by, cap_radius, self_margin, "
      "self_gate, k, pair_keypoints, W0, pair_bias, hidden_W, hidden_b, w_out, b_out, d_out, "
      "grad_out) -> pairs evaluated: the k arm-arm rows d_out (k,), grad_out (k, 14) of a "
      "pairwise self network (float32, silu)."},
