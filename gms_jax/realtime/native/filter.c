@@ -221,16 +221,24 @@ static PyObject *py_filter_points(PyObject *self, PyObject *a) {
      * point within r_cap of a segment lies in it. With no segments it is empty. */
     const Box all = box_of(sa, sb, 0, (int)n_seg, r_cap);
     const double r2 = r_cap * r_cap;
-    /* Two passes, in place in kept_out (the write position never passes the read one): the
-     * points in the box, not surely on the robot and near it (the cheap tests, robot points
-     * first: they are most of the points near the arms), then the exact capsule test. */
-    Py_ssize_t n_near = 0, k = 0;
+    /* Three passes, in place in kept_out (the write position never passes the read one): the
+     * points in the box, without a branch on the outcome (over a new cloud it follows no
+     * pattern the branch predictor could learn: a mispredicted branch for about every other
+     * point cost ~5 us of the ~30 of 2,000 points in a new order); those not surely on the
+     * robot and near it (the cheap tests, robot points first: they are most of the points
+     * near the arms); then the exact capsule test. */
+    Py_ssize_t n_box = 0, n_near = 0, k = 0;
     for (Py_ssize_t i = 0; i < n; i++) {
         const double x = P[3 * i], y = P[3 * i + 1], z = P[3 * i + 2];
         /* the isfinite test only matters for an unbounded box (r_cap = inf) */
-        if (in_box(&all, x, y, z) && isfinite(x) && isfinite(y) && isfinite(z) &&
-            !on_robot(&caps, x, y, z) && near_any(&seg, x, y, z, r2))
-            kept[n_near++] = i;
+        kept[n_box] = i;
+        n_box += in_box(&all, x, y, z) & (isfinite(x) != 0) & (isfinite(y) != 0) &
+                 (isfinite(z) != 0);
+    }
+    for (Py_ssize_t j = 0; j < n_box; j++) {
+        const double *p = P + 3 * kept[j];
+        if (!on_robot(&caps, p[0], p[1], p[2]) && near_any(&seg, p[0], p[1], p[2], r2))
+            kept[n_near++] = kept[j];
     }
     for (Py_ssize_t j = 0; j < n_near; j++) {
         const double *p = P + 3 * kept[j];
