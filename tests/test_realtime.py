@@ -637,6 +637,51 @@ print('ok')
     assert out.returncode == 0 and "ok" in out.stdout, out.stderr
 
 
+def test_fast_step_equals_the_stage_by_stage_step(pairwise_bundle, robot):
+    """Where every stage has its C kernel (`Controller._fast`), the step calls them directly:
+    the same numbers as the stage-by-stage step, bit for bit, over a warm-started sequence of
+    states near and far from the cloud (rows free and binding), with a non-finite point and a
+    hold between; the SQP mode, SLSQP and the numpy stages keep the stage-by-stage step."""
+    from gms_jax.realtime import native
+
+    if not all(native.available().values()):
+        pytest.skip("the C kernels are not built")
+    # thresholds above the fixture's (untrained) networks' smallest outputs, so rows bind
+    barrier = {"lambda_env": 0.25, "mu_self": 0.25, "activation_env": 0.5, "activation_self": 0.5}
+    options = {"net_dtype": "float32", "deadline_s": 10.0, "params": barrier}
+    fast, slow = (Controller.from_bundle(pairwise_bundle, **options) for _ in range(2))
+    slow.__dict__["_fast"] = None  # (a cached property)
+    assert fast._fast is not None
+    rng = np.random.default_rng(21)
+    near = binding = 0
+    for i in range(60):
+        q, tp, tr, pts = _state(robot, rng)
+        if i % 3 == 0:
+            pts = pts + 5.0  # far from both arms: no env row
+        elif i % 3 == 1:  # a cluster 6 cm from the left TCP, the target beyond it: binds
+            u = rng.normal(size=3)
+            u /= np.linalg.norm(u)
+            tcp = np.asarray(_TCP["f"](jnp.asarray(q))[0])[0]
+            pts = tcp + 0.06 * u + rng.normal(0, 0.005, (N_POINTS, 3))
+            tp = tp.copy()
+            tp[0] = tcp + 0.15 * u
+        if i == 30:
+            pts[0] = np.nan  # dropped by the filter
+        if i == 40:
+            q = q * np.nan  # a hold: both forget their warm starts alike
+        (dq, info), (dq_ref, ref) = fast.step(q, pts, (tp, tr)), slow.step(q, pts, (tp, tr))
+        np.testing.assert_array_equal(dq, dq_ref)
+        for name in ("status", "iterations", "n_kept", "kkt_residual", "max_violation", "d",
+                     "active", "q_de", "slack", "message"):  # fmt: skip
+            np.testing.assert_equal(getattr(info, name), getattr(ref, name), err_msg=name)
+        assert info.stages_s.keys() == ref.stages_s.keys()
+        near += info.n_kept > 0
+        binding += info.slack is not None and bool(np.any(info.slack <= 1e-7))
+    assert near >= 20 and binding >= 3, (near, binding)
+    for other in ({"qp_solver": "slsqp"}, {"kernels": "numpy"}, {"net_dtype": "float64"}):
+        assert Controller.from_bundle(pairwise_bundle, **options | other)._fast is None
+
+
 @pytest.mark.skipif(not os.environ.get("CI"), reason="on CI, where the install builds them")
 def test_the_c_kernels_are_built():
     """`pip install` builds every kernel of gms_jax/realtime/native (setup.py): on CI a kernel

@@ -357,6 +357,8 @@ class Controller:
         if pts.ndim != 2 or pts.shape[1] != 3:
             raise _Hold(INVALID_INPUT, f"points must be (N, 3), got {pts.shape}")
         info.n_points = pts.shape[0]
+        if (fast := self._fast) is not None:
+            return self._step_fast(fast, q, pts, target_pos, target_rot, info)
         stages = info.stages_s
         clock = time.perf_counter
 
@@ -404,6 +406,96 @@ class Controller:
         info.rows = (A, b, sol.x)
         self._y = sol.y
         return sol.x
+
+    @functools.cached_property
+    def _fast(self) -> tuple | None:
+        """The kernels and their fixed arguments for `_step_fast`, where every stage of the
+        step has its kernel (the default bundle's controller) and the step is one QP (not the
+        SQP mode, not SLSQP); else None (the stage-by-stage `_step`)."""
+        k = self.kernels
+        p = self.p
+        scalars = not (np.ndim(p["alpha"]) or np.ndim(p["beta"]) or np.ndim(p["task_gain"]))
+        one_qp = self.qp_solver == "dual_newton" and not (
+            self.method == "log_barrier_qp" and self.mode == "sqp"
+        )
+        built = all(k[name] is not None for name in ("kin", "filter", "problem", "qp"))
+        if not (built and self._self_kernel is not None and one_qp and scalars):
+            return None
+        ch, box = self.chain, self._box
+        kind = 2 if self.method == "cbf_qp" else 0 if self.barrier == "log" else 1
+        inf = np.inf
+        return (
+            k["kin"], k["filter"], self._self_kernel[0].self_rows, k["problem"].problem,
+            k["qp"].solve,
+            self._ik_args, (ch._template, ch._cols, ch._cols_turned, ch._q_ref),
+            tuple(np.empty(shape) for shape in [(2, 8, 3)] * 2 + [(2, 12, 3)] * 2),
+            (self.link_first, self.link_second, inf if self.env_gate is None else self.env_gate,
+             self.candidates or 0),
+            (self.features.moved_by, self.cap_radius,
+             inf if self.self_margin is None else self.self_margin,
+             inf if self.self_gate is None else self.self_gate, self.self_rows,
+             *self._self_kernel[1]),
+            (float(p["pinv_damping"]), float(p["task_gain"])),
+            (box["q_min"], box["q_max"], box["dq_min"], box["dq_max"], box["task_clip"],
+             float(p["alpha"]), float(p["beta"]), self._thresholds, self._activations,
+             float(p["d_floor"]), kind, float(p["cbf_k"])),
+            (int(self.solver_iters), float(qp.DEFAULT_TOL), float(qp.DEFAULT_PENALTY)),
+        )  # fmt: skip
+
+    def _step_fast(self, fast, q, pts, target_pos, target_rot, info: StepInfo) -> np.ndarray:
+        """`_step` after its input checks, each stage's kernel called directly (`_fast`): the
+        same kernels on the same arrays, so the same numbers, without the stage methods'
+        dispatch (about a third of a far step's time; a step near an obstacle runs the env
+        rows as `_step` does)."""
+        kin, filt, self_rows, problem, solve, ik_args, chain, scratch, link_args, self_args, \
+            task_args, problem_args, qp_args = fast  # fmt: skip
+        seg_a, seg_b, a, b = scratch  # overwritten every step, never handed out
+        stages, clock, tcp = info.stages_s, time.perf_counter, self.chain.tcp
+        R, k = self._no_rows.shape[0], 2 * self.env_rows
+        t0 = clock()
+        target_pos, target_rot = np.ascontiguousarray(target_pos), np.ascontiguousarray(target_rot)
+        q_de = np.empty(14)
+        kin.ik(q if self._q_cmd is None else self._q_cmd, target_pos, target_rot, *ik_args, q_de)
+        info.q_de = q_de
+        t1 = clock()
+        S = np.empty((2, 9, 4, 4))
+        kin.frames(q, *chain, S)
+        kin.vicinity(S, tcp, seg_a, seg_b)
+        kin.capsules(S, self._cap_frame64, self.cap_a, self.cap_b, a, b)
+        n = pts.shape[0]
+        kept, d_caps = np.empty(n, np.int64), np.empty((n, 24))
+        n_kept = filt.filter_points(pts, seg_a, seg_b, a, b, self.cap_r_flat, self.r_cap,
+                                    self.margin, kept, d_caps)  # fmt: skip
+        info.n_kept = n_kept
+        t2 = clock()
+        links = np.empty(18, np.uint8)
+        left, right = np.empty(n_kept, np.int64), np.empty(n_kept, np.int64)
+        n_left, n_right = filt.link_points(d_caps[:n_kept], *link_args, links, left, right)
+        d, grad = self._no_rows.copy(), np.zeros((R, 14))
+        if n_left + n_right:
+            self._env_rows(q, S, pts[kept[:n_kept]], [left[:n_left], right[:n_right]],
+                           links.view(bool), d, grad)  # fmt: skip
+        hinge = S[:, 1:8, :3, 2:]
+        self_rows(a, b, np.ascontiguousarray(hinge[..., 0]), np.ascontiguousarray(hinge[..., 1]),
+                  *self_args, d[k:], grad[k:])  # fmt: skip
+        t3 = clock()
+        dq_task, g, lo, hi = np.empty(14), np.empty(14), np.empty(14), np.empty(14)
+        kin.task(S, tcp, target_pos, target_rot, *task_args, dq_task)
+        A, b_rows, on = np.empty((R, 14)), np.empty(R), np.empty(R, bool)
+        finite = problem(q, q_de, dq_task, d, grad, *problem_args, g, lo, hi, A, b_rows, on)
+        x, y = np.empty(14), np.empty(R)
+        status, iterations, kkt, violation = solve(self._h, g, A, b_rows, lo, hi, on, self._y,
+                                                   x, y, *qp_args)  # fmt: skip
+        stages["ik"], stages["filter"] = t1 - t0, t2 - t1
+        stages["distance"], stages["qp"] = t3 - t2, clock() - t3
+        if not finite:
+            raise _Hold(INVALID_INPUT, "non-finite distance gradient or task term")
+        info.status, info.iterations = status, iterations
+        info.kkt_residual, info.max_violation = kkt, violation
+        info.d, info.active = d, on
+        info.rows = (A, b_rows, x)
+        self._y = y
+        return x
 
     # ---- stages ------------------------------------------------------------------------------
 
@@ -558,44 +650,8 @@ class Controller:
         kinematic = self.env_net.kinematic or self.self_net.kinematic
         if kinematic and S is None:
             S = self._frames(q)
-        near = len(index[0]) + len(index[1]) > 0
-        if near and self._env_kernel is not None:
-            self._env_rows_native(q, S, kept, index, links, d, grad)
-        elif near:
-            owner = np.repeat([0, 1], [len(i) for i in index])
-            if self.env_net.kinematic:
-                L = self.features.links(S)
-                world = np.concatenate([kept[i] for i in index])
-                extra = self.features.env(L, world, [len(i) for i in index])
-            else:
-                extra = np.concatenate([(kept[i] - self.base_pos[arm]) @ self.base_rot[arm]
-                                        for arm, i in enumerate(index)])  # fmt: skip
-            out, cache = self.env_net.forward(q.reshape(2, 7), extra, owner)
-            out, heads = self.env_net.per_link(out)  # (P, 9); capsule heads: which head
-            rows, outs, slots = [], [], []
-            start = 0
-            for arm, i in enumerate(index):
-                if len(i) == 0:
-                    continue
-                block = out[start : start + len(i)]  # (P_arm, 9)
-                idx = np.argmin(block, axis=0)
-                d_link = np.where(links[9 * arm : 9 * arm + 9],
-                                  block[idx, np.arange(block.shape[1])], np.inf)  # fmt: skip
-                near = np.argsort(d_link, kind="stable")[:k]
-                near = near[np.isfinite(d_link[near])]
-                d[k * arm : k * arm + near.size] = d_link[near]
-                rows.append(start + idx[near])
-                outs.append(near if heads is None else heads[start + idx[near], near])
-                slots.append((arm, near.size))
-                start += len(i)
-            rows_ = np.concatenate(rows)
-            g, g_x = self.env_net.input_grad(cache, rows_, np.concatenate(outs))
-            if g_x is not None:
-                g = g + self.features.env_grad(S, L, world[rows_], owner[rows_], g_x)
-            j = 0
-            for arm, m in slots:
-                grad[k * arm : k * arm + m, 7 * arm : 7 * arm + 7] = g[j : j + m]
-                j += m
+        if len(index[0]) + len(index[1]) > 0:
+            self._env_rows(q, S, kept, index, links, d, grad)
         if self._self_kernel is not None:
             d[2 * k :], grad[2 * k :] = self._self_rows_native(S)
         elif self.self_net.kinematic:
@@ -611,6 +667,48 @@ class Controller:
         else:
             d[2 * k :], grad[2 * k :] = self.self_net.smallest(q, ks, gate=self.self_gate)
         return d, grad
+
+    def _env_rows(self, q, S, kept, index, links, d, grad):
+        """The env rows of `_distances` into d[:2k] and grad[:2k] for a non-empty selection
+        (index, links) of `_link_points`: by the kernel where it applies
+        (`_env_rows_native`), else in numpy."""
+        if self._env_kernel is not None:
+            return self._env_rows_native(q, S, kept, index, links, d, grad)
+        k = self.env_rows
+        owner = np.repeat([0, 1], [len(i) for i in index])
+        if self.env_net.kinematic:
+            L = self.features.links(S)
+            world = np.concatenate([kept[i] for i in index])
+            extra = self.features.env(L, world, [len(i) for i in index])
+        else:
+            extra = np.concatenate([(kept[i] - self.base_pos[arm]) @ self.base_rot[arm]
+                                    for arm, i in enumerate(index)])  # fmt: skip
+        out, cache = self.env_net.forward(q.reshape(2, 7), extra, owner)
+        out, heads = self.env_net.per_link(out)  # (P, 9); capsule heads: which head
+        rows, outs, slots = [], [], []
+        start = 0
+        for arm, i in enumerate(index):
+            if len(i) == 0:
+                continue
+            block = out[start : start + len(i)]  # (P_arm, 9)
+            idx = np.argmin(block, axis=0)
+            d_link = np.where(links[9 * arm : 9 * arm + 9],
+                              block[idx, np.arange(block.shape[1])], np.inf)  # fmt: skip
+            near = np.argsort(d_link, kind="stable")[:k]
+            near = near[np.isfinite(d_link[near])]
+            d[k * arm : k * arm + near.size] = d_link[near]
+            rows.append(start + idx[near])
+            outs.append(near if heads is None else heads[start + idx[near], near])
+            slots.append((arm, near.size))
+            start += len(i)
+        rows_ = np.concatenate(rows)
+        g, g_x = self.env_net.input_grad(cache, rows_, np.concatenate(outs))
+        if g_x is not None:
+            g = g + self.features.env_grad(S, L, world[rows_], owner[rows_], g_x)
+        j = 0
+        for arm, m in slots:
+            grad[k * arm : k * arm + m, 7 * arm : 7 * arm + 7] = g[j : j + m]
+            j += m
 
     @functools.cached_property
     def _env_kernel(self):
