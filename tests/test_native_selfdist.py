@@ -58,8 +58,9 @@ def _kernel(rt: Controller, S: np.ndarray):
 
 def _reference(rt: Controller, q: np.ndarray, S: np.ndarray):
     """The same from the numpy code (`Controller._distances`' self part)."""
-    x, cache = rt.features.self_(*rt._capsules(S))
-    pairs = None if rt.self_margin is None else rt._self_pairs(*rt._capsules(S))
+    a, b = rt._capsules(S)
+    x, cache = rt.features.self_(a, b)
+    pairs = None if rt.self_margin is None else rt._self_evaluated(q, x, a, b)
     d, grad = rt.self_net.smallest(q, rt.self_rows, x,
                                    lambda g_x: rt.features.self_grad(S, cache, g_x),
                                    rt.self_gate, pairs)  # fmt: skip

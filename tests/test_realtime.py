@@ -515,6 +515,44 @@ def test_self_pairs_keep_every_pair_that_can_give_a_row(pairwise_bundle, robot):
     assert min(kept_counts) < 10 and max(kept_counts) > 4, kept_counts
 
 
+def test_self_evaluated_pairs_give_the_rows_of_every_pair(pairwise_bundle, robot):
+    """With every output within the self margin of its exact pair distance (a stand-in for
+    the network, as far off as the margin allows, or a quarter of that as the bundle's
+    network), the pairs `_self_evaluated` stops at hold the same rows (the 4 smallest outputs
+    below the self gate) as all 144 pairs; the nearer the outputs, the fewer pairs."""
+    from gms_jax.realtime.geometry import capsule_pair_distances
+
+    rt = Controller.from_bundle(pairwise_bundle, deadline_s=10.0)
+    m, gate, rng = rt.self_margin, rt.self_gate, np.random.default_rng(13)
+
+    class StandIn:  # outputs: exact distances + noise within the margin
+        def forward(self, q, x, pairs):
+            return out[pairs][None], None
+
+    rt.self_net = StandIn()
+    evaluated = {1.0: 0, 0.25: 0}
+    candidates = 0
+    for i in range(120):
+        q = C.Q_HOME + rng.normal(0.0, 0.2, 14)  # the first joints turned to the other arm
+        q[0], q[7] = q[0] - 1.2, q[7] + 1.2  # (capsules within a few cm: many candidates)
+        q = np.clip(q, rt.chain.q_min, rt.chain.q_max) if i % 4 < 2 else _state(robot, rng)[0]
+        a, b = rt._capsules(rt.chain.frames(q))
+        off = 1.0 if i % 2 else 0.25
+        out = capsule_pair_distances(a, b, rt.cap_radius).ravel()
+        out = (out + rng.uniform(-off * m, off * m, out.shape)).astype(np.float32)
+
+        def rows(pairs):
+            j = pairs[np.lexsort((pairs, out[pairs]))][:4]
+            return j[out[j] < gate]
+
+        pairs = rt._self_evaluated(q, np.zeros(1), a, b)
+        np.testing.assert_array_equal(rows(pairs), rows(np.arange(out.size)))
+        assert np.isin(pairs, rt._self_pairs(a, b)).all() and np.all(np.diff(pairs) > 0)
+        evaluated[off] += pairs.size
+        candidates += rt._self_pairs(a, b).size if off == 0.25 else 0
+    assert evaluated[0.25] < 0.8 * candidates, (evaluated, candidates)
+
+
 def test_capsule_pair_distances_on_degenerate_segments():
     """Parallel, collinear, crossing and zero-length segments: the numpy pair distances equal
     the JAX primitive's (float64) minus the radii."""

@@ -26,6 +26,9 @@ Every stage but the env network's matrix products (numpy's BLAS) runs a C kernel
 `gms_jax.realtime.native` where it was built (`kernels="native"`, the default; each kernel is
 tested against the numpy code of its stage, which `kernels="numpy"` runs instead): the same
 numbers to rounding (float32 rounding in the networks; the filter's distances in float64).
+Where every stage has its kernel (the bundle's controller as exported), `step` calls them one
+after the other without the stage methods between (`_step_fast`: the same numbers, bit for
+bit; about a third less time on a step far from obstacles).
 
 `step` never raises: invalid input (NaN, wrong shape), stale input, a missed deadline or an
 internal error return the hold command dq = 0 with a status (`STATUS_NAMES`).
@@ -65,6 +68,7 @@ SOLVED, INFEASIBLE, MAX_ITER, INVALID_INPUT = (
 DEADLINE_MISSED, STALE_INPUT, INTERNAL_ERROR = 4, 5, 6
 SELF_GATE_GRAD_BOUND = 28.0  # [m] bound on |grad d_self|_1 for `Controller._self_gate`
 PAIR_SLACK = 1e-9  # [m] on the exact pair distances of `Controller._self_pairs`
+SELF_PAIR_BLOCK = 4  # pairs per block of `Controller._self_evaluated` (native/selfdist.c ROWS)
 STATUS_NAMES = ("solved", "infeasible", "max_iter", "invalid_input", "deadline_missed",
                 "stale_input", "internal_error")  # fmt: skip
 HOLDS = (INVALID_INPUT, DEADLINE_MISSED, STALE_INPUT, INTERNAL_ERROR)
@@ -655,14 +659,15 @@ class Controller:
         if self._self_kernel is not None:
             d[2 * k :], grad[2 * k :] = self._self_rows_native(S)
         elif self.self_net.kinematic:
-            x, x_cache = self.features.self_(*self._capsules(S))
+            a, b = self._capsules(S)
+            x, x_cache = self.features.self_(a, b)
             d[2 * k :], grad[2 * k :] = self.self_net.smallest(
                 q,
                 ks,
                 x,
                 lambda g_x: self.features.self_grad(S, x_cache, g_x),
                 self.self_gate,
-                None if self.self_margin is None else self._self_pairs(*self._capsules(S)),
+                None if self.self_margin is None else self._self_evaluated(q, x, a, b),
             )
         else:
             d[2 * k :], grad[2 * k :] = self.self_net.smallest(q, ks, gate=self.self_gate)
@@ -803,6 +808,30 @@ class Controller:
         if self.self_gate is not None:
             cutoff = min(cutoff, self.self_gate)
         return np.flatnonzero(D - m < cutoff + PAIR_SLACK)
+
+    def _self_evaluated(self, q, x, a, b) -> np.ndarray:
+        """The pairs (ascending) a pairwise self network's rows come from, at its features x
+        and the world capsule endpoints a, b (2, 12, 3): of the `_self_pairs` candidates, taken
+        nearest first (by exact distance D, then index) in blocks of SELF_PAIR_BLOCK, those up
+        to the first block after which no candidate left can be among the `self_rows` smallest
+        outputs below the gate (with every output within m = `self_margin` of its D: the next
+        candidate's D - m above the k-th smallest output so far, or at the gate). Where the
+        arms are close this is about half the candidates. The C kernel evaluates block by block
+        and stops there; here every candidate's output is computed, and the stop found after."""
+        D = capsule_pair_distances(a, b, self.cap_radius).reshape(-1)
+        pairs = self._self_pairs(a, b)
+        order = pairs[np.lexsort((pairs, D[pairs]))]
+        if order.size == 0:
+            return order
+        out = self.self_net.forward(q[None], x[None], pairs=order)[0][0].astype(np.float64)
+        gate = np.inf if self.self_gate is None else self.self_gate
+        k = self.self_rows
+        for end in range(SELF_PAIR_BLOCK, order.size, SELF_PAIR_BLOCK):
+            kth = np.partition(out[:end], k - 1)[k - 1] if end >= k else np.inf
+            nxt = D[order[end]] - self.self_margin - PAIR_SLACK
+            if nxt >= gate or nxt > kth:
+                return np.sort(order[:end])
+        return pairs
 
     def _slsqp(self, h, g, A, b, lo, hi, on, q, kept, selection) -> qp.QPResult:
         """The step's problem by SciPy SLSQP from dq = 0, as the paper solved it: for the

@@ -133,27 +133,52 @@ static int smallest_k(const double *v, int n, int k, int *out) {
     return kept;
 }
 
-/* The pairs (ascending) the network runs on (`Controller._self_pairs`): those whose exact
- * distance minus the margin is below the k-th smallest distance plus the margin (at least k
- * outputs lie below that) and below the gate (both + PAIR_SLACK); every pair for an infinite
- * margin. Returns their count. */
+/* The candidate pairs (`Controller._self_pairs`), in the order the network runs on them:
+ * those whose exact distance D minus the margin is below the k-th smallest distance plus the
+ * margin (at least k outputs lie below that) and below the gate (both + PAIR_SLACK), every pair
+ * for an infinite margin; ascending by (D, pair index). Fills D (144,); returns their count. */
 static int self_pairs(const double *cap_a, const double *cap_b, const double *radius,
-                      double margin, double gate, int k, int *pairs) {
+                      double margin, double gate, int k, int *pairs, double *D) {
+    pair_distances(cap_a, cap_b, radius, D);
     if (isinf(margin) && margin > 0) {
         for (int p = 0; p < N_PAIRS; p++) pairs[p] = p;
         return N_PAIRS;
     }
-    double D[N_PAIRS];
     int order[N_PAIRS];
-    pair_distances(cap_a, cap_b, radius, D);
     smallest_k(D, N_PAIRS, k, order);
     double cutoff = D[order[k - 1]] + margin;
     if (gate < cutoff) cutoff = gate;
     cutoff += PAIR_SLACK;
     int m = 0;
-    for (int p = 0; p < N_PAIRS; p++)
-        if (D[p] - margin < cutoff) pairs[m++] = p;
+    for (int p = 0; p < N_PAIRS; p++) {
+        if (!(D[p] - margin < cutoff)) continue;
+        int at = m++; /* insertion by (D, index): the candidates are few */
+        for (; at > 0 && D[pairs[at - 1]] > D[p]; at--) pairs[at] = pairs[at - 1];
+        pairs[at] = p;
+    }
     return m;
+}
+
+/* Whether evaluated row a comes before row b among the outputs v: by value (NaN last), ties
+ * by pair index (numpy's stable order over the ascending pairs). */
+static int row_before(const double *v, const int *pairs, int a, int b) {
+    if (sorts_before(v[a], v[b])) return 1;
+    return !sorts_before(v[b], v[a]) && pairs[a] < pairs[b];
+}
+
+/* The rows (k of them, fewer if n < k) of the k smallest of v (n,) by `row_before`, in that
+ * order, by insertion; returns min(k, n). */
+static int smallest_rows(const double *v, const int *pairs, int n, int k, int *out) {
+    int kept = 0;
+    for (int p = 0; p < n; p++) {
+        int at = kept;
+        while (at > 0 && row_before(v, pairs, p, out[at - 1])) at--;
+        if (at >= k) continue;
+        if (kept < k) kept++;
+        for (int t = kept - 1; t > at; t--) out[t] = out[t - 1];
+        out[at] = p;
+    }
+    return kept;
 }
 
 /* ---- the network (float32) ---------------------------------------------------------------- */
@@ -486,7 +511,8 @@ static size_t round_up(size_t n) { return (n + ROWS - 1) / ROWS * ROWS; }
 /* The rows: d (k,), grad (k, 14); returns the number of pairs evaluated, or -1 with an
  * exception set (out of memory). */
 static int rows_of(const double *cap_a, const double *cap_b, const double *hinge_z,
-                   const double *hinge_a, const double *moved_by, const double *radius, double margin, double gate, int k,
+                   const double *hinge_a, const double *moved_by, const double *radius,
+                   double margin, double gate, int k,
                    const int64_t *pair_keypoints, const Net *net, double *d, double *grad) {
     double kp[2 * N_KP * 3], sq[N_KP * N_KP]; /* keypoints (2, 24, 3): a, then b */
     for (int arm = 0; arm < 2; arm++) {
@@ -496,26 +522,44 @@ static int rows_of(const double *cap_a, const double *cap_b, const double *hinge
     }
     keypoint_sq(kp, sq);
     int pairs[N_PAIRS + ROWS];
-    const int m = self_pairs(cap_a, cap_b, radius, margin, gate, k, pairs);
+    double D[N_PAIRS];
+    const int m = self_pairs(cap_a, cap_b, radius, margin, gate, k, pairs, D);
     for (int i = 0; i < k; i++) d[i] = INFINITY;
     memset(grad, 0, (size_t)k * 2 * N_ARM * sizeof(double));
     if (m == 0) return 0;
-    const size_t rows = round_up((size_t)m); /* padded with copies of the last pair */
-    for (size_t p = (size_t)m; p < rows; p++) pairs[p] = pairs[m - 1];
     Scratch s;
-    if (!scratch_alloc(&s, rows, round_up((size_t)k), net->H, net->hidden + 1)) return -1;
+    if (!scratch_alloc(&s, round_up((size_t)m), round_up((size_t)k), net->H, net->hidden + 1))
+        return -1;
+    /* The network on blocks of ROWS candidates, nearest first, until no candidate left can
+     * be among the k smallest outputs below the gate: with every output within the margin of
+     * its pair's distance, none whose D - margin exceeds the k-th smallest output so far, or
+     * reaches the gate (`Controller._self_evaluated`; about half the pairs of the static bound
+     * alone where the arms are close). */
     double dist[N_KP * N_KP]; /* sqrt(sq + eps^2), where the pairs read it */
-    for (size_t p = 0; p < rows; p++)
-        for (int c = 0; c < 4; c++) {
-            const int64_t flat = pair_keypoints[4 * pairs[p] + c];
-            dist[flat] = sqrt(sq[flat] + KEYPOINT_EPS * KEYPOINT_EPS);
-            s.x[4 * p + c] = (float)dist[flat];
+    double out[N_PAIRS + ROWS];
+    int which[N_PAIRS + ROWS], n = 0, done = 0;
+    while (done < m) {
+        int block[ROWS]; /* a short last block padded with copies of its last pair */
+        for (int r = 0; r < ROWS; r++) block[r] = pairs[done + r < m ? done + r : m - 1];
+        float *x = s.x + 4 * (size_t)done, *dact[MAX_HIDDEN + 1];
+        for (size_t layer = 0; layer <= net->hidden; layer++)
+            dact[layer] = s.dact[layer] + (size_t)done * net->H;
+        for (int r = 0; r < ROWS; r++)
+            for (int c = 0; c < 4; c++) {
+                const int64_t flat = pair_keypoints[4 * block[r] + c];
+                dist[flat] = sqrt(sq[flat] + KEYPOINT_EPS * KEYPOINT_EPS);
+                x[4 * r + c] = (float)dist[flat];
+            }
+        forward(net, block, x, ROWS, s.h0, s.h1, dact, s.out + done);
+        const int end = done + ROWS < m ? done + ROWS : m;
+        for (int p = done; p < end; p++) out[p] = s.out[p];
+        done = end;
+        n = smallest_rows(out, pairs, done, k, which);
+        if (done < m) {
+            const double next = D[pairs[done]] - margin - PAIR_SLACK;
+            if (next >= gate || (n == k && next > out[which[k - 1]])) break;
         }
-    forward(net, pairs, s.x, rows, s.h0, s.h1, s.dact, s.out);
-    double out[N_PAIRS];
-    for (int p = 0; p < m; p++) out[p] = s.out[p];
-    int which[N_PAIRS + ROWS];
-    const int n = smallest_k(out, m, k, which);
+    }
     int kept = 0; /* below the gate (the order keeps them first); +inf for gate None */
     for (int t = 0; t < n; t++) {
         d[t] = out[which[t]];
@@ -532,7 +576,7 @@ static int rows_of(const double *cap_a, const double *cap_b, const double *hinge
                        hinge_a, moved_by, grad + 2 * N_ARM * t);
     }
     free(s.block);
-    return m;
+    return done;
 }
 
 /* pair_keypoints (144, 4): entries in [0, 576), distinct within a pair (their gradients are
