@@ -41,8 +41,7 @@ def _net_args(net) -> tuple:
 
 def _geometry(rt: Controller, S: np.ndarray) -> tuple:
     a, b = rt._capsules(S)
-    z, anchor = np.ascontiguousarray(S[:, 1:8, :3, 2]), np.ascontiguousarray(S[:, 1:8, :3, 3])
-    return a, b, z, anchor, rt.features.moved_by, rt.cap_radius
+    return a, b, S, rt.features.moved_by, rt.cap_radius
 
 
 def _kernel(rt: Controller, S: np.ndarray):
@@ -163,8 +162,8 @@ def test_wrong_arguments_raise(pairwise_bundle, robot):
     assert 0 < call() <= C.N_CAPSULES**2
     cases = [
         ("cap_a", dict(geometry=[np.ascontiguousarray(geometry[0][:, :11]), *geometry[1:]])),
-        ("hinge_z", dict(geometry=[*geometry[:2], geometry[2].astype(np.float32), *geometry[3:]])),
-        ("moved_by", dict(geometry=[*geometry[:4], geometry[4][:6], *geometry[5:]])),
+        ("S", dict(geometry=[*geometry[:2], geometry[2].astype(np.float32), *geometry[3:]])),
+        ("moved_by", dict(geometry=[*geometry[:3], geometry[3][:6], *geometry[4:]])),
         ("W0", dict(net=[net[0], net[1][:3], *net[2:]])),
         ("pair_bias", dict(net=[net[0], net[1], net[2].astype(np.float64), *net[3:]])),
         ("hidden_W", dict(net=[*net[:3], (net[3][0][:8],), *net[4:]])),

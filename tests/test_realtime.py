@@ -526,10 +526,17 @@ def test_self_evaluated_pairs_give_the_rows_of_every_pair(pairwise_bundle, robot
     m, gate, rng = rt.self_margin, rt.self_gate, np.random.default_rng(13)
 
     class StandIn:  # outputs: exact distances + noise within the margin
+        out = np.zeros(C.N_CAPSULES**2, np.float32)
+
         def forward(self, q, x, pairs):
-            return out[pairs][None], None
+            return self.out[pairs][None], None
 
     rt.self_net = StandIn()
+
+    def rows(pairs, out):  # the 4 smallest outputs below the gate (ties: the lower pair)
+        j = pairs[np.lexsort((pairs, out[pairs]))][:4]
+        return j[out[j] < gate]
+
     evaluated = {1.0: 0, 0.25: 0}
     candidates = 0
     for i in range(120):
@@ -540,13 +547,9 @@ def test_self_evaluated_pairs_give_the_rows_of_every_pair(pairwise_bundle, robot
         off = 1.0 if i % 2 else 0.25
         out = capsule_pair_distances(a, b, rt.cap_radius).ravel()
         out = (out + rng.uniform(-off * m, off * m, out.shape)).astype(np.float32)
-
-        def rows(pairs):
-            j = pairs[np.lexsort((pairs, out[pairs]))][:4]
-            return j[out[j] < gate]
-
+        rt.self_net.out = out
         pairs = rt._self_evaluated(q, np.zeros(1), a, b)
-        np.testing.assert_array_equal(rows(pairs), rows(np.arange(out.size)))
+        np.testing.assert_array_equal(rows(pairs, out), rows(np.arange(out.size), out))
         assert np.isin(pairs, rt._self_pairs(a, b)).all() and np.all(np.diff(pairs) > 0)
         evaluated[off] += pairs.size
         candidates += rt._self_pairs(a, b).size if off == 0.25 else 0
@@ -569,7 +572,8 @@ def test_capsule_pair_distances_on_degenerate_segments():
     a[1, 4], b[1, 4] = a[0, 4] - 0.1, a[0, 4] + 0.1  # crossing left 4 at its start
     radius = rng.uniform(0.0, 0.1, (2, 12))
     exact = jax.vmap(jax.vmap(segment_segment_distance, (None, None, 0, 0)), (0, 0, None, None))(
-        *map(jnp.asarray, (a[0], b[0], a[1], b[1])))
+        *map(jnp.asarray, (a[0], b[0], a[1], b[1]))
+    )
     expected = np.asarray(exact) - radius[0][:, None] - radius[1][None, :]
     np.testing.assert_allclose(capsule_pair_distances(a, b, radius), expected, rtol=0,
                                atol=1e-12)  # fmt: skip

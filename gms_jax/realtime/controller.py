@@ -145,18 +145,20 @@ def _array(x, name: str) -> np.ndarray:
 
 def _targets(targets) -> tuple[np.ndarray, np.ndarray]:
     """(2, 4, 4) TCP poses (any array-like) or a tuple (pos (2, 3), rot (2, 3, 3)) -> pos, rot
-    (finite)."""
+    (finite, C-contiguous: the kernels' layout)."""
     if isinstance(targets, tuple) and len(targets) == 2:
         pos, rot = _array(targets[0], "targets"), _array(targets[1], "targets")
+        finite = pos.shape == (2, 3) and rot.shape == (2, 3, 3) and _finite(pos) and _finite(rot)
     else:
         T = _array(targets, "targets")
         if T.shape != (2, 4, 4):
             raise _Hold(INVALID_INPUT, f"targets must be (2, 4, 4) poses, got {T.shape}")
-        pos, rot = T[:, :3, 3], T[:, :3, :3]
+        pos, rot = np.ascontiguousarray(T[:, :3, 3]), np.ascontiguousarray(T[:, :3, :3])
+        finite = _finite(T)  # (the last row too: a NaN there is no pose either)
     if pos.shape != (2, 3) or rot.shape != (2, 3, 3):
         raise _Hold(INVALID_INPUT, f"targets must be (2, 3) and (2, 3, 3), got {pos.shape} "
                                    f"and {rot.shape}")  # fmt: skip
-    if not (_finite(pos) and _finite(rot)):
+    if not finite:
         raise _Hold(INVALID_INPUT, "targets are not finite")
     return pos, rot
 
@@ -422,15 +424,16 @@ class Controller:
         one_qp = self.qp_solver == "dual_newton" and not (
             self.method == "log_barrier_qp" and self.mode == "sqp"
         )
-        built = all(k[name] is not None for name in ("kin", "filter", "problem", "qp"))
-        if not (built and self._self_kernel is not None and one_qp and scalars):
+        kin, filt, problem, solver = k["kin"], k["filter"], k["problem"], k["qp"]
+        built = None not in (kin, filt, problem, solver, self._self_kernel)
+        if not (built and one_qp and scalars):
             return None
+        assert problem is not None and solver is not None and self._self_kernel is not None
         ch, box = self.chain, self._box
         kind = 2 if self.method == "cbf_qp" else 0 if self.barrier == "log" else 1
         inf = np.inf
         return (
-            k["kin"], k["filter"], self._self_kernel[0].self_rows, k["problem"].problem,
-            k["qp"].solve,
+            kin, filt, self._self_kernel[0].self_rows, problem.problem, solver.solve,
             self._ik_args, (ch._template, ch._cols, ch._cols_turned, ch._q_ref),
             tuple(np.empty(shape) for shape in [(2, 8, 3)] * 2 + [(2, 12, 3)] * 2),
             (self.link_first, self.link_second, inf if self.env_gate is None else self.env_gate,
@@ -457,7 +460,6 @@ class Controller:
         stages, clock, tcp = info.stages_s, time.perf_counter, self.chain.tcp
         R, k = self._no_rows.shape[0], 2 * self.env_rows
         t0 = clock()
-        target_pos, target_rot = np.ascontiguousarray(target_pos), np.ascontiguousarray(target_rot)
         q_de = np.empty(14)
         kin.ik(q if self._q_cmd is None else self._q_cmd, target_pos, target_rot, *ik_args, q_de)
         info.q_de = q_de
@@ -479,9 +481,7 @@ class Controller:
         if n_left + n_right:
             self._env_rows(q, S, pts[kept[:n_kept]], [left[:n_left], right[:n_right]],
                            links.view(bool), d, grad)  # fmt: skip
-        hinge = S[:, 1:8, :3, 2:]
-        self_rows(a, b, np.ascontiguousarray(hinge[..., 0]), np.ascontiguousarray(hinge[..., 1]),
-                  *self_args, d[k:], grad[k:])  # fmt: skip
+        self_rows(a, b, S, *self_args, d[k:], grad[k:])
         t3 = clock()
         dq_task, g, lo, hi = np.empty(14), np.empty(14), np.empty(14), np.empty(14)
         kin.task(S, tcp, target_pos, target_rot, *task_args, dq_task)
@@ -779,14 +779,11 @@ class Controller:
 
     def _self_rows_native(self, S):
         """The `self_rows` arm-arm rows (k,) and gradients (k, 14) at frames S by the kernel:
-        the numpy code's numbers (`_self_pairs`, `NumpyMLP.smallest`) to float32 rounding."""
+        the numpy code's numbers (`_self_evaluated`, `NumpyMLP.smallest`) to float32 rounding."""
         kernel, net = self._self_kernel
         a, b = self._capsules(S)
-        hinge = S[:, 1:8, :3, 2:]
         d, grad = np.empty(self.self_rows), np.empty((self.self_rows, 14))
-        kernel.self_rows(a, b, np.ascontiguousarray(hinge[..., 0]),
-                         np.ascontiguousarray(hinge[..., 1]), self.features.moved_by,
-                         self.cap_radius,
+        kernel.self_rows(a, b, np.ascontiguousarray(S), self.features.moved_by, self.cap_radius,
                          np.inf if self.self_margin is None else self.self_margin,
                          np.inf if self.self_gate is None else self.self_gate, self.self_rows,
                          *net, d, grad)  # fmt: skip

@@ -7,8 +7,7 @@ from numpy.typing import NDArray
 def self_rows(
     cap_a: NDArray[np.float64],
     cap_b: NDArray[np.float64],
-    hinge_z: NDArray[np.float64],
-    hinge_a: NDArray[np.float64],
+    S: NDArray[np.float64],
     moved_by: NDArray[np.float64],
     cap_radius: NDArray[np.float64],
     self_margin: float,
@@ -28,8 +27,9 @@ def self_rows(
     """The k arm-arm rows of a pairwise silu self network in float32: writes their distances
     into d_out (k,) ascending (+inf at or above self_gate and where fewer than k pairs were
     evaluated) and their joint gradients into grad_out (k, 14); returns the number of capsule
-    pairs evaluated (`Controller._self_pairs`; all 144 for self_margin = +inf). cap_a, cap_b
-    (2, 12, 3) world capsule endpoints, hinge_z, hinge_a (2, 7, 3) the joints' world axes and
-    anchors, moved_by (7, 24), cap_radius (2, 12); self_gate +inf: none; W0 (4, H),
-    pair_bias (144, H) (first bias + pair embedding), hidden_W (H, H) and hidden_b (H,) per
-    middle layer, w_out (H,). Raises ValueError on a wrong dtype, size or value."""
+    pairs evaluated (`Controller._self_evaluated`; all 144 for self_margin = +inf). cap_a, cap_b
+    (2, 12, 3) world capsule endpoints, S (2, 9, 4, 4) the joint frames (joint j's world axis
+    and anchor: frame j + 1's z column and origin), moved_by (7, 24), cap_radius (2, 12);
+    self_gate +inf: none; W0 (4, H), pair_bias (144, H) (first bias + pair embedding),
+    hidden_W (H, H) and hidden_b (H,) per middle layer, w_out (H,). Raises ValueError on a
+    wrong dtype, size or value."""

@@ -2,7 +2,7 @@
  * `Controller._distances` (gms_jax/realtime/controller.py) for a kinematic pairwise network
  * with the silu activation, computing in float32 (`Controller(net_dtype="float32")`).
  *
- *   self_rows(cap_a, cap_b, hinge_z, hinge_a, moved_by, cap_radius, self_margin, self_gate, k,
+ *   self_rows(cap_a, cap_b, S, moved_by, cap_radius, self_margin, self_gate, k,
  *             pair_keypoints, W0, pair_bias, hidden_W, hidden_b, w_out, b_out,
  *             d_out, grad_out) -> the number of pairs evaluated
  *
@@ -597,8 +597,8 @@ static int check_pair_keypoints(const int64_t *pk) {
     return 1;
 }
 
-enum { A_CAP_A, A_CAP_B, A_HINGE_Z, A_HINGE_A, A_MOVED, A_RADIUS, A_PK, A_W0, A_BIAS,
-       A_WOUT, A_D, A_GRAD, N_FIXED };
+enum { A_CAP_A, A_CAP_B, A_S, A_MOVED, A_RADIUS, A_PK, A_W0, A_BIAS, A_WOUT, A_D, A_GRAD,
+       N_FIXED };
 
 static PyObject *py_self_rows(PyObject *self, PyObject *a) {
     (void)self;
@@ -608,9 +608,8 @@ static PyObject *py_self_rows(PyObject *self, PyObject *a) {
     PyObject *result = NULL;
     double margin, gate, b_out;
     Py_ssize_t k;
-    if (!PyArg_ParseTuple(a, "OOOOOOddnOOOOOOdOO", &o[A_CAP_A], &o[A_CAP_B], &o[A_HINGE_Z],
-                          &o[A_HINGE_A], &o[A_MOVED], &o[A_RADIUS], &margin, &gate,
-                          &k, &o[A_PK], &o[A_W0], &o[A_BIAS], &hidden_W, &hidden_b, &o[A_WOUT],
+    if (!PyArg_ParseTuple(a, "OOOOOddnOOOOOOdOO", &o[A_CAP_A], &o[A_CAP_B], &o[A_S],
+                          &o[A_MOVED], &o[A_RADIUS], &margin, &gate, &k, &o[A_PK], &o[A_W0], &o[A_BIAS], &hidden_W, &hidden_b, &o[A_WOUT],
                           &b_out, &o[A_D], &o[A_GRAD]))
         return NULL;
     if (k < 1 || k > N_PAIRS) {
@@ -632,12 +631,9 @@ static PyObject *py_self_rows(PyObject *self, PyObject *a) {
     const double *cap_a = arg_array(o[A_CAP_A], &args[A_CAP_A], 'd', 6 * N_CAPS, 0, "cap_a");
     const double *cap_b =
         cap_a ? arg_array(o[A_CAP_B], &args[A_CAP_B], 'd', 6 * N_CAPS, 0, "cap_b") : NULL;
-    const double *hz =
-        cap_b ? arg_array(o[A_HINGE_Z], &args[A_HINGE_Z], 'd', 6 * N_ARM, 0, "hinge_z") : NULL;
-    const double *ha =
-        hz ? arg_array(o[A_HINGE_A], &args[A_HINGE_A], 'd', 6 * N_ARM, 0, "hinge_a") : NULL;
+    const double *S = cap_b ? arg_array(o[A_S], &args[A_S], 'd', 2 * 9 * 16, 0, "S") : NULL;
     const double *moved =
-        ha ? arg_array(o[A_MOVED], &args[A_MOVED], 'd', N_ARM * N_KP, 0, "moved_by") : NULL;
+        S ? arg_array(o[A_MOVED], &args[A_MOVED], 'd', N_ARM * N_KP, 0, "moved_by") : NULL;
     const double *radius =
         moved ? arg_array(o[A_RADIUS], &args[A_RADIUS], 'd', 2 * N_CAPS, 0, "cap_radius") : NULL;
     const int64_t *pk =
@@ -670,6 +666,14 @@ static PyObject *py_self_rows(PyObject *self, PyObject *a) {
     double *grad = d ? arg_array(o[A_GRAD], &args[A_GRAD], 'd', 2 * N_ARM * k, 1, "grad_out")
                      : NULL;
     if (!grad) goto done;
+    double hz[6 * N_ARM], ha[6 * N_ARM]; /* joint j's axis z and anchor: frame j + 1 of S */
+    for (int arm = 0; arm < 2; arm++)
+        for (int j = 0; j < N_ARM; j++)
+            for (int x = 0; x < 3; x++) {
+                const double *F = S + 16 * (9 * arm + 1 + j) + 4 * x;
+                hz[3 * (N_ARM * arm + j) + x] = F[2];
+                ha[3 * (N_ARM * arm + j) + x] = F[3];
+            }
     const int m = rows_of(cap_a, cap_b, hz, ha, moved, radius, margin, gate, (int)k, pk,
                           &net, d, grad);
     if (m >= 0) result = PyLong_FromLong(m);
@@ -680,7 +684,7 @@ done:
 
 static PyMethodDef methods[] = {
     {"self_rows", py_self_rows, METH_VARARGS,
-     "self_rows(cap_a, cap_b, hinge_z, hinge_a, moved_by, cap_radius, self_margin, "
+     "self_rows(cap_a, cap_b, S, moved_by, cap_radius, self_margin, "
      "self_gate, k, pair_keypoints, W0, pair_bias, hidden_W, hidden_b, w_out, b_out, d_out, "
      "grad_out) -> pairs evaluated: the k arm-arm rows d_out (k,), grad_out (k, 14) of a "
      "pairwise self network (float32, silu)."},
