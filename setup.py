@@ -10,7 +10,8 @@ x86-64; envnet.c compiles its hot loops a second time for x86-64-v3 and picks at
 
 from setuptools import Extension, setup
 
-KERNELS = ("qp", "kin", "filter", "selfdist", "envnet", "problem")
+KERNELS = ("qp", "kin", "filter", "selfdist", "envnet", "problem", "step")
+DEPENDS = {"step": ["kin", "filter", "selfdist", "qp", "problem"]}  # step.c includes them
 FLAGS = ["-O3", "-std=c11", "-fno-math-errno", "-fno-trapping-math", "-Wall", "-Wextra"]
 
 setup(
@@ -18,7 +19,8 @@ setup(
         Extension(
             f"gms_jax.realtime.native._{name}",
             sources=[f"gms_jax/realtime/native/{name}.c"],
-            depends=["gms_jax/realtime/native/common.h"],
+            depends=["gms_jax/realtime/native/common.h"]
+            + [f"gms_jax/realtime/native/{other}.c" for other in DEPENDS.get(name, [])],
             extra_compile_args=FLAGS,
             # without a C compiler the install still succeeds, and each stage takes its numpy
             # code (`native.available()` says which; CI requires them all)

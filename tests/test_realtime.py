@@ -680,7 +680,7 @@ print('ok')
 
 
 def test_fast_step_equals_the_stage_by_stage_step(pairwise_bundle, robot):
-    """Where every stage has its C kernel (`Controller._fast`), the step calls them directly:
+    """Where every stage has its C kernel (`Controller._plan`), the step runs in its kernel:
     the same numbers as the stage-by-stage step, bit for bit, over a warm-started sequence of
     states near and far from the cloud (rows free and binding), with a non-finite point and a
     hold between; the SQP mode, SLSQP and the numpy stages keep the stage-by-stage step."""
@@ -692,8 +692,8 @@ def test_fast_step_equals_the_stage_by_stage_step(pairwise_bundle, robot):
     barrier = {"lambda_env": 0.25, "mu_self": 0.25, "activation_env": 0.5, "activation_self": 0.5}
     options = {"net_dtype": "float32", "deadline_s": 10.0, "params": barrier}
     fast, slow = (Controller.from_bundle(pairwise_bundle, **options) for _ in range(2))
-    slow.__dict__["_fast"] = None  # (a cached property)
-    assert fast._fast is not None
+    slow.__dict__["_plan"] = None  # (a cached property)
+    assert fast._plan is not None
     rng = np.random.default_rng(21)
     near = binding = 0
     for i in range(60):
@@ -721,7 +721,7 @@ def test_fast_step_equals_the_stage_by_stage_step(pairwise_bundle, robot):
         binding += info.slack is not None and bool(np.any(info.slack <= 1e-7))
     assert near >= 20 and binding >= 3, (near, binding)
     for other in ({"qp_solver": "slsqp"}, {"kernels": "numpy"}, {"net_dtype": "float64"}):
-        assert Controller.from_bundle(pairwise_bundle, **options | other)._fast is None
+        assert Controller.from_bundle(pairwise_bundle, **options | other)._plan is None
 
 
 @pytest.mark.skipif(not os.environ.get("CI"), reason="on CI, where the install builds them")

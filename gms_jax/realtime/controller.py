@@ -363,8 +363,8 @@ class Controller:
         if pts.ndim != 2 or pts.shape[1] != 3:
             raise _Hold(INVALID_INPUT, f"points must be (N, 3), got {pts.shape}")
         info.n_points = pts.shape[0]
-        if (fast := self._fast) is not None:
-            return self._step_fast(fast, q, pts, target_pos, target_rot, info)
+        if (plan := self._plan) is not None:
+            return self._step_fast(plan, q, pts, target_pos, target_rot, info)
         stages = info.stages_s
         clock = time.perf_counter
 
@@ -414,90 +414,92 @@ class Controller:
         return sol.x
 
     @functools.cached_property
-    def _fast(self) -> tuple | None:
-        """The kernels and their fixed arguments for `_step_fast`, where every stage of the
-        step has its kernel (the default bundle's controller) and the step is one QP (not the
-        SQP mode, not SLSQP); else None (the stage-by-stage `_step`)."""
-        k = self.kernels
-        p = self.p
+    def _plan(self):
+        """The step's C kernel (`native.step.Plan`: the controller's arrays bound once) for
+        `_step_fast`, where every stage has its kernel (the bundle's controller as exported)
+        and the step is one QP (not the SQP mode, not SLSQP); else None (the stage-by-stage
+        `_step`)."""
+        k, p = self.kernels, self.p
         scalars = not (np.ndim(p["alpha"]) or np.ndim(p["beta"]) or np.ndim(p["task_gain"]))
         one_qp = self.qp_solver == "dual_newton" and not (
             self.method == "log_barrier_qp" and self.mode == "sqp"
         )
-        kin, filt, problem, solver = k["kin"], k["filter"], k["problem"], k["qp"]
-        built = None not in (kin, filt, problem, solver, self._self_kernel)
-        if not (built and one_qp and scalars):
+        built = None not in (k["step"], k["filter"], self._self_kernel)
+        if not (built and one_qp and scalars and self._no_rows.shape[0] <= 64):
             return None
-        assert problem is not None and solver is not None and self._self_kernel is not None
-        ch, box = self.chain, self._box
+        ch, box, net = self.chain, self._box, self._self_kernel[1]
         kind = 2 if self.method == "cbf_qp" else 0 if self.barrier == "log" else 1
-        inf = np.inf
-        return (
-            kin, filt, self._self_kernel[0].self_rows, problem.problem, solver.solve,
-            self._ik_args, (ch._template, ch._cols, ch._cols_turned, ch._q_ref),
-            tuple(np.empty(shape) for shape in [(2, 8, 3)] * 2 + [(2, 12, 3)] * 2),
-            (self.link_first, self.link_second, inf if self.env_gate is None else self.env_gate,
-             self.candidates or 0),
-            (self.features.moved_by, self.cap_radius,
+        inf, c = np.inf, np.ascontiguousarray
+        ik = self._ik_args
+        return k["step"].Plan(
+            (ch._template, ch._cols, ch._cols_turned, ch._q_ref, ch.tcp, ch.q_min, ch.q_max),
+            ik[7:],
+            (self._cap_frame64, c(self.cap_a), c(self.cap_b), c(self.cap_r_flat), self.r_cap,
+             self.margin, self.link_first, self.link_second,
+             inf if self.env_gate is None else self.env_gate, self.candidates or 0),
+            (self.features.moved_by, *net[:5], net[5], net[6],
              inf if self.self_margin is None else self.self_margin,
-             inf if self.self_gate is None else self.self_gate, self.self_rows,
-             *self._self_kernel[1]),
+             inf if self.self_gate is None else self.self_gate, self.self_rows),
             (float(p["pinv_damping"]), float(p["task_gain"])),
             (box["q_min"], box["q_max"], box["dq_min"], box["dq_max"], box["task_clip"],
              float(p["alpha"]), float(p["beta"]), self._thresholds, self._activations,
              float(p["d_floor"]), kind, float(p["cbf_k"])),
-            (int(self.solver_iters), float(qp.DEFAULT_TOL), float(qp.DEFAULT_PENALTY)),
+            (self._h, int(self.solver_iters), float(qp.DEFAULT_TOL), float(qp.DEFAULT_PENALTY)),
+            self.env_rows,
         )  # fmt: skip
 
-    def _step_fast(self, fast, q, pts, target_pos, target_rot, info: StepInfo) -> np.ndarray:
-        """`_step` after its input checks, each stage's kernel called directly (`_fast`): the
-        same kernels on the same arrays, so the same numbers, without the stage methods'
-        dispatch (about a third of a far step's time; a step near an obstacle runs the env
-        rows as `_step` does)."""
-        kin, filt, self_rows, problem, solve, ik_args, chain, scratch, link_args, self_args, \
-            task_args, problem_args, qp_args = fast  # fmt: skip
-        seg_a, seg_b, a, b = scratch  # overwritten every step, never handed out
-        stages, clock, tcp = info.stages_s, time.perf_counter, self.chain.tcp
-        R, k = self._no_rows.shape[0], 2 * self.env_rows
-        t0 = clock()
-        q_de = np.empty(14)
-        kin.ik(q if self._q_cmd is None else self._q_cmd, target_pos, target_rot, *ik_args, q_de)
-        info.q_de = q_de
-        t1 = clock()
-        S = np.empty((2, 9, 4, 4))
-        kin.frames(q, *chain, S)
-        kin.vicinity(S, tcp, seg_a, seg_b)
-        kin.capsules(S, self._cap_frame64, self.cap_a, self.cap_b, a, b)
-        n = pts.shape[0]
+    def _step_fast(self, plan, q, pts, target_pos, target_rot, info: StepInfo) -> np.ndarray:
+        """`_step` after its input checks in two calls of the step's kernel (`_plan`), the env
+        rows between them as `_step` computes them: the same C code on the same arrays as the
+        stage-by-stage step, so the same numbers, without the Python between the stages
+        (about half a far step's time before)."""
+        n, R = pts.shape[0], self._no_rows.shape[0]
+        q_de, S = np.empty(14), np.empty((2, 9, 4, 4))
         kept, d_caps = np.empty(n, np.int64), np.empty((n, 24))
-        n_kept = filt.filter_points(pts, seg_a, seg_b, a, b, self.cap_r_flat, self.r_cap,
-                                    self.margin, kept, d_caps)  # fmt: skip
-        info.n_kept = n_kept
-        t2 = clock()
-        links = np.empty(18, np.uint8)
-        left, right = np.empty(n_kept, np.int64), np.empty(n_kept, np.int64)
-        n_left, n_right = filt.link_points(d_caps[:n_kept], *link_args, links, left, right)
+        links, left, right = np.empty(18, np.uint8), np.empty(n, np.int64), np.empty(n, np.int64)
+        times = np.empty(5)
+        q_init = q if self._q_cmd is None else self._q_cmd
+        n_kept, n_left, n_right = plan.head(
+            q_init,
+            q,
+            pts,
+            target_pos,
+            target_rot,
+            q_de,
+            S,
+            kept,
+            d_caps,
+            links,
+            left,
+            right,
+            times[:3],
+        )
+        info.q_de, info.n_kept = q_de, n_kept
         d, grad = self._no_rows.copy(), np.zeros((R, 14))
+        t = time.perf_counter()
         if n_left + n_right:
             self._env_rows(q, S, pts[kept[:n_kept]], [left[:n_left], right[:n_right]],
                            links.view(bool), d, grad)  # fmt: skip
-        self_rows(a, b, S, *self_args, d[k:], grad[k:])
-        t3 = clock()
-        dq_task, g, lo, hi = np.empty(14), np.empty(14), np.empty(14), np.empty(14)
-        kin.task(S, tcp, target_pos, target_rot, *task_args, dq_task)
-        A, b_rows, on = np.empty((R, 14)), np.empty(R), np.empty(R, bool)
-        finite = problem(q, q_de, dq_task, d, grad, *problem_args, g, lo, hi, A, b_rows, on)
-        x, y = np.empty(14), np.empty(R)
-        status, iterations, kkt, violation = solve(self._h, g, A, b_rows, lo, hi, on, self._y,
-                                                   x, y, *qp_args)  # fmt: skip
-        stages["ik"], stages["filter"] = t1 - t0, t2 - t1
-        stages["distance"], stages["qp"] = t3 - t2, clock() - t3
+        env = time.perf_counter() - t
+        A, b, on, x, y = (
+            np.empty((R, 14)),
+            np.empty(R),
+            np.empty(R, bool),
+            np.empty(14),
+            np.empty(R),
+        )
+        status, iterations, kkt, violation, finite = plan.tail(
+            q, q_de, S, target_pos, target_rot, d, grad, self._y, A, b, on, x, y, times[3:]
+        )
+        stages = info.stages_s
+        stages["ik"], stages["filter"] = times[0], times[1]
+        stages["distance"], stages["qp"] = times[2] + env + times[3], times[4]
         if not finite:
             raise _Hold(INVALID_INPUT, "non-finite distance gradient or task term")
         info.status, info.iterations = status, iterations
         info.kkt_residual, info.max_violation = kkt, violation
         info.d, info.active = d, on
-        info.rows = (A, b_rows, x)
+        info.rows = (A, b, x)
         self._y = y
         return x
 

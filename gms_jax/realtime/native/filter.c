@@ -179,6 +179,48 @@ static int clear_of(const Capsules *restrict c, double x, double y, double z, do
     return clear == N_CAPS;
 }
 
+/* `filter_points` on plain arrays: P (n, 3), the n_seg vicinity segments sa, sb, the 24
+ * capsules ca, cb (24, 3) and radii cr (24,); returns K (kept[:K], d_out[:24 K]). */
+static Py_ssize_t filter_core(const double *P, Py_ssize_t n, const double *sa, const double *sb,
+                              int n_seg, const double *ca, const double *cb, const double *cr,
+                              double r_cap, double margin, int64_t *kept, double *d_out) {
+    double reach[MAX_SEGMENTS];
+    for (int i = 0; i < n_seg; i++) reach[i] = r_cap;
+    Segments seg;
+    Capsules caps;
+    segments_of(sa, sb, reach, n_seg, &seg);
+    capsules_of(ca, cb, cr, margin, &caps);
+    /* The box of `geometry.bounding_box`, by the same arithmetic (so the same box): every
+     * point within r_cap of a segment lies in it. With no segments it is empty. */
+    const Box all = box_of(sa, sb, 0, n_seg, r_cap);
+    const double r2 = r_cap * r_cap;
+    /* Three passes, in place in kept_out (the write position never passes the read one): the
+     * points in the box, without a branch on the outcome (over a new cloud it follows no
+     * pattern the branch predictor could learn: a mispredicted branch for about every other
+     * point cost ~5 us of the ~30 of 2,000 points in a new order); those not surely on the
+     * robot and near it (the cheap tests, robot points first: they are most of the points
+     * near the arms); then the exact capsule test. */
+    Py_ssize_t n_box = 0, n_near = 0, k = 0;
+    for (Py_ssize_t i = 0; i < n; i++) {
+        const double x = P[3 * i], y = P[3 * i + 1], z = P[3 * i + 2];
+        /* the isfinite test only matters for an unbounded box (r_cap = inf) */
+        kept[n_box] = i;
+        n_box += in_box(&all, x, y, z) & (isfinite(x) != 0) & (isfinite(y) != 0) &
+                 (isfinite(z) != 0);
+    }
+    for (Py_ssize_t j = 0; j < n_box; j++) {
+        const double *p = P + 3 * kept[j];
+        if (!on_robot(&caps, p[0], p[1], p[2]) && near_any(&seg, p[0], p[1], p[2], r2))
+            kept[n_near++] = kept[j];
+    }
+    for (Py_ssize_t j = 0; j < n_near; j++) {
+        const double *p = P + 3 * kept[j];
+        /* row k is scratch until the point is kept */
+        if (clear_of(&caps, p[0], p[1], p[2], margin, d_out + N_CAPS * k)) kept[k++] = kept[j];
+    }
+    return k;
+}
+
 static PyObject *py_filter_points(PyObject *self, PyObject *a) {
     (void)self;
     PyObject *o[8];
@@ -211,40 +253,8 @@ static PyObject *py_filter_points(PyObject *self, PyObject *a) {
     double *d_out = kept ? arg_array(o[7], &args[7], 'd', N_CAPS * n, 1, "d_out") : NULL;
     if (!d_out) goto done;
 
-    double reach[MAX_SEGMENTS];
-    for (int i = 0; i < n_seg; i++) reach[i] = r_cap;
-    Segments seg;
-    Capsules caps;
-    segments_of(sa, sb, reach, (int)n_seg, &seg);
-    capsules_of(ca, cb, cr, margin, &caps);
-    /* The box of `geometry.bounding_box`, by the same arithmetic (so the same box): every
-     * point within r_cap of a segment lies in it. With no segments it is empty. */
-    const Box all = box_of(sa, sb, 0, (int)n_seg, r_cap);
-    const double r2 = r_cap * r_cap;
-    /* Three passes, in place in kept_out (the write position never passes the read one): the
-     * points in the box, without a branch on the outcome (over a new cloud it follows no
-     * pattern the branch predictor could learn: a mispredicted branch for about every other
-     * point cost ~5 us of the ~30 of 2,000 points in a new order); those not surely on the
-     * robot and near it (the cheap tests, robot points first: they are most of the points
-     * near the arms); then the exact capsule test. */
-    Py_ssize_t n_box = 0, n_near = 0, k = 0;
-    for (Py_ssize_t i = 0; i < n; i++) {
-        const double x = P[3 * i], y = P[3 * i + 1], z = P[3 * i + 2];
-        /* the isfinite test only matters for an unbounded box (r_cap = inf) */
-        kept[n_box] = i;
-        n_box += in_box(&all, x, y, z) & (isfinite(x) != 0) & (isfinite(y) != 0) &
-                 (isfinite(z) != 0);
-    }
-    for (Py_ssize_t j = 0; j < n_box; j++) {
-        const double *p = P + 3 * kept[j];
-        if (!on_robot(&caps, p[0], p[1], p[2]) && near_any(&seg, p[0], p[1], p[2], r2))
-            kept[n_near++] = kept[j];
-    }
-    for (Py_ssize_t j = 0; j < n_near; j++) {
-        const double *p = P + 3 * kept[j];
-        /* row k is scratch until the point is kept */
-        if (clear_of(&caps, p[0], p[1], p[2], margin, d_out + N_CAPS * k)) kept[k++] = kept[j];
-    }
+    const Py_ssize_t k = filter_core(P, n, sa, sb, (int)n_seg, ca, cb, cr, r_cap, margin, kept,
+                                     d_out);
     result = PyLong_FromSsize_t(k);
 done:
     arrays_release(args, 8);
@@ -287,6 +297,40 @@ static Py_ssize_t compact(int64_t *mark, Py_ssize_t K) {
     return n;
 }
 
+/* `link_points` on plain arrays: the links (18,) within `gate` of the K points' capsule
+ * distances d (K, 24) and per arm the indices of the env points in out[arm][:count[arm]];
+ * val, idx: scratch of c entries (unused for c = 0 or K <= c). */
+static void link_core(const double *d, Py_ssize_t K, const int64_t *first, const int64_t *second,
+                      double gate, Py_ssize_t c, uint8_t *links, int64_t *const *out,
+                      double *val, Py_ssize_t *idx, Py_ssize_t *count) {
+    /* A link's distance to the cloud: the minimum over the points of its capsules' minimum
+     * (NaN propagating, as numpy's; a NaN is not below the gate). */
+    double nearest[N_LINKS];
+    for (int l = 0; l < N_LINKS; l++) nearest[l] = INFINITY;
+    for (Py_ssize_t j = 0; j < K; j++)
+        for (int l = 0; l < N_LINKS; l++)
+            nearest[l] = nan_min(nearest[l], nan_min(d[N_CAPS * j + first[l]],
+                                                     d[N_CAPS * j + second[l]]));
+    const int every_link = isinf(gate) && gate > 0;
+    for (int l = 0; l < N_LINKS; l++) links[l] = every_link || nearest[l] < gate;
+
+    if (c == 0 || K <= c) { /* every point for an arm with a gated-in link */
+        for (int arm = 0; arm < 2; arm++) {
+            int any = 0;
+            for (int l = 0; l < ARM_LINKS; l++) any |= links[ARM_LINKS * arm + l];
+            count[arm] = any ? K : 0;
+            for (Py_ssize_t j = 0; j < count[arm]; j++) out[arm][j] = j;
+        }
+    } else { /* the union of the c nearest points of each gated-in link */
+        for (int arm = 0; arm < 2; arm++) {
+            memset(out[arm], 0, (size_t)K * sizeof(int64_t));
+            for (int l = ARM_LINKS * arm; l < ARM_LINKS * (arm + 1); l++)
+                if (links[l]) mark_nearest(d, K, first[l], second[l], c, val, idx, out[arm]);
+            count[arm] = compact(out[arm], K);
+        }
+    }
+}
+
 static PyObject *py_link_points(PyObject *self, PyObject *a) {
     (void)self;
     PyObject *o[6];
@@ -322,39 +366,16 @@ static PyObject *py_link_points(PyObject *self, PyObject *a) {
         goto done;
     }
 
-    /* A link's distance to the cloud: the minimum over the points of its capsules' minimum
-     * (NaN propagating, as numpy's; a NaN is not below the gate). */
-    double nearest[N_LINKS];
-    for (int l = 0; l < N_LINKS; l++) nearest[l] = INFINITY;
-    for (Py_ssize_t j = 0; j < K; j++)
-        for (int l = 0; l < N_LINKS; l++)
-            nearest[l] = nan_min(nearest[l], nan_min(d[N_CAPS * j + first[l]],
-                                                     d[N_CAPS * j + second[l]]));
-    const int every_link = isinf(gate) && gate > 0;
-    for (int l = 0; l < N_LINKS; l++) links[l] = every_link || nearest[l] < gate;
-
     Py_ssize_t count[2];
-    if (c == 0 || K <= c) { /* every point for an arm with a gated-in link */
-        for (int arm = 0; arm < 2; arm++) {
-            int any = 0;
-            for (int l = 0; l < ARM_LINKS; l++) any |= links[ARM_LINKS * arm + l];
-            count[arm] = any ? K : 0;
-            for (Py_ssize_t j = 0; j < count[arm]; j++) out[arm][j] = j;
-        }
-    } else { /* the union of the c nearest points of each gated-in link */
+    if (c > 0 && K > c) {
         val = PyMem_Malloc((size_t)c * (sizeof(double) + sizeof(Py_ssize_t)));
         if (!val) {
             PyErr_NoMemory();
             goto done;
         }
-        Py_ssize_t *idx = (Py_ssize_t *)(val + c);
-        for (int arm = 0; arm < 2; arm++) {
-            memset(out[arm], 0, (size_t)K * sizeof(int64_t));
-            for (int l = ARM_LINKS * arm; l < ARM_LINKS * (arm + 1); l++)
-                if (links[l]) mark_nearest(d, K, first[l], second[l], c, val, idx, out[arm]);
-            count[arm] = compact(out[arm], K);
-        }
     }
+    link_core(d, K, first, second, gate, c, links, out, val,
+              val ? (Py_ssize_t *)(val + c) : NULL, count);
     result = Py_BuildValue("nn", count[0], count[1]);
 done:
     PyMem_Free(val);
@@ -362,6 +383,7 @@ done:
     return result;
 }
 
+#ifndef GMS_NATIVE_UNITY /* step.c includes this file for its functions */
 static PyMethodDef methods[] = {
     {"filter_points", py_filter_points, METH_VARARGS,
      "filter_points(points, seg_a, seg_b, cap_a, cap_b, cap_r, r_cap, margin, kept_out, d_out)"
@@ -377,3 +399,4 @@ static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "gms_jax.realtime.nat
                                     methods, NULL, NULL, NULL, NULL};
 
 PyMODINIT_FUNC PyInit__filter(void) { return PyModule_Create(&module); }
+#endif

@@ -157,6 +157,81 @@ static void damped_pinv_apply(const double *J, double damping, const double *v, 
     }
 }
 
+/* `kinematics.ik_dls`: q (14,) from q_init clipped to [lo, hi], `iters` damped-least-squares
+ * steps towards the TCP targets tp (2, 3), tr (2, 3, 3), each arm's step scaled to
+ * |dq|_inf <= step_clip, the rotation rows weighted by rot_weight. */
+static void ik_solve(const Chain *ch, const double *q_init, const double *tp, const double *tr,
+                     const double *tcp, const double *lo, const double *hi, int iters,
+                     double damping, double step_clip, double rot_weight, double *q) {
+    const double w[6] = {1.0, 1.0, 1.0, rot_weight, rot_weight, rot_weight};
+    for (int j = 0; j < 2 * N_ARM; j++) q[j] = fmin(fmax(q_init[j], lo[j]), hi[j]);
+    for (int it = 0; it < iters; it++) {
+        double S[2 * N_FRAMES * 16], J[6 * N_ARM], err[6], dq[2 * N_ARM];
+        for (int arm = 0; arm < 2; arm++) {
+            double *Sa = S + arm * N_FRAMES * 16;
+            arm_frames(ch, arm, q, Sa);
+            arm_pose_error(Sa, tcp + 16 * arm, tp + 3 * arm, tr + 9 * arm, J, err);
+            if (rot_weight != 1.0)
+                for (int r = 0; r < 6; r++) {
+                    err[r] *= w[r];
+                    for (int k = 0; k < N_ARM; k++) J[r * N_ARM + k] *= w[r];
+                }
+            double *d = dq + arm * N_ARM;
+            damped_pinv_apply(J, damping, err, d);
+            double largest = 0.0; /* |dq|_inf <= step_clip */
+            for (int k = 0; k < N_ARM; k++) largest = fmax(largest, fabs(d[k]));
+            if (largest > step_clip)
+                for (int k = 0; k < N_ARM; k++) d[k] *= step_clip / largest;
+        }
+        for (int j = 0; j < 2 * N_ARM; j++) q[j] = fmin(fmax(q[j] + dq[j], lo[j]), hi[j]);
+    }
+}
+
+/* The task term (2, 7) at frames S: J^T (J J^T + damping^2 I)^-1 (gain err) per arm. */
+static void task_apply(const double *S, const double *tcp, const double *tp, const double *tr,
+                       double damping, double gain, double *dq) {
+    for (int arm = 0; arm < 2; arm++) {
+        double J[6 * N_ARM], err[6];
+        arm_pose_error(S + arm * N_FRAMES * 16, tcp + 16 * arm, tp + 3 * arm, tr + 9 * arm, J,
+                       err);
+        for (int r = 0; r < 6; r++) err[r] *= gain;
+        damped_pinv_apply(J, damping, err, dq + arm * N_ARM);
+    }
+}
+
+/* World capsule endpoints wa, wb (2, n, 3): frame[c]'s joint frame of S applied to the
+ * endpoints ca, cb (2, n, 3) in that frame (frames checked in [0, 9) by the caller). */
+static void capsules_world(const double *S, const long long *frame, Py_ssize_t n,
+                           const double *ca, const double *cb, double *wa, double *wb) {
+    for (int arm = 0; arm < 2; arm++)
+        for (Py_ssize_t c = 0; c < n; c++) {
+            const double *F = S + 16 * (arm * N_FRAMES + frame[c]);
+            const Py_ssize_t at = 3 * (arm * n + c);
+            for (int r = 0; r < 3; r++) {
+                const double *row = F + 4 * r;
+                wa[at + r] = row[0] * ca[at] + row[1] * ca[at + 1] + row[2] * ca[at + 2] + row[3];
+                wb[at + r] = row[0] * cb[at] + row[1] * cb[at + 1] + row[2] * cb[at + 2] + row[3];
+            }
+        }
+}
+
+/* The vicinity segments sa, sb (2, 8, 3) between adjacent joint centres at frames S. */
+static void vicinity_of(const double *S, const double *tcp, double *sa, double *sb) {
+    for (int arm = 0; arm < 2; arm++) {
+        const double *Sa = S + arm * N_FRAMES * 16;
+        double centre[9][3], X[16];
+        for (int i = 0; i <= N_ARM; i++)
+            for (int r = 0; r < 3; r++) centre[i][r] = Sa[16 * i + 4 * r + 3];
+        affine_mul(Sa + 16 * HAND, tcp + 16 * arm, X);
+        for (int r = 0; r < 3; r++) centre[8][r] = X[4 * r + 3];
+        for (int i = 0; i < 8; i++)
+            for (int r = 0; r < 3; r++) {
+                sa[3 * (8 * arm + i) + r] = centre[i][r];
+                sb[3 * (8 * arm + i) + r] = centre[i + 1][r];
+            }
+    }
+}
+
 /* Parses the chain's four arrays from args[first ..]; returns 0 with an error set. */
 static int parse_chain(PyObject **objs, Arg *args, Chain *ch) {
     ch->template_ = arg_array(objs[0], &args[0], 'd', 2 * N_FRAMES * 16, 0, "template");
@@ -208,28 +283,7 @@ static PyObject *py_ik(PyObject *self, PyObject *a) {
     const double *hi = lo ? arg_array(o[9], &args[9], 'd', 2 * N_ARM, 0, "q_max") : NULL;
     double *q = hi ? arg_array(o[10], &args[10], 'd', 2 * N_ARM, 1, "q_out") : NULL;
     if (!q) goto done;
-    const double w[6] = {1.0, 1.0, 1.0, rot_weight, rot_weight, rot_weight};
-    for (int j = 0; j < 2 * N_ARM; j++) q[j] = fmin(fmax(q_init[j], lo[j]), hi[j]);
-    for (int it = 0; it < iters; it++) {
-        double S[2 * N_FRAMES * 16], J[6 * N_ARM], err[6], dq[2 * N_ARM];
-        for (int arm = 0; arm < 2; arm++) {
-            double *Sa = S + arm * N_FRAMES * 16;
-            arm_frames(&ch, arm, q, Sa);
-            arm_pose_error(Sa, tcp + 16 * arm, tp + 3 * arm, tr + 9 * arm, J, err);
-            if (rot_weight != 1.0)
-                for (int r = 0; r < 6; r++) {
-                    err[r] *= w[r];
-                    for (int k = 0; k < N_ARM; k++) J[r * N_ARM + k] *= w[r];
-                }
-            double *d = dq + arm * N_ARM;
-            damped_pinv_apply(J, damping, err, d);
-            double largest = 0.0; /* |dq|_inf <= step_clip */
-            for (int k = 0; k < N_ARM; k++) largest = fmax(largest, fabs(d[k]));
-            if (largest > step_clip)
-                for (int k = 0; k < N_ARM; k++) d[k] *= step_clip / largest;
-        }
-        for (int j = 0; j < 2 * N_ARM; j++) q[j] = fmin(fmax(q[j] + dq[j], lo[j]), hi[j]);
-    }
+    ik_solve(&ch, q_init, tp, tr, tcp, lo, hi, iters, damping, step_clip, rot_weight, q);
     result = Py_NewRef(Py_None);
 done:
     arrays_release(args, 11);
@@ -250,13 +304,7 @@ static PyObject *py_task(PyObject *self, PyObject *a) {
     const double *tr = tp ? arg_array(o[3], &args[3], 'd', 18, 0, "target_rot") : NULL;
     double *dq = tr ? arg_array(o[4], &args[4], 'd', 2 * N_ARM, 1, "dq_out") : NULL;
     if (!dq) goto done;
-    for (int arm = 0; arm < 2; arm++) {
-        double J[6 * N_ARM], err[6];
-        arm_pose_error(S + arm * N_FRAMES * 16, tcp + 16 * arm, tp + 3 * arm, tr + 9 * arm, J,
-                       err);
-        for (int r = 0; r < 6; r++) err[r] *= gain;
-        damped_pinv_apply(J, damping, err, dq + arm * N_ARM);
-    }
+    task_apply(S, tcp, tp, tr, damping, gain, dq);
     result = Py_NewRef(Py_None);
 done:
     arrays_release(args, 5);
@@ -285,16 +333,7 @@ static PyObject *py_capsules(PyObject *self, PyObject *a) {
             PyErr_Format(PyExc_ValueError, "cap_frame: frame %lld out of range", frame[c]);
             goto done;
         }
-    for (int arm = 0; arm < 2; arm++)
-        for (Py_ssize_t c = 0; c < n; c++) {
-            const double *F = S + 16 * (arm * N_FRAMES + frame[c]);
-            const Py_ssize_t at = 3 * (arm * n + c);
-            for (int r = 0; r < 3; r++) {
-                const double *row = F + 4 * r;
-                wa[at + r] = row[0] * ca[at] + row[1] * ca[at + 1] + row[2] * ca[at + 2] + row[3];
-                wb[at + r] = row[0] * cb[at] + row[1] * cb[at + 1] + row[2] * cb[at + 2] + row[3];
-            }
-        }
+    capsules_world(S, frame, n, ca, cb, wa, wb);
     result = Py_NewRef(Py_None);
 done:
     arrays_release(args, 6);
@@ -314,25 +353,14 @@ static PyObject *py_vicinity(PyObject *self, PyObject *a) {
     double *sa = tcp ? arg_array(o[2], &args[2], 'd', 2 * 8 * 3, 1, "a_out") : NULL;
     double *sb = sa ? arg_array(o[3], &args[3], 'd', 2 * 8 * 3, 1, "b_out") : NULL;
     if (!sb) goto done;
-    for (int arm = 0; arm < 2; arm++) {
-        const double *Sa = S + arm * N_FRAMES * 16;
-        double centre[9][3], X[16];
-        for (int i = 0; i <= N_ARM; i++)
-            for (int r = 0; r < 3; r++) centre[i][r] = Sa[16 * i + 4 * r + 3];
-        affine_mul(Sa + 16 * HAND, tcp + 16 * arm, X);
-        for (int r = 0; r < 3; r++) centre[8][r] = X[4 * r + 3];
-        for (int i = 0; i < 8; i++)
-            for (int r = 0; r < 3; r++) {
-                sa[3 * (8 * arm + i) + r] = centre[i][r];
-                sb[3 * (8 * arm + i) + r] = centre[i + 1][r];
-            }
-    }
+    vicinity_of(S, tcp, sa, sb);
     result = Py_NewRef(Py_None);
 done:
     arrays_release(args, 4);
     return result;
 }
 
+#ifndef GMS_NATIVE_UNITY /* step.c includes this file for its functions */
 static PyMethodDef methods[] = {
     {"capsules", py_capsules, METH_VARARGS,
      "capsules(S, cap_frame, cap_a, cap_b, a_out, b_out): world capsule endpoints (2, n, 3)."},
@@ -354,3 +382,4 @@ static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "gms_jax.realtime.nat
                                     NULL, NULL, NULL, NULL};
 
 PyMODINIT_FUNC PyInit__kin(void) { return PyModule_Create(&module); }
+#endif

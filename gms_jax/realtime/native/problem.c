@@ -19,6 +19,39 @@
 
 #define N 14
 
+/* `problem` on plain arrays (R rows); returns `finite`. */
+static int problem_core(const double *q, const double *q_de, double *dq_task, const double *d,
+                        const double *grad, Py_ssize_t R, const double *q_min,
+                        const double *q_max, const double *dq_min, const double *dq_max,
+                        const double *clip, double alpha, double beta, const double *threshold,
+                        const double *activation, double d_floor, int kind, double cbf_k,
+                        double *g, double *lo, double *hi, double *A, double *b,
+                        unsigned char *on) {
+    int finite = 1;
+    for (int j = 0; j < N; j++) {
+        finite &= isfinite(dq_task[j]) && isfinite(q_de[j]);
+        dq_task[j] = fmin(fmax(dq_task[j], -clip[j]), clip[j]);
+        g[j] = -alpha * dq_task[j] + beta * (q[j] - q_de[j]);
+        const double l = fmax(q_min[j] - q[j], dq_min[j]), h = fmin(q_max[j] - q[j], dq_max[j]);
+        lo[j] = fmin(l, dq_max[j]);
+        hi[j] = fmax(h, dq_min[j]);
+    }
+    for (Py_ssize_t r = 0; r < R; r++) {
+        const double dr = d[r];
+        finite &= !isnan(dr);
+        on[r] = isfinite(dr) && dr < activation[r];
+        const double d_safe = fmax(isfinite(dr) ? dr : 1.0, d_floor);
+        for (int j = 0; j < N; j++) {
+            finite &= isfinite(grad[N * r + j]);
+            /* as numpy's grad / d_safe: a division, not the reciprocal's product */
+            A[N * r + j] = kind == 0 ? grad[N * r + j] / d_safe : grad[N * r + j];
+        }
+        const double row_b = kind == 2 ? -cbf_k * (dr - threshold[r]) : -log(d_safe / threshold[r]);
+        b[r] = on[r] ? row_b : 0.0;
+    }
+    return finite;
+}
+
 static PyObject *py_problem(PyObject *self, PyObject *a) {
     (void)self;
     PyObject *o[20];
@@ -59,36 +92,16 @@ static PyObject *py_problem(PyObject *self, PyObject *a) {
         PyErr_SetString(PyExc_ValueError, "kind: 0 (log), 1 (paper) or 2 (cbf)");
         goto done;
     }
-    const double *q = v[0], *q_de = v[1], *q_min = v[5], *q_max = v[6], *dq_min = v[7],
-                 *dq_max = v[8], *clip = v[9];
-    int finite = 1;
-    for (int j = 0; j < N; j++) {
-        finite &= isfinite(dq_task[j]) && isfinite(q_de[j]);
-        dq_task[j] = fmin(fmax(dq_task[j], -clip[j]), clip[j]);
-        g[j] = -alpha * dq_task[j] + beta * (q[j] - q_de[j]);
-        const double l = fmax(q_min[j] - q[j], dq_min[j]), h = fmin(q_max[j] - q[j], dq_max[j]);
-        lo[j] = fmin(l, dq_max[j]);
-        hi[j] = fmax(h, dq_min[j]);
-    }
-    for (Py_ssize_t r = 0; r < R; r++) {
-        const double dr = d[r];
-        finite &= !isnan(dr);
-        on[r] = isfinite(dr) && dr < activation[r];
-        const double d_safe = fmax(isfinite(dr) ? dr : 1.0, d_floor);
-        for (int j = 0; j < N; j++) {
-            finite &= isfinite(grad[N * r + j]);
-            /* as numpy's grad / d_safe: a division, not the reciprocal's product */
-            A[N * r + j] = kind == 0 ? grad[N * r + j] / d_safe : grad[N * r + j];
-        }
-        const double row_b = kind == 2 ? -cbf_k * (dr - threshold[r]) : -log(d_safe / threshold[r]);
-        b[r] = on[r] ? row_b : 0.0;
-    }
+    const int finite = problem_core(v[0], v[1], dq_task, d, grad, R, v[5], v[6], v[7], v[8], v[9],
+                                    alpha, beta, threshold, activation, d_floor, kind, cbf_k, g,
+                                    lo, hi, A, b, on);
     result = PyBool_FromLong(finite);
 done:
     arrays_release(args, 20);
     return result;
 }
 
+#ifndef GMS_NATIVE_UNITY /* step.c includes this file for its functions */
 static PyMethodDef methods[] = {
     {"problem", py_problem, METH_VARARGS,
      "problem(q, q_de, dq_task, d, grad, q_min, q_max, dq_min, dq_max, task_clip, alpha, beta, "
@@ -102,3 +115,4 @@ static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "gms_jax.realtime.nat
                                     methods, NULL, NULL, NULL, NULL};
 
 PyMODINIT_FUNC PyInit__problem(void) { return PyModule_Create(&module); }
+#endif

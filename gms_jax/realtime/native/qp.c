@@ -355,6 +355,7 @@ static Outcome solve_into(const Inputs *in, long long max_iter, double tol, doub
     return out;
 }
 
+#ifndef GMS_NATIVE_UNITY /* step.c includes this file for its functions */
 PyDoc_STRVAR(solve_doc,
              "solve(h, g, A, b, lo, hi, mask, y_init, x_out, y_out, max_iter, tol, penalty)\n"
              "    -> (status, iterations, kkt_residual, max_violation)\n\n"
@@ -427,3 +428,4 @@ static struct PyModuleDef module = {
 };
 
 PyMODINIT_FUNC PyInit__qp(void) { return PyModule_Create(&module); }
+#endif

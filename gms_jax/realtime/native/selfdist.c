@@ -579,6 +579,18 @@ static int rows_of(const double *cap_a, const double *cap_b, const double *hinge
     return done;
 }
 
+/* Joint j's world axis z and anchor (2, 7, 3) each: frame j + 1's z column and origin in the
+ * joint frames S (2, 9, 4, 4). */
+static void hinges_of(const double *S, double *hz, double *ha) {
+    for (int arm = 0; arm < 2; arm++)
+        for (int j = 0; j < N_ARM; j++)
+            for (int x = 0; x < 3; x++) {
+                const double *F = S + 16 * (9 * arm + 1 + j) + 4 * x;
+                hz[3 * (N_ARM * arm + j) + x] = F[2];
+                ha[3 * (N_ARM * arm + j) + x] = F[3];
+            }
+}
+
 /* pair_keypoints (144, 4): entries in [0, 576), distinct within a pair (their gradients are
  * assigned, not summed, by the numpy code). */
 static int check_pair_keypoints(const int64_t *pk) {
@@ -597,6 +609,7 @@ static int check_pair_keypoints(const int64_t *pk) {
     return 1;
 }
 
+#ifndef GMS_NATIVE_UNITY /* step.c includes this file for its functions */
 enum { A_CAP_A, A_CAP_B, A_S, A_MOVED, A_RADIUS, A_PK, A_W0, A_BIAS, A_WOUT, A_D, A_GRAD,
        N_FIXED };
 
@@ -666,14 +679,8 @@ static PyObject *py_self_rows(PyObject *self, PyObject *a) {
     double *grad = d ? arg_array(o[A_GRAD], &args[A_GRAD], 'd', 2 * N_ARM * k, 1, "grad_out")
                      : NULL;
     if (!grad) goto done;
-    double hz[6 * N_ARM], ha[6 * N_ARM]; /* joint j's axis z and anchor: frame j + 1 of S */
-    for (int arm = 0; arm < 2; arm++)
-        for (int j = 0; j < N_ARM; j++)
-            for (int x = 0; x < 3; x++) {
-                const double *F = S + 16 * (9 * arm + 1 + j) + 4 * x;
-                hz[3 * (N_ARM * arm + j) + x] = F[2];
-                ha[3 * (N_ARM * arm + j) + x] = F[3];
-            }
+    double hz[6 * N_ARM], ha[6 * N_ARM];
+    hinges_of(S, hz, ha);
     const int m = rows_of(cap_a, cap_b, hz, ha, moved, radius, margin, gate, (int)k, pk,
                           &net, d, grad);
     if (m >= 0) result = PyLong_FromLong(m);
@@ -701,3 +708,4 @@ PyMODINIT_FUNC PyInit__selfdist(void) {
 #endif
     return PyModule_Create(&module);
 }
+#endif
