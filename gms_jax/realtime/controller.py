@@ -26,9 +26,10 @@ Every stage but the env network's matrix products (numpy's BLAS) runs a C kernel
 `gms_jax.realtime.native` where it was built (`kernels="native"`, the default; each kernel is
 tested against the numpy code of its stage, which `kernels="numpy"` runs instead): the same
 numbers to rounding (float32 rounding in the networks; the filter's distances in float64).
-Where every stage has its kernel (the bundle's controller as exported), `step` calls them one
-after the other without the stage methods between (`_step_fast`: the same numbers, bit for
-bit; about a third less time on a step far from obstacles).
+Where every stage has its kernel (the bundle's controller as exported), `step` runs them in
+two calls of `native.step` (native/step.c, which includes the other kernels' code), the env
+rows between them (`_step_fast`: the same numbers, bit for bit; a step far from obstacles in
+about half the time of the stages called one by one).
 
 `step` never raises: invalid input (NaN, wrong shape), stale input, a missed deadline or an
 internal error return the hold command dq = 0 with a status (`STATUS_NAMES`).
