@@ -682,8 +682,9 @@ print('ok')
 def test_fast_step_equals_the_stage_by_stage_step(pairwise_bundle, robot):
     """Where every stage has its C kernel (`Controller._plan`), the step runs in its kernel:
     the same numbers as the stage-by-stage step, bit for bit, over a warm-started sequence of
-    states near and far from the cloud (rows free and binding), with a non-finite point and a
-    hold between; the SQP mode, SLSQP and the numpy stages keep the stage-by-stage step."""
+    states near and far from the cloud (rows free and binding), with a non-finite point, a
+    hold and an empty cloud between; the SQP mode, SLSQP and the numpy stages keep the
+    stage-by-stage step."""
     from gms_jax.realtime import native
 
     if not all(native.available().values()):
@@ -711,6 +712,8 @@ def test_fast_step_equals_the_stage_by_stage_step(pairwise_bundle, robot):
             pts[0] = np.nan  # dropped by the filter
         if i == 40:
             q = q * np.nan  # a hold: both forget their warm starts alike
+        if i == 50:
+            pts = pts[:0]  # an empty cloud
         (dq, info), (dq_ref, ref) = fast.step(q, pts, (tp, tr)), slow.step(q, pts, (tp, tr))
         np.testing.assert_array_equal(dq, dq_ref)
         for name in ("status", "iterations", "n_kept", "kkt_residual", "max_violation", "d",
