@@ -425,7 +425,7 @@ class Controller:
         one_qp = self.qp_solver == "dual_newton" and not (
             self.method == "log_barrier_qp" and self.mode == "sqp"
         )
-        built = None not in (k["step"], k["filter"], self._self_kernel)
+        built = None not in (k["step"], self._self_kernel)
         if not (built and one_qp and scalars and self._no_rows.shape[0] <= 64):
             return None
         ch, box, net = self.chain, self._box, self._self_kernel[1]
@@ -791,9 +791,9 @@ class Controller:
                          *net, d, grad)  # fmt: skip
         return d, grad
 
-    def _self_pairs(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    def _self_pairs(self, a: np.ndarray, b: np.ndarray, D: np.ndarray | None = None):
         """The pairs (ascending flat indices) a pairwise self network runs on, at the world
-        capsule endpoints a, b (2, 12, 3).
+        capsule endpoints a, b (2, 12, 3) (D: their pair distances (144,), if known).
 
         With every output within m = `self_margin` of its pair's exact distance D (the pair
         labels the network learnt, `geometry.capsule_pair_distances`), a pair's output is at
@@ -801,7 +801,8 @@ class Controller:
         pair with D - m at or above that, or at or above `self_gate` (where rows are dropped
         anyway), can give no row, and is not evaluated (`PAIR_SLACK` covers the rounding of D
         against the JAX code's)."""
-        D = capsule_pair_distances(a, b, self.cap_radius).reshape(-1)
+        if D is None:
+            D = capsule_pair_distances(a, b, self.cap_radius).reshape(-1)
         m, k = self.self_margin, self.self_rows
         cutoff = np.partition(D, k - 1)[k - 1] + m
         if self.self_gate is not None:
@@ -818,7 +819,7 @@ class Controller:
         arms are close this is about half the candidates. The C kernel evaluates block by block
         and stops there; here every candidate's output is computed, and the stop found after."""
         D = capsule_pair_distances(a, b, self.cap_radius).reshape(-1)
-        pairs = self._self_pairs(a, b)
+        pairs = self._self_pairs(a, b, D)
         order = pairs[np.lexsort((pairs, D[pairs]))]
         if order.size == 0:
             return order

@@ -331,6 +331,16 @@ static void link_core(const double *d, Py_ssize_t K, const int64_t *first, const
     }
 }
 
+/* Whether every link's two capsules (18,) each are in [0, 24); else 0 with ValueError set. */
+static int links_valid(const int64_t *first, const int64_t *second) {
+    for (int l = 0; l < N_LINKS; l++)
+        if (first[l] < 0 || first[l] >= N_CAPS || second[l] < 0 || second[l] >= N_CAPS) {
+            PyErr_SetString(PyExc_ValueError, "link_first, link_second: capsules in [0, 24)");
+            return 0;
+        }
+    return 1;
+}
+
 static PyObject *py_link_points(PyObject *self, PyObject *a) {
     (void)self;
     PyObject *o[6];
@@ -356,11 +366,7 @@ static PyObject *py_link_points(PyObject *self, PyObject *a) {
     out[0] = links ? arg_array(o[4], &args[4], 'q', K, 1, "left_out") : NULL;
     out[1] = out[0] ? arg_array(o[5], &args[5], 'q', K, 1, "right_out") : NULL;
     if (!out[1]) goto done;
-    for (int l = 0; l < N_LINKS; l++)
-        if (first[l] < 0 || first[l] >= N_CAPS || second[l] < 0 || second[l] >= N_CAPS) {
-            PyErr_SetString(PyExc_ValueError, "link_first, link_second: capsules in [0, 24)");
-            goto done;
-        }
+    if (!links_valid(first, second)) goto done;
     if (c < 0) {
         PyErr_SetString(PyExc_ValueError, "candidates: expected >= 0");
         goto done;

@@ -215,6 +215,16 @@ static void capsules_world(const double *S, const long long *frame, Py_ssize_t n
         }
 }
 
+/* Whether every capsule frame (n,) is a joint frame in [0, 9); else 0 with ValueError set. */
+static int frames_valid(const long long *frame, Py_ssize_t n) {
+    for (Py_ssize_t c = 0; c < n; c++)
+        if (frame[c] < 0 || frame[c] >= N_FRAMES) {
+            PyErr_Format(PyExc_ValueError, "cap_frame: frame %lld out of range", frame[c]);
+            return 0;
+        }
+    return 1;
+}
+
 /* The vicinity segments sa, sb (2, 8, 3) between adjacent joint centres at frames S. */
 static void vicinity_of(const double *S, const double *tcp, double *sa, double *sb) {
     for (int arm = 0; arm < 2; arm++) {
@@ -328,11 +338,7 @@ static PyObject *py_capsules(PyObject *self, PyObject *a) {
     double *wa = cb ? arg_array(o[4], &args[4], 'd', 2 * n * 3, 1, "a_out") : NULL;
     double *wb = wa ? arg_array(o[5], &args[5], 'd', 2 * n * 3, 1, "b_out") : NULL;
     if (!wb) goto done;
-    for (Py_ssize_t c = 0; c < n; c++)
-        if (frame[c] < 0 || frame[c] >= N_FRAMES) {
-            PyErr_Format(PyExc_ValueError, "cap_frame: frame %lld out of range", frame[c]);
-            goto done;
-        }
+    if (!frames_valid(frame, n)) goto done;
     capsules_world(S, frame, n, ca, cb, wa, wb);
     result = Py_NewRef(Py_None);
 done:

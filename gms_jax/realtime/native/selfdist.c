@@ -609,21 +609,64 @@ static int check_pair_keypoints(const int64_t *pk) {
     return 1;
 }
 
+/* The self network's arrays into net and *pk (the pair keypoints, checked), each buffer held
+ * in args[*n_args ..] (4 + 2 MAX_HIDDEN of them at most; the caller releases them): `Plan` of
+ * step.c takes them so too. 0 with ValueError set on a wrong type, size or value. */
+static int parse_net(PyObject *pair_keypoints, PyObject *W0, PyObject *pair_bias,
+                     PyObject *hidden_W, PyObject *hidden_b, PyObject *w_out, double b_out,
+                     Arg *args, int *n_args, Net *net, const int64_t **pk) {
+    if (!PyTuple_Check(hidden_W) || !PyTuple_Check(hidden_b) ||
+        PyTuple_GET_SIZE(hidden_W) != PyTuple_GET_SIZE(hidden_b) ||
+        PyTuple_GET_SIZE(hidden_W) > MAX_HIDDEN) {
+        PyErr_Format(PyExc_ValueError,
+                     "hidden_W, hidden_b: expected two tuples of at most %d layers each",
+                     MAX_HIDDEN);
+        return 0;
+    }
+    *pk = arg_array(pair_keypoints, &args[(*n_args)++], 'q', 4 * N_PAIRS, 0, "pair_keypoints");
+    if (!*pk || !check_pair_keypoints(*pk)) return 0;
+    Arg *bias_arg = &args[(*n_args)++];
+    const float *bias = arg_array(pair_bias, bias_arg, 'f', -1, 0, "pair_bias");
+    if (!bias) return 0;
+    *net = (Net){.H = (size_t)(arg_count(bias_arg) / N_PAIRS),
+                 .hidden = (size_t)PyTuple_GET_SIZE(hidden_W), .pair_bias = bias,
+                 .b_out = (float)b_out};
+    net->avx2 = avx2_for(net->H);
+    const Py_ssize_t H = (Py_ssize_t)net->H;
+    if (H < 1 || H > MAX_WIDTH || arg_count(bias_arg) != N_PAIRS * H) {
+        PyErr_Format(PyExc_ValueError, "pair_bias: expected (144, H) with 1 <= H <= %d",
+                     MAX_WIDTH);
+        return 0;
+    }
+    net->W0 = arg_array(W0, &args[(*n_args)++], 'f', 4 * H, 0, "W0");
+    if (!net->W0) return 0;
+    net->w_out = arg_array(w_out, &args[(*n_args)++], 'f', H, 0, "w_out");
+    if (!net->w_out) return 0;
+    for (size_t i = 0; i < net->hidden; i++) {
+        net->W[i] = arg_array(PyTuple_GET_ITEM(hidden_W, i), &args[(*n_args)++], 'f', H * H, 0,
+                              "hidden_W");
+        if (!net->W[i]) return 0;
+        net->b[i] = arg_array(PyTuple_GET_ITEM(hidden_b, i), &args[(*n_args)++], 'f', H, 0,
+                              "hidden_b");
+        if (!net->b[i]) return 0;
+    }
+    return 1;
+}
+
 #ifndef GMS_NATIVE_UNITY /* step.c includes this file for its functions */
-enum { A_CAP_A, A_CAP_B, A_S, A_MOVED, A_RADIUS, A_PK, A_W0, A_BIAS, A_WOUT, A_D, A_GRAD,
-       N_FIXED };
+enum { A_CAP_A, A_CAP_B, A_S, A_MOVED, A_RADIUS, A_D, A_GRAD, N_FIXED };
 
 static PyObject *py_self_rows(PyObject *self, PyObject *a) {
     (void)self;
-    PyObject *o[N_FIXED], *hidden_W, *hidden_b;
-    Arg args[N_FIXED + 2 * MAX_HIDDEN] = {0};
+    PyObject *o[N_FIXED], *pk_obj, *W0, *bias, *hidden_W, *hidden_b, *w_out;
+    Arg args[N_FIXED + 4 + 2 * MAX_HIDDEN] = {0};
     int n_args = N_FIXED;
     PyObject *result = NULL;
     double margin, gate, b_out;
     Py_ssize_t k;
     if (!PyArg_ParseTuple(a, "OOOOOddnOOOOOOdOO", &o[A_CAP_A], &o[A_CAP_B], &o[A_S],
-                          &o[A_MOVED], &o[A_RADIUS], &margin, &gate, &k, &o[A_PK], &o[A_W0], &o[A_BIAS], &hidden_W, &hidden_b, &o[A_WOUT],
-                          &b_out, &o[A_D], &o[A_GRAD]))
+                          &o[A_MOVED], &o[A_RADIUS], &margin, &gate, &k, &pk_obj, &W0, &bias,
+                          &hidden_W, &hidden_b, &w_out, &b_out, &o[A_D], &o[A_GRAD]))
         return NULL;
     if (k < 1 || k > N_PAIRS) {
         PyErr_Format(PyExc_ValueError, "k: expected 1 .. %d rows, got %zd", N_PAIRS, k);
@@ -631,14 +674,6 @@ static PyObject *py_self_rows(PyObject *self, PyObject *a) {
     }
     if (!(margin >= 0.0)) {
         PyErr_SetString(PyExc_ValueError, "self_margin: expected >= 0 (+inf: every pair)");
-        return NULL;
-    }
-    if (!PyTuple_Check(hidden_W) || !PyTuple_Check(hidden_b) ||
-        PyTuple_GET_SIZE(hidden_W) != PyTuple_GET_SIZE(hidden_b) ||
-        PyTuple_GET_SIZE(hidden_W) > MAX_HIDDEN) {
-        PyErr_Format(PyExc_ValueError,
-                     "hidden_W, hidden_b: expected two tuples of at most %d layers each",
-                     MAX_HIDDEN);
         return NULL;
     }
     const double *cap_a = arg_array(o[A_CAP_A], &args[A_CAP_A], 'd', 6 * N_CAPS, 0, "cap_a");
@@ -649,32 +684,11 @@ static PyObject *py_self_rows(PyObject *self, PyObject *a) {
         S ? arg_array(o[A_MOVED], &args[A_MOVED], 'd', N_ARM * N_KP, 0, "moved_by") : NULL;
     const double *radius =
         moved ? arg_array(o[A_RADIUS], &args[A_RADIUS], 'd', 2 * N_CAPS, 0, "cap_radius") : NULL;
-    const int64_t *pk =
-        radius ? arg_array(o[A_PK], &args[A_PK], 'q', 4 * N_PAIRS, 0, "pair_keypoints") : NULL;
-    const float *bias =
-        pk ? arg_array(o[A_BIAS], &args[A_BIAS], 'f', -1, 0, "pair_bias") : NULL;
-    if (!bias || !check_pair_keypoints(pk)) goto done;
-    Net net = {.H = (size_t)(arg_count(&args[A_BIAS]) / N_PAIRS),
-               .hidden = (size_t)PyTuple_GET_SIZE(hidden_W), .pair_bias = bias,
-               .b_out = (float)b_out};
-    net.avx2 = avx2_for(net.H);
-    const Py_ssize_t H = (Py_ssize_t)net.H;
-    if (H < 1 || H > MAX_WIDTH || arg_count(&args[A_BIAS]) != N_PAIRS * H) {
-        PyErr_Format(PyExc_ValueError, "pair_bias: expected (144, H) with 1 <= H <= %d",
-                     MAX_WIDTH);
+    Net net;
+    const int64_t *pk;
+    if (!radius ||
+        !parse_net(pk_obj, W0, bias, hidden_W, hidden_b, w_out, b_out, args, &n_args, &net, &pk))
         goto done;
-    }
-    net.W0 = arg_array(o[A_W0], &args[A_W0], 'f', 4 * H, 0, "W0");
-    net.w_out = net.W0 ? arg_array(o[A_WOUT], &args[A_WOUT], 'f', H, 0, "w_out") : NULL;
-    if (!net.w_out) goto done;
-    for (size_t i = 0; i < net.hidden; i++) {
-        net.W[i] = arg_array(PyTuple_GET_ITEM(hidden_W, i), &args[n_args++], 'f', H * H, 0,
-                             "hidden_W");
-        if (!net.W[i]) goto done;
-        net.b[i] = arg_array(PyTuple_GET_ITEM(hidden_b, i), &args[n_args++], 'f', H, 0,
-                             "hidden_b");
-        if (!net.b[i]) goto done;
-    }
     double *d = arg_array(o[A_D], &args[A_D], 'd', k, 1, "d_out");
     double *grad = d ? arg_array(o[A_GRAD], &args[A_GRAD], 'd', 2 * N_ARM * k, 1, "grad_out")
                      : NULL;

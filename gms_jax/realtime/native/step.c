@@ -40,7 +40,7 @@
 #define STEP_N 14        /* joints */
 #define STEP_CAPS 24     /* capsules, both arms */
 #define STEP_SEGMENTS 16 /* vicinity segments, both arms */
-#define STEP_ARRAYS 24   /* array arguments of Plan, but the hidden layers' */
+#define STEP_ARRAYS 26   /* array arguments of Plan, but the hidden layers' */
 
 typedef struct {
     PyObject_HEAD
@@ -130,17 +130,8 @@ static PyObject *plan_new(PyTypeObject *type, PyObject *a, PyObject *kw) {
         !(p->link_first = plan_array(p, f[4], 'q', 18, "link_first")) ||
         !(p->link_second = plan_array(p, f[5], 'q', 18, "link_second")))
         goto fail;
-    for (int i = 0; i < 12; i++)
-        if (p->cap_frame[i] < 0 || p->cap_frame[i] >= 9) {
-            PyErr_SetString(PyExc_ValueError, "cap_frame: frames in [0, 9)");
-            goto fail;
-        }
-    for (int l = 0; l < 18; l++)
-        if (p->link_first[l] < 0 || p->link_first[l] >= STEP_CAPS || p->link_second[l] < 0 ||
-            p->link_second[l] >= STEP_CAPS) {
-            PyErr_SetString(PyExc_ValueError, "link_first, link_second: capsules in [0, 24)");
-            goto fail;
-        }
+    if (!frames_valid(p->cap_frame, 12) || !links_valid(p->link_first, p->link_second))
+        goto fail;
     if (p->candidates > 0) {
         p->val = PyMem_Malloc((size_t)p->candidates * (sizeof(double) + sizeof(Py_ssize_t)));
         if (!p->val) {
@@ -149,32 +140,10 @@ static PyObject *plan_new(PyTypeObject *type, PyObject *a, PyObject *kw) {
         }
     }
     /* the self network (as py_self_rows) */
-    if (!PyTuple_Check(s[4]) || !PyTuple_Check(s[5]) ||
-        PyTuple_GET_SIZE(s[4]) != PyTuple_GET_SIZE(s[5]) || PyTuple_GET_SIZE(s[4]) > MAX_HIDDEN) {
-        PyErr_SetString(PyExc_ValueError, "hidden_W, hidden_b: two tuples of layers");
-        goto fail;
-    }
     if (!(p->moved_by = plan_array(p, s[0], 'd', 7 * 24, "moved_by")) ||
-        !(p->pair_keypoints = plan_array(p, s[1], 'q', 4 * 144, "pair_keypoints")) ||
-        !(p->net.pair_bias = plan_array(p, s[3], 'f', -1, "pair_bias")) ||
-        !check_pair_keypoints(p->pair_keypoints))
+        !parse_net(s[1], s[2], s[3], s[4], s[5], s[6], b_out, p->args, &p->n_args, &p->net,
+                   &p->pair_keypoints))
         goto fail;
-    p->net.H = (size_t)(arg_count(&p->args[p->n_args - 1]) / 144);
-    p->net.hidden = (size_t)PyTuple_GET_SIZE(s[4]);
-    p->net.b_out = (float)b_out;
-    p->net.avx2 = avx2_for(p->net.H);
-    const Py_ssize_t H = (Py_ssize_t)p->net.H;
-    if (H < 1 || H > MAX_WIDTH || arg_count(&p->args[p->n_args - 1]) != 144 * H) {
-        PyErr_SetString(PyExc_ValueError, "pair_bias: expected (144, H)");
-        goto fail;
-    }
-    if (!(p->net.W0 = plan_array(p, s[2], 'f', 4 * H, "W0")) ||
-        !(p->net.w_out = plan_array(p, s[6], 'f', H, "w_out")))
-        goto fail;
-    for (size_t i = 0; i < p->net.hidden; i++)
-        if (!(p->net.W[i] = plan_array(p, PyTuple_GET_ITEM(s[4], i), 'f', H * H, "hidden_W")) ||
-            !(p->net.b[i] = plan_array(p, PyTuple_GET_ITEM(s[5], i), 'f', H, "hidden_b")))
-            goto fail;
     /* the QP */
     if (!(p->box_q_min = plan_array(p, pr[0], 'd', STEP_N, "box q_min")) ||
         !(p->box_q_max = plan_array(p, pr[1], 'd', STEP_N, "box q_max")) ||
