@@ -459,21 +459,9 @@ class Controller:
         links, left, right = np.empty(18, np.uint8), np.empty(n, np.int64), np.empty(n, np.int64)
         times = np.empty(5)
         q_init = q if self._q_cmd is None else self._q_cmd
-        n_kept, n_left, n_right = plan.head(
-            q_init,
-            q,
-            pts,
-            target_pos,
-            target_rot,
-            q_de,
-            S,
-            kept,
-            d_caps,
-            links,
-            left,
-            right,
-            times[:3],
-        )
+        n_kept, n_left, n_right = plan.head(q_init, q, pts, target_pos, target_rot, q_de, S,
+                                            kept, d_caps, links, left, right,
+                                            times[:3])  # fmt: skip
         info.q_de, info.n_kept = q_de, n_kept
         d, grad = self._no_rows.copy(), np.zeros((R, 14))
         t = time.perf_counter()
@@ -481,13 +469,8 @@ class Controller:
             self._env_rows(q, S, pts[kept[:n_kept]], [left[:n_left], right[:n_right]],
                            links.view(bool), d, grad)  # fmt: skip
         env = time.perf_counter() - t
-        A, b, on, x, y = (
-            np.empty((R, 14)),
-            np.empty(R),
-            np.empty(R, bool),
-            np.empty(14),
-            np.empty(R),
-        )
+        A, b, on = np.empty((R, 14)), np.empty(R), np.empty(R, bool)  # (handed out in info)
+        x, y = np.empty(14), np.empty(R)
         status, iterations, kkt, violation, finite = plan.tail(
             q, q_de, S, target_pos, target_rot, d, grad, self._y, A, b, on, x, y, times[3:]
         )
