@@ -26,10 +26,11 @@ Every stage but the env network's matrix products (numpy's BLAS) runs a C kernel
 `gms_jax.realtime.native` where it was built (`kernels="native"`, the default; each kernel is
 tested against the numpy code of its stage, which `kernels="numpy"` runs instead): the same
 numbers to rounding (float32 rounding in the networks; the filter's distances in float64).
-Where every stage has its kernel (the bundle's controller as exported), `step` runs them in
-two calls of `native.step` (native/step.c, which includes the other kernels' code), the env
-rows between them (`_step_fast`: the same numbers, bit for bit; a step far from obstacles in
-about half the time of the stages called one by one).
+Where every stage has its kernel (the bundle's controller as exported), `step` runs them,
+its input checks included, in one call of `native.step` (native/step.c, which includes the
+other kernels' code) on buffers bound to it once, two calls where the env rows run between
+(`_step_fast`: the same numbers, bit for bit; a step far from obstacles in about half the
+time of the stages called one by one).
 
 `step` never raises: invalid input (NaN, wrong shape), stale input, a missed deadline or an
 internal error return the hold command dq = 0 with a status (`STATUS_NAMES`).
@@ -162,6 +163,36 @@ def _targets(targets) -> tuple[np.ndarray, np.ndarray]:
     if not finite:
         raise _Hold(INVALID_INPUT, "targets are not finite")
     return pos, rot
+
+
+_STAGE_DONE, _STAGE_ENV, _STAGE_INVALID, _STAGE_GROW = range(4)  # native/step.c's STAGE_*
+
+
+class _FastStep:
+    """The step's kernel (`plan`: a `native.step.Plan` of `Plan` on `arrays`, the controller's
+    fixed arrays and parameters) and the buffers it writes in place, bound to it: the fixed
+    ones (with y (R,), the QP's warm start, and no_rows (R,): step.c's `Plan`) and the
+    per-point ones for up to `capacity` points (`reserve`)."""
+
+    CAPACITY = 4096  # points, at first
+
+    def __init__(self, Plan, arrays: tuple, y: np.ndarray, no_rows: np.ndarray):
+        R = y.shape[0]
+        self.S, self.links = np.empty((2, 9, 4, 4)), np.zeros(18, np.uint8)
+        self.grad, self.times = np.zeros((R, 14)), np.zeros(5)
+        self.q_de, self.x = np.empty(14), np.empty(14)
+        self.d, self.A, self.b = np.empty(R), np.empty((R, 14)), np.empty(R)
+        self.on = np.zeros(R, bool)
+        self.plan = Plan(*arrays, (self.S, self.links, self.grad, y, self.times, self.q_de,
+                                   self.x, self.d, self.A, self.b, self.on, no_rows))  # fmt: skip
+        self.reserve(self.CAPACITY)
+
+    def reserve(self, n: int) -> None:
+        """Binds per-point buffers for clouds of up to n points."""
+        self.kept, self.d_caps = np.empty(n, np.int64), np.empty((n, 24))
+        self.left, self.right = np.empty(n, np.int64), np.empty(n, np.int64)
+        self.plan.reserve(self.kept, self.d_caps, self.left, self.right)
+        self.capacity = n
 
 
 class Controller:
@@ -300,6 +331,8 @@ class Controller:
         self.link_first = np.concatenate([first, first + len(frames)])
         self.link_second = np.concatenate([second, second + len(frames)])
         self.features = KinematicFeatures(self.chain.frame_in_joint, frames)
+        # the QP's warm start, updated in place (the step's kernel holds it: `_plan`)
+        self._y = np.zeros(2 * self.env_rows + self.self_rows)
         self.reset()
 
     @classmethod
@@ -310,7 +343,7 @@ class Controller:
     def reset(self, q_cmd: np.ndarray | None = None) -> None:
         """Forgets the warm starts (IK at q_cmd, or at the next measured q; QP multipliers)."""
         self._q_cmd = None if q_cmd is None else np.asarray(q_cmd, np.float64).copy()
-        self._y = np.zeros(2 * self.env_rows + self.self_rows)
+        self._y[:] = 0.0
 
     # ---- the step ----------------------------------------------------------------------------
 
@@ -350,11 +383,13 @@ class Controller:
                 self._q_cmd = q_arr + dq
         return dq, info
 
-    def _step(self, q, points, targets, stamp, info: StepInfo, t0: float) -> np.ndarray:
+    def _validate(self, q, points, targets, stamp):
+        """The step's inputs as the stages take them, (q, points, target_pos, target_rot), or
+        the hold that names the first check failed (q, then the observation's age, the
+        targets, the points)."""
         q = _array(q, "q")
         if q.shape != (14,) or not _finite(q):
             raise _Hold(INVALID_INPUT, f"q must be 14 finite joint angles, got shape {q.shape}")
-        self._q = q
         if stamp is not None and self.max_age_s is not None:
             age = time.monotonic() - stamp
             if not age <= self.max_age_s:
@@ -363,9 +398,14 @@ class Controller:
         pts = _array(points, "points")
         if pts.ndim != 2 or pts.shape[1] != 3:
             raise _Hold(INVALID_INPUT, f"points must be (N, 3), got {pts.shape}")
+        return q, pts, target_pos, target_rot
+
+    def _step(self, q, points, targets, stamp, info: StepInfo, t0: float) -> np.ndarray:
+        if (fast := self._plan) is not None:
+            return self._step_fast(fast, q, points, targets, stamp, info)
+        q, pts, target_pos, target_rot = self._validate(q, points, targets, stamp)
+        self._q = q
         info.n_points = pts.shape[0]
-        if (plan := self._plan) is not None:
-            return self._step_fast(plan, q, pts, target_pos, target_rot, info)
         stages = info.stages_s
         clock = time.perf_counter
 
@@ -411,15 +451,15 @@ class Controller:
         info.kkt_residual, info.max_violation = sol.kkt_residual, sol.max_violation
         info.d, info.active = d, on
         info.rows = (A, b, sol.x)
-        self._y = sol.y
+        self._y[:] = sol.y
         return sol.x
 
     @functools.cached_property
     def _plan(self):
-        """The step's C kernel (`native.step.Plan`: the controller's arrays bound once) for
-        `_step_fast`, where every stage has its kernel (the bundle's controller as exported)
-        and the step is one QP (not the SQP mode, not SLSQP); else None (the stage-by-stage
-        `_step`)."""
+        """The step's C kernel and its buffers (`_FastStep`: the controller's arrays bound
+        once) for `_step_fast`, where every stage has its kernel (the bundle's controller as
+        exported) and the step is one QP (not the SQP mode, not SLSQP); else None (the
+        stage-by-stage `_step`)."""
         k, p = self.kernels, self.p
         scalars = not (np.ndim(p["alpha"]) or np.ndim(p["beta"]) or np.ndim(p["task_gain"]))
         one_qp = self.qp_solver == "dual_newton" and not (
@@ -432,7 +472,7 @@ class Controller:
         kind = 2 if self.method == "cbf_qp" else 0 if self.barrier == "log" else 1
         inf, c = np.inf, np.ascontiguousarray
         ik = self._ik_args
-        return k["step"].Plan(
+        arrays = (
             (ch._template, ch._cols, ch._cols_turned, ch._q_ref, ch.tcp, ch.q_min, ch.q_max),
             ik[7:],
             (self._cap_frame64, c(self.cap_a), c(self.cap_b), c(self.cap_r_flat), self.r_cap,
@@ -447,43 +487,51 @@ class Controller:
             (self._h, int(self.solver_iters), float(qp.DEFAULT_TOL), float(qp.DEFAULT_PENALTY)),
             self.env_rows,
         )  # fmt: skip
+        return _FastStep(k["step"].Plan, arrays, self._y, self._no_rows)
 
-    def _step_fast(self, plan, q, pts, target_pos, target_rot, info: StepInfo) -> np.ndarray:
-        """`_step` after its input checks in two calls of the step's kernel (`_plan`), the env
-        rows between them as `_step` computes them: the same C code on the same arrays as the
-        stage-by-stage step, so the same numbers, without the Python between the stages
-        (about half a far step's time before)."""
-        n, R = pts.shape[0], self._no_rows.shape[0]
-        q_de, S = np.empty(14), np.empty((2, 9, 4, 4))
-        kept, d_caps = np.empty(n, np.int64), np.empty((n, 24))
-        links, left, right = np.empty(18, np.uint8), np.empty(n, np.int64), np.empty(n, np.int64)
-        times = np.empty(5)
+    def _step_fast(self, fast: _FastStep, q, points, targets, stamp, info: StepInfo):
+        """`_step` in the step's kernel (`_plan`): its input checks, the stages and the QP in
+        one call, two where the env rows run (numpy's matrix products between them). The
+        same C code on the same arrays as the stage-by-stage step, so the same numbers."""
+        if stamp is not None and self.max_age_s is not None:
+            if not time.monotonic() - stamp <= self.max_age_s:
+                self._validate(q, points, targets, stamp)  # (raises: q first, then the age)
+        q, pts = _array(q, "q"), _array(points, "points")
+        if isinstance(targets, tuple) and len(targets) == 2:
+            T, rot = _array(targets[0], "targets"), _array(targets[1], "targets")
+        else:
+            T, rot = _array(targets, "targets"), None
         q_init = q if self._q_cmd is None else self._q_cmd
-        n_kept, n_left, n_right = plan.head(q_init, q, pts, target_pos, target_rot, q_de, S,
-                                            kept, d_caps, links, left, right,
-                                            times[:3])  # fmt: skip
-        info.q_de, info.n_kept = q_de, n_kept
-        d, grad = self._no_rows.copy(), np.zeros((R, 14))
-        t = time.perf_counter()
-        if n_left + n_right:
-            self._env_rows(q, S, pts[kept[:n_kept]], [left[:n_left], right[:n_right]],
-                           links.view(bool), d, grad)  # fmt: skip
-        env = time.perf_counter() - t
-        A, b, on = np.empty((R, 14)), np.empty(R), np.empty(R, bool)  # (handed out in info)
-        x, y = np.empty(14), np.empty(R)
-        status, iterations, kkt, violation, finite = plan.tail(
-            q, q_de, S, target_pos, target_rot, d, grad, self._y, A, b, on, x, y, times[3:]
-        )
+        plan = fast.plan
+        r = plan.step(q, q_init, pts, T, rot)
+        if r[0] == _STAGE_GROW:
+            fast.reserve(max(r[1], 2 * fast.capacity))
+            r = plan.step(q, q_init, pts, T, rot)
+        if r[0] == _STAGE_INVALID:
+            self._validate(q, pts, targets, stamp)  # raises the hold naming the check
+            raise _Hold(INVALID_INPUT, "invalid input")  # (the kernel's checks are its own)
+        self._q, info.n_points = q, pts.shape[0]
+        stage, K, n_left, n_right, status, iterations, kkt, violation, finite = r
+        env = 0.0
+        if stage == _STAGE_ENV:
+            t = time.perf_counter()
+            self._env_rows(q, fast.S, pts[fast.kept[:K]], [fast.left[:n_left],
+                           fast.right[:n_right]], fast.links.view(bool), fast.d,
+                           fast.grad)  # fmt: skip
+            env = time.perf_counter() - t
+            _, K, _, _, status, iterations, kkt, violation, finite = plan.finish()
+        ik, filter_, candidates, self_rows, solve = fast.times.tolist()
         stages = info.stages_s
-        stages["ik"], stages["filter"] = times[0], times[1]
-        stages["distance"], stages["qp"] = times[2] + env + times[3], times[4]
+        stages["ik"], stages["filter"] = ik, filter_
+        stages["distance"], stages["qp"] = candidates + env + self_rows, solve
+        info.n_kept, info.q_de = K, fast.q_de.copy()
         if not finite:
             raise _Hold(INVALID_INPUT, "non-finite distance gradient or task term")
         info.status, info.iterations = status, iterations
         info.kkt_residual, info.max_violation = kkt, violation
-        info.d, info.active = d, on
-        info.rows = (A, b, x)
-        self._y = y
+        info.d, info.active = fast.d.copy(), fast.on.copy()
+        x = fast.x.copy()  # (the buffers are the next step's)
+        info.rows = (fast.A.copy(), fast.b.copy(), x)
         return x
 
     # ---- stages ------------------------------------------------------------------------------

@@ -1,5 +1,5 @@
-"""Typed stub of the C kernel `step.c` (the control step but the env rows in two calls:
-gms_jax.realtime.Controller._step_fast)."""
+"""Typed stub of the C kernel `step.c` (the control step in one call, two around the env
+rows: gms_jax.realtime.Controller._step_fast)."""
 
 import numpy as np
 from numpy.typing import NDArray
@@ -9,7 +9,8 @@ I64 = NDArray[np.int64]
 F32 = NDArray[np.float32]
 
 class Plan:
-    """The controller's fixed arrays and parameters, held for the plan's life:
+    """The controller's fixed arrays and parameters, and the step's buffers, held for the plan's
+    life:
 
     chain (template (2, 9, 4, 4), cols, cols_turned (2, 7, 4, 2), q_ref, tcp (2, 4, 4), q_min,
     q_max (14,)); ik (iters, damping, step_clip, rot_weight); filter (cap_frame (12,), cap_a,
@@ -32,45 +33,26 @@ class Plan:
         problem: tuple,
         qp: tuple[F64, int, float, float],
         env_rows: int,
+        buffers: tuple,
         /,
-    ) -> None: ...
-    def head(
+    ) -> None:
+        """buffers: the step's, written in place by every step: S (2, 9, 4, 4), links (18,)
+        uint8, grad (R, 14), y (R,) (the QP's warm start, updated in place), times (5,), q_de,
+        x (14,), d (R,), A (R, 14), b (R,), on (R,) bool, and no_rows (R,) (read: the rows'
+        values without a network row)."""
+    def reserve(self, kept: I64, d_caps: F64, left: I64, right: I64, /) -> None:
+        """Binds the per-point buffers (C,), (C, 24), (C,), (C,) for clouds of up to C points."""
+    def step(
         self,
+        q: F64,
         q_init: F64,
-        q: F64,
         points: F64,
-        target_pos: F64,
-        target_rot: F64,
-        q_de_out: F64,
-        S_out: F64,
-        kept_out: I64,
-        d_caps_out: F64,
-        links_out: NDArray[np.uint8],
-        left_out: I64,
-        right_out: I64,
-        times_out: F64,
+        targets: F64,
+        target_rot: F64 | None = None,
         /,
-    ) -> tuple[int, int, int]:
-        """The IK, the joint frames, the point filter and the env candidates: (K, n_left,
-        n_right); times_out (3,): the IK's, the filter's and the candidates' seconds."""
-    def tail(
-        self,
-        q: F64,
-        q_de: F64,
-        S: F64,
-        target_pos: F64,
-        target_rot: F64,
-        d: F64,
-        grad: F64,
-        y_init: F64,
-        A_out: F64,
-        b_out: F64,
-        on_out: NDArray[np.bool_] | NDArray[np.uint8],
-        x_out: F64,
-        y_out: F64,
-        times_out: F64,
-        /,
-    ) -> tuple[int, int, float, float, bool]:
-        """The arm-arm rows into d[2 env_rows:], grad[2 env_rows:], the task term, the QP's
-        rows and box, and the QP: (status, iterations, kkt_residual, max_violation, finite);
-        times_out (2,): the arm-arm rows' and the QP's seconds."""
+    ) -> tuple[int, int, int, int, int, int, float, float, bool]:
+        """(stage, K, n_left, n_right, status, iterations, kkt_residual, max_violation, finite):
+        stage 0 the whole step (the QP's status ...), 1 up to the env rows (then `finish`),
+        2 an input failed its check, 3 more points than the buffers hold (K: how many)."""
+    def finish(self) -> tuple[int, int, int, int, int, int, float, float, bool]:
+        """The rest of the step after stage 1, the env rows in d and grad: as `step`."""

@@ -1,22 +1,27 @@
-/* The control step in two calls: the C kernel of `Controller._step_fast`
- * (gms_jax/realtime/controller.py), the stages of kin.c, filter.c, selfdist.c, problem.c and
- * qp.c one after the other without Python between them (this file includes theirs: the same
- * functions, so the same numbers as the stage-by-stage step).
+/* The control step in one call (two where the env network runs): the C kernel of
+ * `Controller._step_fast` (gms_jax/realtime/controller.py), the stages of kin.c, filter.c,
+ * selfdist.c, problem.c and qp.c one after the other without Python between them (this file
+ * includes theirs: the same functions, so the same numbers as the stage-by-stage step).
  *
- *   plan = Plan(chain, ik, filter, self_, task, problem, qp, env_rows)
- *       the controller's fixed arrays and parameters, held for the plan's life (see `Plan`);
- *   plan.head(q_init, q, points, target_pos, target_rot, q_de_out, S_out, kept_out,
- *             d_caps_out, links_out, left_out, right_out, times_out) -> (K, n_left, n_right)
+ *   plan = Plan(chain, ik, filter, self_, task, problem, qp, env_rows, buffers)
+ *       the controller's fixed arrays and parameters, and the step's buffers (`buffers`:
+ *       written in place by every step), held for the plan's life (see `Plan`);
+ *   plan.reserve(kept, d_caps, left, right)
+ *       binds the per-point buffers, for clouds of up to len(kept) points;
+ *   plan.step(q, q_init, points, targets[, target_rot]) -> (stage, K, n_left, n_right,
+ *             status, iterations, kkt_residual, max_violation, finite)
+ *       checks the inputs (q (14,) finite, points (N, 3), targets (2, 4, 4) finite, or
+ *       (2, 3) and (2, 3, 3) with target_rot; `Controller._validate` says which failed), then
  *       the IK from q_init (`kinematics.ik_dls`), the joint frames S at q, the point filter
- *       (kept_out[:K], d_caps_out[:24 K], `Controller._filter`) and the env candidates
- *       (links_out, left_out[:n_left], right_out[:n_right], `Controller._link_points`);
- *   plan.tail(q, q_de, S, target_pos, target_rot, d, grad, y_init, A_out, b_out, on_out,
- *             x_out, y_out, times_out) -> (status, iterations, kkt_residual, max_violation,
- *             finite)
- *       with the env rows already in d[:2 env_rows], grad[:2 env_rows] (the caller's, around
- *       numpy's matrix products): the arm-arm rows into the rest (selfdist.c), the task term,
- *       the QP's rows and box (problem.c) and the QP (qp.c).
- * times_out: the stages' seconds (head: IK, filter, candidates; tail: arm-arm rows, QP). */
+ *       (kept[:K], d_caps[:24 K], `Controller._filter`) and the env candidates (links,
+ *       left[:n_left], right[:n_right], `Controller._link_points`); where there are none,
+ *       the rest of the step too (STAGE_DONE): the arm-arm rows into d[2 env_rows:],
+ *       grad[2 env_rows:] (selfdist.c), the task term, the QP's rows and box (problem.c) and
+ *       the QP (qp.c) into x, y, A, b, on;
+ *   plan.finish() -> as step
+ *       after STAGE_ENV, with the env rows in d[:2 env_rows], grad[:2 env_rows] (the
+ *       caller's, around numpy's matrix products): the rest of the step.
+ * times: the stages' seconds (IK, filter, candidates, arm-arm rows, QP). */
 #pragma GCC diagnostic ignored "-Wunused-function" /* the included files' Python wrappers */
 #define GMS_NATIVE_UNITY
 #include "kin.c"
@@ -40,7 +45,12 @@
 #define STEP_N 14        /* joints */
 #define STEP_CAPS 24     /* capsules, both arms */
 #define STEP_SEGMENTS 16 /* vicinity segments, both arms */
-#define STEP_ARRAYS 26   /* array arguments of Plan, but the hidden layers' */
+#define STEP_ARRAYS 38   /* array arguments of Plan, but the hidden layers' */
+/* What `step` and `finish` did: the first entry of their result. */
+#define STAGE_DONE 0    /* the whole step: status, iterations, ... are the QP's */
+#define STAGE_ENV 1     /* up to the env rows, which the caller computes, then `finish` */
+#define STAGE_INVALID 2 /* an input failed a check: nothing done */
+#define STAGE_GROW 3    /* more points than the bound buffers hold (K: how many) */
 
 typedef struct {
     PyObject_HEAD
@@ -72,6 +82,21 @@ typedef struct {
     long long max_iter;
     double tol, penalty;
     int env_rows, R;
+    /* the step's buffers, bound at construction (frames (2, 9, 4, 4), links (18,), grad
+     * (R, 14), y (R,): the QP's warm start, updated in place, times (5,), q_de, x (14,), d,
+     * b (R,), A (R, 14), on (R,) and the rows' values without a network row, no_rows (R,)) */
+    double *S, *grad, *y, *times, *q_de, *x, *d, *A, *b;
+    uint8_t *links, *on;
+    const double *no_rows;
+    /* the per-point buffers, bound by `reserve` for up to `capacity` points */
+    Arg point_args[4];
+    int64_t *kept, *left, *right;
+    double *d_caps;
+    Py_ssize_t capacity;
+    /* the step between `step` and `finish` (pending) */
+    double q[STEP_N], tp[6], tr[18];
+    Py_ssize_t K, count[2];
+    int pending;
 } Plan;
 
 static double now(void) {
@@ -85,19 +110,26 @@ static void *plan_array(Plan *p, PyObject *obj, char kind, Py_ssize_t count, con
     return arg_array(obj, &p->args[p->n_args++], kind, count, 0, name);
 }
 
+/* The next output buffer of the plan (writable), held until the plan is freed. */
+static void *plan_out(Plan *p, PyObject *obj, char kind, Py_ssize_t count, const char *name) {
+    return arg_array(obj, &p->args[p->n_args++], kind, count, 1, name);
+}
+
 static void plan_dealloc(Plan *p) {
     arrays_release(p->args, p->n_args);
+    arrays_release(p->point_args, 4);
     PyMem_Free(p->val);
     Py_TYPE(p)->tp_free((PyObject *)p);
 }
 
 static PyObject *plan_new(PyTypeObject *type, PyObject *a, PyObject *kw) {
     (void)kw;
-    PyObject *c[7], *f[6], *s[7], *pr[7], *h;
+    PyObject *c[7], *f[6], *s[7], *pr[7], *h, *u[12];
     Plan *p = (Plan *)type->tp_alloc(type, 0);
     if (!p) return NULL;
     double b_out;
-    if (!PyArg_ParseTuple(a, "(OOOOOOO)(iddd)(OOOOddOOdn)(OOOOOOOdddi)(dd)(OOOOOddOOdid)(OLdd)i",
+    if (!PyArg_ParseTuple(a, "(OOOOOOO)(iddd)(OOOOddOOdn)(OOOOOOOdddi)(dd)(OOOOOddOOdid)(OLdd)i"
+                          "(OOOOOOOOOOOO)",
                           &c[0], &c[1], &c[2], &c[3], &c[4], &c[5], &c[6], &p->ik_iters,
                           &p->ik_damping, &p->ik_step_clip, &p->ik_rot_weight, &f[0], &f[1],
                           &f[2], &f[3], &p->r_cap, &p->margin, &f[4], &f[5], &p->env_gate,
@@ -105,7 +137,9 @@ static PyObject *plan_new(PyTypeObject *type, PyObject *a, PyObject *kw) {
                           &b_out, &p->self_margin, &p->self_gate, &p->self_rows,
                           &p->pinv_damping, &p->task_gain, &pr[0], &pr[1], &pr[2], &pr[3],
                           &pr[4], &p->alpha, &p->beta, &pr[5], &pr[6], &p->d_floor, &p->kind,
-                          &p->cbf_k, &h, &p->max_iter, &p->tol, &p->penalty, &p->env_rows))
+                          &p->cbf_k, &h, &p->max_iter, &p->tol, &p->penalty, &p->env_rows, &u[0],
+                          &u[1], &u[2], &u[3], &u[4], &u[5], &u[6], &u[7], &u[8], &u[9], &u[10],
+                          &u[11]))
         goto fail;
     p->R = 2 * p->env_rows + p->self_rows;
     if (p->env_rows < 1 || p->self_rows < 1 || p->R > QP_MAX_M || p->candidates < 0 ||
@@ -154,120 +188,194 @@ static PyObject *plan_new(PyTypeObject *type, PyObject *a, PyObject *kw) {
         !(p->activations = plan_array(p, pr[6], 'd', p->R, "activations")) ||
         !(p->h = plan_array(p, h, 'd', STEP_N, "h")))
         goto fail;
+    /* the step's buffers (written in place) */
+    const Py_ssize_t R = p->R;
+    if (!(p->S = plan_out(p, u[0], 'd', 2 * 9 * 16, "S")) ||
+        !(p->links = plan_out(p, u[1], 'B', 18, "links")) ||
+        !(p->grad = plan_out(p, u[2], 'd', R * STEP_N, "grad")) ||
+        !(p->y = plan_out(p, u[3], 'd', R, "y")) ||
+        !(p->times = plan_out(p, u[4], 'd', 5, "times")) ||
+        !(p->q_de = plan_out(p, u[5], 'd', STEP_N, "q_de")) ||
+        !(p->x = plan_out(p, u[6], 'd', STEP_N, "x")) ||
+        !(p->d = plan_out(p, u[7], 'd', R, "d")) ||
+        !(p->A = plan_out(p, u[8], 'd', R * STEP_N, "A")) ||
+        !(p->b = plan_out(p, u[9], 'd', R, "b")) ||
+        !(p->on = plan_out(p, u[10], 'B', R, "on")) ||
+        !(p->no_rows = plan_array(p, u[11], 'd', R, "no_rows")))
+        goto fail;
     return (PyObject *)p;
 fail:
     Py_DECREF(p);
     return NULL;
 }
 
-static PyObject *plan_head(Plan *p, PyObject *a) {
-    PyObject *o[13];
-    Arg args[13] = {0};
-    PyObject *result = NULL;
-    if (!PyArg_ParseTuple(a, "OOOOOOOOOOOOO", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5], &o[6],
-                          &o[7], &o[8], &o[9], &o[10], &o[11], &o[12]))
-        return NULL;
-    const double *q_init = arg_array(o[0], &args[0], 'd', STEP_N, 0, "q_init");
-    const double *q = q_init ? arg_array(o[1], &args[1], 'd', STEP_N, 0, "q") : NULL;
-    const double *P = q ? arg_array(o[2], &args[2], 'd', -1, 0, "points") : NULL;
-    if (!P) goto done;
-    const Py_ssize_t n = arg_count(&args[2]) / 3;
-    if (arg_count(&args[2]) % 3) {
-        PyErr_SetString(PyExc_ValueError, "points: expected (N, 3) elements");
-        goto done;
-    }
-    const double *tp = arg_array(o[3], &args[3], 'd', 6, 0, "target_pos");
-    const double *tr = tp ? arg_array(o[4], &args[4], 'd', 18, 0, "target_rot") : NULL;
-    double *q_de = tr ? arg_array(o[5], &args[5], 'd', STEP_N, 1, "q_de_out") : NULL;
-    double *S = q_de ? arg_array(o[6], &args[6], 'd', 2 * 9 * 16, 1, "S_out") : NULL;
-    int64_t *kept = S ? arg_array(o[7], &args[7], 'q', n, 1, "kept_out") : NULL;
-    double *d_caps = kept ? arg_array(o[8], &args[8], 'd', STEP_CAPS * n, 1, "d_caps_out") : NULL;
-    uint8_t *links = d_caps ? arg_array(o[9], &args[9], 'B', 18, 1, "links_out") : NULL;
-    int64_t *out[2];
-    out[0] = links ? arg_array(o[10], &args[10], 'q', n, 1, "left_out") : NULL;
-    out[1] = out[0] ? arg_array(o[11], &args[11], 'q', n, 1, "right_out") : NULL;
-    double *times = out[1] ? arg_array(o[12], &args[12], 'd', 3, 1, "times_out") : NULL;
-    if (!times) goto done;
-    Py_ssize_t K, count[2];
-    Py_BEGIN_ALLOW_THREADS
-    const double t0 = now();
-    ik_solve(&p->chain, q_init, tp, tr, p->tcp, p->q_min, p->q_max, p->ik_iters, p->ik_damping,
-             p->ik_step_clip, p->ik_rot_weight, q_de);
-    const double t1 = now();
-    double seg_a[3 * STEP_SEGMENTS], seg_b[3 * STEP_SEGMENTS];
-    double cap_a[3 * STEP_CAPS], cap_b[3 * STEP_CAPS];
-    for (int arm = 0; arm < 2; arm++) arm_frames(&p->chain, arm, q, S + arm * 9 * 16);
-    vicinity_of(S, p->tcp, seg_a, seg_b);
-    capsules_world(S, p->cap_frame, 12, p->cap_a, p->cap_b, cap_a, cap_b);
-    K = filter_core(P, n, seg_a, seg_b, STEP_SEGMENTS, cap_a, cap_b, p->cap_r, p->r_cap,
-                    p->margin, kept, d_caps);
-    const double t2 = now();
-    link_core(d_caps, K, p->link_first, p->link_second, p->env_gate, p->candidates, links, out,
-              p->val, p->val ? (Py_ssize_t *)(p->val + p->candidates) : NULL, count);
-    times[0] = t1 - t0, times[1] = t2 - t1, times[2] = now() - t2;
-    Py_END_ALLOW_THREADS
-    result = Py_BuildValue("nnn", K, count[0], count[1]);
-done:
-    arrays_release(args, 13);
-    return result;
+/* An input array as `step` takes it: float64, C-contiguous (the caller converts), with its
+ * shape left to `shaped` to check. NULL with ValueError set for another dtype or layout. */
+static const double *input_array(PyObject *obj, Arg *arg, const char *name) {
+    return arg_array(obj, arg, 'd', -1, 0, name);
 }
 
-static PyObject *plan_tail(Plan *p, PyObject *a) {
-    PyObject *o[14];
-    Arg args[14] = {0};
-    PyObject *result = NULL;
+/* Whether the held buffer has shape (d0, d1, d2)[:ndim] (d < 0: any extent). */
+static int shaped(const Arg *arg, int ndim, Py_ssize_t d0, Py_ssize_t d1, Py_ssize_t d2) {
+    const Py_ssize_t want[3] = {d0, d1, d2};
+    if (arg->view.ndim != ndim) return 0;
+    for (int i = 0; i < ndim; i++)
+        if (want[i] >= 0 && arg->view.shape[i] != want[i]) return 0;
+    return 1;
+}
+
+/* Whether x (n,) is finite: x * 0 is 0 for a finite x and NaN for inf or NaN. */
+static int all_finite(const double *x, int n) {
+    double sum = 0.0;
+    for (int i = 0; i < n; i++) sum += x[i] * 0.0;
+    return sum == 0.0;
+}
+
+/* The arm-arm rows, the task term, the QP's rows and box and the QP, on the step held in the
+ * plan (its q, q_de, targets, frames and env rows); the result tuple of `step`. */
+static PyObject *plan_tail(Plan *p, Py_ssize_t K) {
     const Py_ssize_t R = p->R;
-    if (!PyArg_ParseTuple(a, "OOOOOOOOOOOOOO", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5], &o[6],
-                          &o[7], &o[8], &o[9], &o[10], &o[11], &o[12], &o[13]))
-        return NULL;
-    const double *q = arg_array(o[0], &args[0], 'd', STEP_N, 0, "q");
-    const double *q_de = q ? arg_array(o[1], &args[1], 'd', STEP_N, 0, "q_de") : NULL;
-    const double *S = q_de ? arg_array(o[2], &args[2], 'd', 2 * 9 * 16, 0, "S") : NULL;
-    const double *tp = S ? arg_array(o[3], &args[3], 'd', 6, 0, "target_pos") : NULL;
-    const double *tr = tp ? arg_array(o[4], &args[4], 'd', 18, 0, "target_rot") : NULL;
-    double *d = tr ? arg_array(o[5], &args[5], 'd', R, 1, "d") : NULL;
-    double *grad = d ? arg_array(o[6], &args[6], 'd', R * STEP_N, 1, "grad") : NULL;
-    const double *y_init = grad ? arg_array(o[7], &args[7], 'd', R, 0, "y_init") : NULL;
-    double *A = y_init ? arg_array(o[8], &args[8], 'd', R * STEP_N, 1, "A_out") : NULL;
-    double *b = A ? arg_array(o[9], &args[9], 'd', R, 1, "b_out") : NULL;
-    unsigned char *on = b ? arg_array(o[10], &args[10], 'B', R, 1, "on_out") : NULL;
-    double *x = on ? arg_array(o[11], &args[11], 'd', STEP_N, 1, "x_out") : NULL;
-    double *y = x ? arg_array(o[12], &args[12], 'd', R, 1, "y_out") : NULL;
-    double *times = y ? arg_array(o[13], &args[13], 'd', 2, 1, "times_out") : NULL;
-    if (!times) goto done;
     const int k_env = 2 * p->env_rows;
     double cap_a[3 * STEP_CAPS], cap_b[3 * STEP_CAPS], hz[6 * 7], ha[6 * 7];
     const double t0 = now();
-    capsules_world(S, p->cap_frame, 12, p->cap_a, p->cap_b, cap_a, cap_b);
-    hinges_of(S, hz, ha);
+    capsules_world(p->S, p->cap_frame, 12, p->cap_a, p->cap_b, cap_a, cap_b);
+    hinges_of(p->S, hz, ha);
     if (rows_of(cap_a, cap_b, hz, ha, p->moved_by, p->cap_r, p->self_margin, p->self_gate,
-                p->self_rows, p->pair_keypoints, &p->net, d + k_env, grad + STEP_N * k_env) < 0)
-        goto done; /* out of memory */
+                p->self_rows, p->pair_keypoints, &p->net, p->d + k_env,
+                p->grad + STEP_N * k_env) < 0)
+        return NULL; /* out of memory */
     const double t1 = now();
     double dq_task[STEP_N], g[STEP_N], lo[STEP_N], hi[STEP_N];
-    task_apply(S, p->tcp, tp, tr, p->pinv_damping, p->task_gain, dq_task);
-    const int finite = problem_core(q, q_de, dq_task, d, grad, R, p->box_q_min, p->box_q_max,
-                                    p->dq_min, p->dq_max, p->task_clip, p->alpha, p->beta,
-                                    p->thresholds, p->activations, p->d_floor, p->kind, p->cbf_k,
-                                    g, lo, hi, A, b, on);
-    const Inputs in = {.n = STEP_N, .m_all = (int)R, .h = p->h, .g = g, .A = A, .b = b,
-                       .lo = lo, .hi = hi, .y_init = y_init, .mask = on};
-    const Outcome sol = solve_into(&in, p->max_iter, p->tol, p->penalty, x, y);
-    times[0] = t1 - t0, times[1] = now() - t1;
-    result = Py_BuildValue("iLddO", sol.status, sol.iterations, sol.kkt, sol.viol,
-                           finite ? Py_True : Py_False);
+    task_apply(p->S, p->tcp, p->tp, p->tr, p->pinv_damping, p->task_gain, dq_task);
+    const int finite = problem_core(p->q, p->q_de, dq_task, p->d, p->grad, R, p->box_q_min,
+                                    p->box_q_max, p->dq_min, p->dq_max, p->task_clip, p->alpha,
+                                    p->beta, p->thresholds, p->activations, p->d_floor,
+                                    p->kind, p->cbf_k, g, lo, hi, p->A, p->b, p->on);
+    const Inputs in = {.n = STEP_N, .m_all = (int)R, .h = p->h, .g = g, .A = p->A, .b = p->b,
+                       .lo = lo, .hi = hi, .y_init = p->y, .mask = p->on};
+    const Outcome sol = solve_into(&in, p->max_iter, p->tol, p->penalty, p->x, p->y);
+    p->times[3] = t1 - t0, p->times[4] = now() - t1;
+    return Py_BuildValue("innniLddO", STAGE_DONE, K, p->count[0], p->count[1], sol.status,
+                         sol.iterations, sol.kkt, sol.viol, finite ? Py_True : Py_False);
+}
+
+/* The result of a step that stops before the QP (K: the cloud's size for STAGE_GROW). */
+static PyObject *stage_only(int stage, Py_ssize_t K, const Py_ssize_t *count) {
+    return Py_BuildValue("innniLddO", stage, K, count[0], count[1], 0, 0LL, 0.0, 0.0,
+                         Py_False);
+}
+
+static PyObject *plan_step(Plan *p, PyObject *a) {
+    PyObject *o[4], *rot_obj = Py_None;
+    Arg args[5] = {0};
+    PyObject *result = NULL;
+    if (!PyArg_ParseTuple(a, "OOOO|O", &o[0], &o[1], &o[2], &o[3], &rot_obj)) return NULL;
+    p->pending = 0;
+    const double *q = input_array(o[0], &args[0], "q");
+    const double *q_init = q ? arg_array(o[1], &args[1], 'd', STEP_N, 0, "q_init") : NULL;
+    const double *P = q_init ? input_array(o[2], &args[2], "points") : NULL;
+    const double *T = P ? input_array(o[3], &args[3], "targets") : NULL;
+    const double *R_in = T && rot_obj != Py_None ? input_array(rot_obj, &args[4], "target_rot")
+                                                 : NULL;
+    if (!T || (rot_obj != Py_None && !R_in)) goto done;
+    /* the checks of `Controller._validate`, which names what failed */
+    int valid = shaped(&args[0], 1, STEP_N, 0, 0) && all_finite(q, STEP_N) &&
+                shaped(&args[2], 2, -1, 3, 0);
+    if (valid && !R_in) { /* poses (2, 4, 4), the last rows too */
+        valid = shaped(&args[3], 3, 2, 4, 4) && all_finite(T, 32);
+        for (int arm = 0; valid && arm < 2; arm++)
+            for (int i = 0; i < 3; i++) {
+                p->tp[3 * arm + i] = T[16 * arm + 4 * i + 3];
+                for (int j = 0; j < 3; j++) p->tr[9 * arm + 3 * i + j] = T[16 * arm + 4 * i + j];
+            }
+    } else if (valid) { /* (pos (2, 3), rot (2, 3, 3)) */
+        valid = shaped(&args[3], 2, 2, 3, 0) && shaped(&args[4], 3, 2, 3, 3) &&
+                all_finite(T, 6) && all_finite(R_in, 18);
+        if (valid) memcpy(p->tp, T, 6 * sizeof(double)), memcpy(p->tr, R_in, 18 * sizeof(double));
+    }
+    if (!valid) {
+        result = stage_only(STAGE_INVALID, 0, p->count);
+        goto done;
+    }
+    const Py_ssize_t n = args[2].view.shape[0];
+    if (n > p->capacity) {
+        result = stage_only(STAGE_GROW, n, p->count);
+        goto done;
+    }
+    memcpy(p->q, q, STEP_N * sizeof(double));
+    Py_ssize_t K;
+    int64_t *out[2] = {p->left, p->right};
+    Py_BEGIN_ALLOW_THREADS
+    const double t0 = now();
+    ik_solve(&p->chain, q_init, p->tp, p->tr, p->tcp, p->q_min, p->q_max, p->ik_iters,
+             p->ik_damping, p->ik_step_clip, p->ik_rot_weight, p->q_de);
+    const double t1 = now();
+    double seg_a[3 * STEP_SEGMENTS], seg_b[3 * STEP_SEGMENTS];
+    double cap_a[3 * STEP_CAPS], cap_b[3 * STEP_CAPS];
+    for (int arm = 0; arm < 2; arm++) arm_frames(&p->chain, arm, q, p->S + arm * 9 * 16);
+    vicinity_of(p->S, p->tcp, seg_a, seg_b);
+    capsules_world(p->S, p->cap_frame, 12, p->cap_a, p->cap_b, cap_a, cap_b);
+    K = filter_core(P, n, seg_a, seg_b, STEP_SEGMENTS, cap_a, cap_b, p->cap_r, p->r_cap,
+                    p->margin, p->kept, p->d_caps);
+    const double t2 = now();
+    link_core(p->d_caps, K, p->link_first, p->link_second, p->env_gate, p->candidates, p->links,
+              out, p->val, p->val ? (Py_ssize_t *)(p->val + p->candidates) : NULL, p->count);
+    memcpy(p->d, p->no_rows, (size_t)p->R * sizeof(double));
+    memset(p->grad, 0, (size_t)p->R * STEP_N * sizeof(double));
+    p->times[0] = t1 - t0, p->times[1] = t2 - t1, p->times[2] = now() - t2;
+    Py_END_ALLOW_THREADS
+    if (p->count[0] + p->count[1] > 0) { /* the env rows next, in numpy (then `finish`) */
+        p->pending = 1, p->K = K;
+        result = stage_only(STAGE_ENV, K, p->count);
+    } else {
+        result = plan_tail(p, K);
+    }
 done:
-    arrays_release(args, 14);
+    arrays_release(args, 5);
     return result;
 }
 
+static PyObject *plan_finish(Plan *p, PyObject *unused) {
+    (void)unused;
+    if (!p->pending) {
+        PyErr_SetString(PyExc_RuntimeError, "finish: no step waits for its env rows");
+        return NULL;
+    }
+    p->pending = 0;
+    return plan_tail(p, p->K);
+}
+
+/* Binds the per-point buffers (kept (C,), d_caps (C, 24), left, right (C,)) for clouds of up
+ * to C points, releasing those bound before. */
+static PyObject *plan_reserve(Plan *p, PyObject *a) {
+    PyObject *o[4];
+    Arg args[4] = {0};
+    if (!PyArg_ParseTuple(a, "OOOO", &o[0], &o[1], &o[2], &o[3])) return NULL;
+    int64_t *kept = arg_array(o[0], &args[0], 'q', -1, 1, "kept");
+    const Py_ssize_t c = kept ? arg_count(&args[0]) : 0;
+    double *d_caps = kept ? arg_array(o[1], &args[1], 'd', STEP_CAPS * c, 1, "d_caps") : NULL;
+    int64_t *left = d_caps ? arg_array(o[2], &args[2], 'q', c, 1, "left") : NULL;
+    int64_t *right = left ? arg_array(o[3], &args[3], 'q', c, 1, "right") : NULL;
+    if (!right) {
+        arrays_release(args, 4);
+        return NULL;
+    }
+    arrays_release(p->point_args, 4);
+    memcpy(p->point_args, args, sizeof args);
+    p->kept = kept, p->d_caps = d_caps, p->left = left, p->right = right, p->capacity = c;
+    p->pending = 0;
+    Py_RETURN_NONE;
+}
+
 static PyMethodDef plan_methods[] = {
-    {"head", (PyCFunction)plan_head, METH_VARARGS,
-     "head(q_init, q, points, target_pos, target_rot, q_de_out, S_out, kept_out, d_caps_out, "
-     "links_out, left_out, right_out, times_out) -> (K, n_left, n_right)"},
-    {"tail", (PyCFunction)plan_tail, METH_VARARGS,
-     "tail(q, q_de, S, target_pos, target_rot, d, grad, y_init, A_out, b_out, on_out, x_out, "
-     "y_out, times_out) -> (status, iterations, kkt_residual, max_violation, finite)"},
+    {"step", (PyCFunction)plan_step, METH_VARARGS,
+     "step(q, q_init, points, targets[, target_rot]) -> (stage, a, b, status, iterations, "
+     "kkt_residual, max_violation, finite) (step.c)"},
+    {"finish", (PyCFunction)plan_finish, METH_NOARGS,
+     "finish() -> as step: the rest of the step whose env rows are now in d and grad"},
+    {"reserve", (PyCFunction)plan_reserve, METH_VARARGS,
+     "reserve(kept, d_caps, left, right): the per-point buffers, for clouds of up to "
+     "len(kept) points"},
     {NULL, NULL, 0, NULL},
 };
 
