@@ -19,10 +19,10 @@ walls of the room, outside the arms' vicinity). Per N, over the replayed steps:
   maxiter 2 (the reference code), every evaluation running the networks at q + dq;
 - `slsqp_same_points`: SLSQP as above on our points (candidates, gate): the solver alone;
 - `versus_rev` (with `--versus-rev R`): the controller of git revision R (its
-  gms_jax/realtime, imported under another name: `controller_at`; its C kernels are not built
-  there, so their stages take its numpy code) with this bundle as it ships, to time a change
-  of the code against the code before it in one run (with its dq's largest difference from
-  ours, `versus_rev_max_abs_ddq`);
+  gms_jax/realtime, imported under another name, its C kernels built as its setup.py builds
+  them: `controller_at`) with this bundle as it ships, to time a change of the code against
+  the code before it in one run (with its dq's largest difference from ours,
+  `versus_rev_max_abs_ddq`);
 - `versus` (with `--versus B`): bundle B's controller as it ships, on the same states and
   clouds, to compare two bundles' networks on this machine in one run;
 latency p50 / p99 / max [us] over `--rounds` replays, the variants interleaved step by step
@@ -100,7 +100,8 @@ def clouds_for(rt: Controller, states, n: int, seed: int) -> list[np.ndarray]:
 def controller_at(rev: str) -> type:
     """The `Controller` class of gms_jax/realtime at git revision `rev`: the package's files
     from `git show`, imported as the package `_realtime_<sha>.realtime` (its imports of
-    gms_jax.realtime renamed; the rest of gms_jax is today's)."""
+    gms_jax.realtime renamed; the rest of gms_jax is today's), with the C kernels of its
+    gms_jax/realtime/native built as its setup.py lists them, with its FLAGS."""
     import importlib
     import subprocess
     import sys
@@ -116,14 +117,35 @@ def controller_at(rev: str) -> type:
     package.mkdir(parents=True)
     (root / name / "__init__.py").write_text("")
     for path in git("ls-tree", "-r", "--name-only", rev, "gms_jax/realtime/").split():
-        if not path.endswith(".py"):
-            continue  # C sources: the kernels are not built here (native.py's None)
+        if not path.endswith((".py", ".c", ".h")):
+            continue
         text = git("show", f"{rev}:{path}").replace("gms_jax.realtime", f"{name}.realtime")
         target = package / Path(path).relative_to("gms_jax/realtime")
         target.parent.mkdir(parents=True, exist_ok=True)
         target.write_text(text)
+    _build_kernels(git("show", f"{rev}:setup.py"), package / "native")
     sys.path.insert(0, str(root))
     return importlib.import_module(f"{name}.realtime").Controller
+
+
+def _build_kernels(setup_py: str, native: Path) -> None:
+    """Builds the kernels that `setup_py` (a setup.py's text) lists in KERNELS from their
+    sources in `native`, with its FLAGS, as extension modules of this Python (as setuptools
+    compiles and links them: -shared -fPIC against Python.h)."""
+    import ast
+    import subprocess
+    import sysconfig
+
+    assigned = {target.id: node.value for node in ast.parse(setup_py).body
+                if isinstance(node, ast.Assign) for target in node.targets
+                if isinstance(target, ast.Name)}  # fmt: skip
+    kernels, flags = ast.literal_eval(assigned["KERNELS"]), ast.literal_eval(assigned["FLAGS"])
+    cc = (sysconfig.get_config_var("CC") or "cc").split()
+    include, suffix = sysconfig.get_paths()["include"], sysconfig.get_config_var("EXT_SUFFIX")
+    for kernel in kernels:
+        source, module = native / f"{kernel}.c", native / f"_{kernel}{suffix}"
+        subprocess.run([*cc, *flags, "-shared", "-fPIC", f"-I{include}", str(source), "-o",
+                        str(module)], check=True)  # fmt: skip
 
 
 _FRESH = """

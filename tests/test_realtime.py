@@ -723,8 +723,9 @@ def test_fast_step_equals_the_stage_by_stage_step(pairwise_bundle, robot):
         near += info.n_kept > 0
         binding += info.slack is not None and bool(np.any(info.slack <= 1e-7))
     assert near >= 20 and binding >= 3, (near, binding)
-    # A cloud beyond the kernel's buffers (they grow); invalid inputs: the same holds, naming
-    # the same check (the kernel checks, `_validate` names).
+    # A cloud beyond the kernel's buffers (they grow); inputs the kernel takes only converted
+    # (lists, float32, Fortran order); invalid inputs: the same holds, naming the same check
+    # (the kernel checks, `_validate` names).
     q, tp, tr, pts = _state(robot, rng)
     big = np.concatenate([pts + rng.normal(0, 0.05, pts.shape) for _ in range(3)])
     big = np.resize(big, (fast._plan.capacity + 7, 3))
@@ -733,7 +734,9 @@ def test_fast_step_equals_the_stage_by_stage_step(pairwise_bundle, robot):
     T_nan = T.copy()
     T_nan[1, 3, 0] = np.nan  # the last row too
     old = time.monotonic() - 1.0
-    cases = [((q, big, T), None), ((q, pts, T), None), ((q * np.nan, pts, T), None),
+    cases = [((q, big, T), None), ((q, pts, T), None), ((list(q), pts.astype(np.float32),
+              [T[0], T[1]]), None), ((q, np.asfortranarray(pts), (tp, tr)), None),
+             ((q * np.nan, pts, T), None),
              ((q[:7], pts, T), None), ((q.reshape(2, 7), pts, T), None),
              ((q, pts[:, :2], T), None), ((q, pts.reshape(-1), T), None),
              ((q, pts, (tp * np.nan, tr)), None), ((q, pts, (tp, tr[:1])), None),
@@ -741,10 +744,11 @@ def test_fast_step_equals_the_stage_by_stage_step(pairwise_bundle, robot):
              ((q, pts, T), old), ((q * np.nan, pts, T), old)]  # fmt: skip
     for rt in (fast, slow):
         rt.max_age_s = 0.1
-    for args, stamp in cases:
+    for i, (args, stamp) in enumerate(cases):
         (dq, info), (dq_ref, ref) = fast.step(*args, stamp=stamp), slow.step(*args, stamp=stamp)
         np.testing.assert_array_equal(dq, dq_ref)
         assert info.status == ref.status and info.message[:14] == ref.message[:14], (info, ref)
+        assert info.hold == (i >= 4), (i, info)
         np.testing.assert_equal(info.d, ref.d)
     assert fast._plan.capacity > big.shape[0] - 7
     for other in ({"qp_solver": "slsqp"}, {"kernels": "numpy"}, {"net_dtype": "float64"}):

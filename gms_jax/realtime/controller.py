@@ -165,7 +165,20 @@ def _targets(targets) -> tuple[np.ndarray, np.ndarray]:
     return pos, rot
 
 
-_STAGE_DONE, _STAGE_ENV, _STAGE_INVALID, _STAGE_GROW = range(4)  # native/step.c's STAGE_*
+def _one_buffer(arrays: list) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Copies of the float32 arrays: one buffer, and C-contiguous views into it in order."""
+    sizes = [np.size(a) for a in arrays]
+    buffer = np.empty(sum(sizes), np.float32)
+    views, at = [], 0
+    for a, size in zip(arrays, sizes, strict=True):
+        view = buffer[at : at + size].reshape(np.shape(a))
+        view[...] = a
+        views.append(view)
+        at += size
+    return buffer, views
+
+
+_STAGE_DONE, _STAGE_ENV, _STAGE_INVALID, _STAGE_GROW, _STAGE_CONVERT = range(5)  # step.c's
 
 
 class _FastStep:
@@ -179,11 +192,11 @@ class _FastStep:
     def __init__(self, Plan, arrays: tuple, y: np.ndarray, no_rows: np.ndarray):
         R = y.shape[0]
         self.S, self.links = np.empty((2, 9, 4, 4)), np.zeros(18, np.uint8)
-        self.grad, self.times = np.zeros((R, 14)), np.zeros(5)
+        self.grad, self.q_next = np.zeros((R, 14)), np.empty(14)
         self.q_de, self.x = np.empty(14), np.empty(14)
         self.d, self.A, self.b = np.empty(R), np.empty((R, 14)), np.empty(R)
         self.on = np.zeros(R, bool)
-        self.plan = Plan(*arrays, (self.S, self.links, self.grad, y, self.times, self.q_de,
+        self.plan = Plan(*arrays, (self.S, self.links, self.grad, y, self.q_next, self.q_de,
                                    self.x, self.d, self.A, self.b, self.on, no_rows))  # fmt: skip
         self.reserve(self.CAPACITY)
 
@@ -376,7 +389,7 @@ class Controller:
         if info.hold:
             self._y[:] = 0.0
         if not info.hold:  # q was checked
-            self._q_cmd = self._q + dq
+            self._q_cmd = self._q_next  # q + dq
         else:
             q_arr = np.asarray(q, np.float64) if np.shape(q) == (14,) else None
             if q_arr is not None and np.isfinite(q_arr).all():
@@ -404,7 +417,6 @@ class Controller:
         if (fast := self._plan) is not None:
             return self._step_fast(fast, q, points, targets, stamp, info)
         q, pts, target_pos, target_rot = self._validate(q, points, targets, stamp)
-        self._q = q
         info.n_points = pts.shape[0]
         stages = info.stages_s
         clock = time.perf_counter
@@ -452,6 +464,7 @@ class Controller:
         info.d, info.active = d, on
         info.rows = (A, b, sol.x)
         self._y[:] = sol.y
+        self._q_next = q + sol.x
         return sol.x
 
     @functools.cached_property
@@ -468,7 +481,7 @@ class Controller:
         built = None not in (k["step"], self._self_kernel)
         if not (built and one_qp and scalars and self._no_rows.shape[0] <= 64):
             return None
-        ch, box, net = self.chain, self._box, self._self_kernel[1]
+        ch, box, (_, net, weights) = self.chain, self._box, self._self_kernel
         kind = 2 if self.method == "cbf_qp" else 0 if self.barrier == "log" else 1
         inf, c = np.inf, np.ascontiguousarray
         ik = self._ik_args
@@ -479,7 +492,7 @@ class Controller:
              self.margin, self.link_first, self.link_second,
              inf if self.env_gate is None else self.env_gate, self.candidates or 0),
             (self.features.moved_by, *net, inf if self.self_margin is None else self.self_margin,
-             inf if self.self_gate is None else self.self_gate, self.self_rows),
+             inf if self.self_gate is None else self.self_gate, self.self_rows, weights),
             (float(p["pinv_damping"]), float(p["task_gain"])),
             (box["q_min"], box["q_max"], box["dq_min"], box["dq_max"], box["task_clip"],
              float(p["alpha"]), float(p["beta"]), self._thresholds, self._activations,
@@ -496,34 +509,33 @@ class Controller:
         if stamp is not None and self.max_age_s is not None:
             if not time.monotonic() - stamp <= self.max_age_s:
                 self._validate(q, points, targets, stamp)  # (raises: q first, then the age)
-        q, pts = _array(q, "q"), _array(points, "points")
-        if isinstance(targets, tuple) and len(targets) == 2:
-            T, rot = _array(targets[0], "targets"), _array(targets[1], "targets")
-        else:
-            T, rot = _array(targets, "targets"), None
-        q_init = q if self._q_cmd is None else self._q_cmd
-        plan = fast.plan
-        r = plan.step(q, q_init, pts, T, rot)
+        plan, q_cmd = fast.plan, self._q_cmd
+        r = plan.step(q, q if q_cmd is None else q_cmd, points, targets)
+        if r[0] == _STAGE_CONVERT:  # (not C-contiguous float64 arrays, e.g. lists)
+            q, points = _array(q, "q"), _array(points, "points")
+            if isinstance(targets, tuple) and len(targets) == 2:
+                targets = (_array(targets[0], "targets"), _array(targets[1], "targets"))
+            else:
+                targets = _array(targets, "targets")
+            r = plan.step(q, q if q_cmd is None else q_cmd, points, targets)
         if r[0] == _STAGE_GROW:
             fast.reserve(max(r[1], 2 * fast.capacity))
-            r = plan.step(q, q_init, pts, T, rot)
-        if r[0] == _STAGE_INVALID:
-            self._validate(q, pts, targets, stamp)  # raises the hold naming the check
+            r = plan.step(q, q if q_cmd is None else q_cmd, points, targets)
+        if r[0] in (_STAGE_INVALID, _STAGE_CONVERT):
+            self._validate(q, points, targets, stamp)  # raises the hold naming the check
             raise _Hold(INVALID_INPUT, "invalid input")  # (the kernel's checks are its own)
-        self._q, info.n_points = q, pts.shape[0]
-        stage, K, n_left, n_right, status, iterations, kkt, violation, finite = r
-        env = 0.0
+        stage, info.n_points, K, n_left, n_right = r[:5]
         if stage == _STAGE_ENV:
             t = time.perf_counter()
-            self._env_rows(q, fast.S, pts[fast.kept[:K]], [fast.left[:n_left],
-                           fast.right[:n_right]], fast.links.view(bool), fast.d,
-                           fast.grad)  # fmt: skip
+            self._env_rows(np.asarray(q), fast.S, np.asarray(points)[fast.kept[:K]],
+                           [fast.left[:n_left], fast.right[:n_right]], fast.links.view(bool),
+                           fast.d, fast.grad)  # fmt: skip
             env = time.perf_counter() - t
-            _, K, _, _, status, iterations, kkt, violation, finite = plan.finish()
-        ik, filter_, candidates, self_rows, solve = fast.times.tolist()
-        stages = info.stages_s
-        stages["ik"], stages["filter"] = ik, filter_
-        stages["distance"], stages["qp"] = candidates + env + self_rows, solve
+            r = plan.finish()
+        else:
+            env = 0.0
+        _, _, K, _, _, status, iterations, kkt, violation, finite, ik, filter_, rows, solve = r
+        info.stages_s = {"ik": ik, "filter": filter_, "distance": rows + env, "qp": solve}
         info.n_kept, info.q_de = K, fast.q_de.copy()
         if not finite:
             raise _Hold(INVALID_INPUT, "non-finite distance gradient or task term")
@@ -532,6 +544,7 @@ class Controller:
         info.d, info.active = fast.d.copy(), fast.on.copy()
         x = fast.x.copy()  # (the buffers are the next step's)
         info.rows = (fast.A.copy(), fast.b.copy(), x)
+        self._q_next = fast.q_next.copy()  # q + x
         return x
 
     # ---- stages ------------------------------------------------------------------------------
@@ -798,22 +811,29 @@ class Controller:
 
     @functools.cached_property
     def _self_kernel(self):
-        """The arm-arm rows' kernel and the self network's arrays it takes, where it applies
-        (a pairwise kinematic float32 silu network; else None: the numpy code)."""
+        """The arm-arm rows' kernel, the self network's arrays it takes and the buffer of its
+        float32 weights, where it applies (a pairwise kinematic float32 silu network; else
+        None: the numpy code)."""
         net, kernel = self.self_net, self.kernels["selfdist"]
         if kernel is None or not (net.pairwise and net.kinematic and net.activation == "silu"
                                   and net.dtype == np.float32):  # fmt: skip
             return None
-        c = np.ascontiguousarray
-        arrays = (c(PAIR_KEYPOINTS, np.int64), c(net.kernels[0]), c(net._pair_bias),
-                  tuple(map(c, net.kernels[1:-1])), tuple(map(c, net.biases[1:-1])),
-                  c(net.kernels[-1][:, 0]), float(net.biases[-1][0]))  # fmt: skip
-        return kernel, arrays
+        # The weights but the pair biases (of which a step reads a few rows) in one buffer:
+        # the step's kernel has it fetched into the caches while its filter runs.
+        hidden_W, hidden_b = net.kernels[1:-1], net.biases[1:-1]
+        weights, views = _one_buffer([*hidden_W, *hidden_b, net.kernels[0],
+                                      net.kernels[-1][:, 0]])  # fmt: skip
+        W, b = tuple(views[: len(hidden_W)]), tuple(views[len(hidden_W) : -2])
+        W0, w_out = views[-2:]
+        arrays = (np.ascontiguousarray(PAIR_KEYPOINTS, np.int64), W0,
+                  np.ascontiguousarray(net._pair_bias), W, b, w_out,
+                  float(net.biases[-1][0]))  # fmt: skip
+        return kernel, arrays, weights
 
     def _self_rows_native(self, S):
         """The `self_rows` arm-arm rows (k,) and gradients (k, 14) at frames S by the kernel:
         the numpy code's numbers (`_self_evaluated`, `NumpyMLP.smallest`) to float32 rounding."""
-        kernel, net = self._self_kernel
+        kernel, net, _ = self._self_kernel
         a, b = self._capsules(S)
         d, grad = np.empty(self.self_rows), np.empty((self.self_rows, 14))
         kernel.self_rows(a, b, np.ascontiguousarray(S), self.features.moved_by, self.cap_radius,

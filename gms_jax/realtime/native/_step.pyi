@@ -7,6 +7,7 @@ from numpy.typing import NDArray
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
 F32 = NDArray[np.float32]
+Result = tuple[int, int, int, int, int, int, int, float, float, bool, float, float, float, float]
 
 class Plan:
     """The controller's fixed arrays and parameters, and the step's buffers, held for the plan's
@@ -36,10 +37,11 @@ class Plan:
         buffers: tuple,
         /,
     ) -> None:
-        """buffers: the step's, written in place by every step: S (2, 9, 4, 4), links (18,)
-        uint8, grad (R, 14), y (R,) (the QP's warm start, updated in place), times (5,), q_de,
-        x (14,), d (R,), A (R, 14), b (R,), on (R,) bool, and no_rows (R,) (read: the rows'
-        values without a network row)."""
+        """self_ ends with the self network's float32 weights in one buffer (fetched into the
+        caches while the filter runs). buffers: the step's, written in place by every step:
+        S (2, 9, 4, 4), links (18,) uint8, grad (R, 14), y (R,) (the QP's warm start, updated
+        in place), q_next, q_de, x (14,), d (R,), A (R, 14), b (R,), on (R,) bool, and no_rows
+        (R,) (read: the rows' values without a network row)."""
     def reserve(self, kept: I64, d_caps: F64, left: I64, right: I64, /) -> None:
         """Binds the per-point buffers (C,), (C, 24), (C,), (C,) for clouds of up to C points."""
     def step(
@@ -47,12 +49,12 @@ class Plan:
         q: F64,
         q_init: F64,
         points: F64,
-        targets: F64,
-        target_rot: F64 | None = None,
+        targets: F64 | tuple[F64, F64],
         /,
-    ) -> tuple[int, int, int, int, int, int, float, float, bool]:
-        """(stage, K, n_left, n_right, status, iterations, kkt_residual, max_violation, finite):
-        stage 0 the whole step (the QP's status ...), 1 up to the env rows (then `finish`),
-        2 an input failed its check, 3 more points than the buffers hold (K: how many)."""
-    def finish(self) -> tuple[int, int, int, int, int, int, float, float, bool]:
+    ) -> Result:
+        """(stage, n_points, K, n_left, n_right, status, iterations, kkt_residual,
+        max_violation, finite, ik_s, filter_s, rows_s, qp_s): stage 0 the whole step (the QP's
+        status ...), 1 up to the env rows (then `finish`), 2 an input failed its check, 3 more
+        points than the buffers hold, 4 an input is no C-contiguous float64 array."""
+    def finish(self) -> Result:
         """The rest of the step after stage 1, the env rows in d and grad: as `step`."""

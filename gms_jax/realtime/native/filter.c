@@ -180,10 +180,15 @@ static int clear_of(const Capsules *restrict c, double x, double y, double z, do
 }
 
 /* `filter_points` on plain arrays: P (n, 3), the n_seg vicinity segments sa, sb, the 24
- * capsules ca, cb (24, 3) and radii cr (24,); returns K (kept[:K], d_out[:24 K]). */
+ * capsules ca, cb (24, 3) and radii cr (24,); returns K (kept[:K], d_out[:24 K]). The
+ * warm_bytes at warm (NULL: none) are asked for in the caches meanwhile (prefetches, two
+ * lines a point of the first pass, the rest after it): memory that the caller reads next,
+ * fetched while the filter computes (step.c: the self network's weights, which a step after
+ * other work would otherwise wait for, line by line). */
 static Py_ssize_t filter_core(const double *P, Py_ssize_t n, const double *sa, const double *sb,
                               int n_seg, const double *ca, const double *cb, const double *cr,
-                              double r_cap, double margin, int64_t *kept, double *d_out) {
+                              double r_cap, double margin, int64_t *kept, double *d_out,
+                              const char *warm, size_t warm_bytes) {
     double reach[MAX_SEGMENTS];
     for (int i = 0; i < n_seg; i++) reach[i] = r_cap;
     Segments seg;
@@ -201,13 +206,20 @@ static Py_ssize_t filter_core(const double *P, Py_ssize_t n, const double *sa, c
      * robot and near it (the cheap tests, robot points first: they are most of the points
      * near the arms); then the exact capsule test. */
     Py_ssize_t n_box = 0, n_near = 0, k = 0;
+    const char *line = warm, *const warm_end = warm ? warm + warm_bytes : NULL;
     for (Py_ssize_t i = 0; i < n; i++) {
         const double x = P[3 * i], y = P[3 * i + 1], z = P[3 * i + 2];
+        if (line < warm_end) {
+            __builtin_prefetch(line, 0, 2);
+            __builtin_prefetch(line + 64, 0, 2);
+            line += 128;
+        }
         /* the isfinite test only matters for an unbounded box (r_cap = inf) */
         kept[n_box] = i;
         n_box += in_box(&all, x, y, z) & (isfinite(x) != 0) & (isfinite(y) != 0) &
                  (isfinite(z) != 0);
     }
+    for (; line < warm_end; line += 64) __builtin_prefetch(line, 0, 2);
     for (Py_ssize_t j = 0; j < n_box; j++) {
         const double *p = P + 3 * kept[j];
         if (!on_robot(&caps, p[0], p[1], p[2]) && near_any(&seg, p[0], p[1], p[2], r2))
@@ -254,7 +266,7 @@ static PyObject *py_filter_points(PyObject *self, PyObject *a) {
     if (!d_out) goto done;
 
     const Py_ssize_t k = filter_core(P, n, sa, sb, (int)n_seg, ca, cb, cr, r_cap, margin, kept,
-                                     d_out);
+                                     d_out, NULL, 0);
     result = PyLong_FromSsize_t(k);
 done:
     arrays_release(args, 8);

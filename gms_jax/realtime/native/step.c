@@ -8,20 +8,23 @@
  *       written in place by every step), held for the plan's life (see `Plan`);
  *   plan.reserve(kept, d_caps, left, right)
  *       binds the per-point buffers, for clouds of up to len(kept) points;
- *   plan.step(q, q_init, points, targets[, target_rot]) -> (stage, K, n_left, n_right,
- *             status, iterations, kkt_residual, max_violation, finite)
- *       checks the inputs (q (14,) finite, points (N, 3), targets (2, 4, 4) finite, or
- *       (2, 3) and (2, 3, 3) with target_rot; `Controller._validate` says which failed), then
- *       the IK from q_init (`kinematics.ik_dls`), the joint frames S at q, the point filter
- *       (kept[:K], d_caps[:24 K], `Controller._filter`) and the env candidates (links,
- *       left[:n_left], right[:n_right], `Controller._link_points`); where there are none,
- *       the rest of the step too (STAGE_DONE): the arm-arm rows into d[2 env_rows:],
- *       grad[2 env_rows:] (selfdist.c), the task term, the QP's rows and box (problem.c) and
- *       the QP (qp.c) into x, y, A, b, on;
+ *   plan.step(q, q_init, points, targets) -> (stage, n_points, K, n_left, n_right, status,
+ *             iterations, kkt_residual, max_violation, finite, ik_s, filter_s, rows_s, qp_s)
+ *       takes the inputs as they come where they are C-contiguous float64 arrays (else
+ *       STAGE_CONVERT: nothing done), checks them (q (14,) finite, points (N, 3), targets
+ *       poses (2, 4, 4) finite or a tuple (pos (2, 3), rot (2, 3, 3)) finite; else
+ *       STAGE_INVALID, and `Controller._validate` says which failed), then runs the IK from
+ *       q_init (`kinematics.ik_dls`), the joint frames S at q, the point filter (kept[:K],
+ *       d_caps[:24 K], `Controller._filter`; meanwhile the self network's weights are
+ *       fetched into the caches) and the env candidates (links, left[:n_left],
+ *       right[:n_right], `Controller._link_points`); where there are none, the rest of the
+ *       step too (STAGE_DONE): the arm-arm rows into d[2 env_rows:], grad[2 env_rows:]
+ *       (selfdist.c), the task term, the QP's rows and box (problem.c), the QP (qp.c) into
+ *       x, y, A, b, on, and q_next = q + x;
  *   plan.finish() -> as step
  *       after STAGE_ENV, with the env rows in d[:2 env_rows], grad[:2 env_rows] (the
  *       caller's, around numpy's matrix products): the rest of the step.
- * times: the stages' seconds (IK, filter, candidates, arm-arm rows, QP). */
+ * The stages' seconds: the IK's, the filter's, the candidates' and arm-arm rows', the QP's. */
 #pragma GCC diagnostic ignored "-Wunused-function" /* the included files' Python wrappers */
 #define GMS_NATIVE_UNITY
 #include "kin.c"
@@ -45,12 +48,13 @@
 #define STEP_N 14        /* joints */
 #define STEP_CAPS 24     /* capsules, both arms */
 #define STEP_SEGMENTS 16 /* vicinity segments, both arms */
-#define STEP_ARRAYS 38   /* array arguments of Plan, but the hidden layers' */
+#define STEP_ARRAYS 39   /* array arguments of Plan, but the hidden layers' */
 /* What `step` and `finish` did: the first entry of their result. */
 #define STAGE_DONE 0    /* the whole step: status, iterations, ... are the QP's */
 #define STAGE_ENV 1     /* up to the env rows, which the caller computes, then `finish` */
 #define STAGE_INVALID 2 /* an input failed a check: nothing done */
-#define STAGE_GROW 3    /* more points than the bound buffers hold (K: how many) */
+#define STAGE_GROW 3    /* more points than the bound buffers hold: nothing done */
+#define STAGE_CONVERT 4 /* an input is no C-contiguous float64 array: nothing done */
 
 typedef struct {
     PyObject_HEAD
@@ -68,6 +72,8 @@ typedef struct {
     Py_ssize_t candidates;
     double *val; /* link_core's scratch: candidates values, then as many indices */
     Net net;
+    const char *warm; /* the network's weights, in one buffer: warmed during the filter */
+    size_t warm_bytes;
     const double *moved_by;
     const int64_t *pair_keypoints;
     double self_margin, self_gate;
@@ -85,7 +91,7 @@ typedef struct {
     /* the step's buffers, bound at construction (frames (2, 9, 4, 4), links (18,), grad
      * (R, 14), y (R,): the QP's warm start, updated in place, times (5,), q_de, x (14,), d,
      * b (R,), A (R, 14), on (R,) and the rows' values without a network row, no_rows (R,)) */
-    double *S, *grad, *y, *times, *q_de, *x, *d, *A, *b;
+    double *S, *grad, *y, *q_next, *q_de, *x, *d, *A, *b;
     uint8_t *links, *on;
     const double *no_rows;
     /* the per-point buffers, bound by `reserve` for up to `capacity` points */
@@ -94,8 +100,8 @@ typedef struct {
     double *d_caps;
     Py_ssize_t capacity;
     /* the step between `step` and `finish` (pending) */
-    double q[STEP_N], tp[6], tr[18];
-    Py_ssize_t K, count[2];
+    double q[STEP_N], tp[6], tr[18], times[5];
+    Py_ssize_t n, K, count[2];
     int pending;
 } Plan;
 
@@ -124,17 +130,17 @@ static void plan_dealloc(Plan *p) {
 
 static PyObject *plan_new(PyTypeObject *type, PyObject *a, PyObject *kw) {
     (void)kw;
-    PyObject *c[7], *f[6], *s[7], *pr[7], *h, *u[12];
+    PyObject *c[7], *f[6], *s[8], *pr[7], *h, *u[12];
     Plan *p = (Plan *)type->tp_alloc(type, 0);
     if (!p) return NULL;
     double b_out;
-    if (!PyArg_ParseTuple(a, "(OOOOOOO)(iddd)(OOOOddOOdn)(OOOOOOOdddi)(dd)(OOOOOddOOdid)(OLdd)i"
+    if (!PyArg_ParseTuple(a, "(OOOOOOO)(iddd)(OOOOddOOdn)(OOOOOOOdddiO)(dd)(OOOOOddOOdid)(OLdd)i"
                           "(OOOOOOOOOOOO)",
                           &c[0], &c[1], &c[2], &c[3], &c[4], &c[5], &c[6], &p->ik_iters,
                           &p->ik_damping, &p->ik_step_clip, &p->ik_rot_weight, &f[0], &f[1],
                           &f[2], &f[3], &p->r_cap, &p->margin, &f[4], &f[5], &p->env_gate,
                           &p->candidates, &s[0], &s[1], &s[2], &s[3], &s[4], &s[5], &s[6],
-                          &b_out, &p->self_margin, &p->self_gate, &p->self_rows,
+                          &b_out, &p->self_margin, &p->self_gate, &p->self_rows, &s[7],
                           &p->pinv_damping, &p->task_gain, &pr[0], &pr[1], &pr[2], &pr[3],
                           &pr[4], &p->alpha, &p->beta, &pr[5], &pr[6], &p->d_floor, &p->kind,
                           &p->cbf_k, &h, &p->max_iter, &p->tol, &p->penalty, &p->env_rows, &u[0],
@@ -178,6 +184,8 @@ static PyObject *plan_new(PyTypeObject *type, PyObject *a, PyObject *kw) {
         !parse_net(s[1], s[2], s[3], s[4], s[5], s[6], b_out, p->args, &p->n_args, &p->net,
                    &p->pair_keypoints))
         goto fail;
+    if (!(p->warm = plan_array(p, s[7], 'f', -1, "warm"))) goto fail;
+    p->warm_bytes = (size_t)p->args[p->n_args - 1].view.len;
     /* the QP */
     if (!(p->box_q_min = plan_array(p, pr[0], 'd', STEP_N, "box q_min")) ||
         !(p->box_q_max = plan_array(p, pr[1], 'd', STEP_N, "box q_max")) ||
@@ -194,7 +202,7 @@ static PyObject *plan_new(PyTypeObject *type, PyObject *a, PyObject *kw) {
         !(p->links = plan_out(p, u[1], 'B', 18, "links")) ||
         !(p->grad = plan_out(p, u[2], 'd', R * STEP_N, "grad")) ||
         !(p->y = plan_out(p, u[3], 'd', R, "y")) ||
-        !(p->times = plan_out(p, u[4], 'd', 5, "times")) ||
+        !(p->q_next = plan_out(p, u[4], 'd', STEP_N, "q_next")) ||
         !(p->q_de = plan_out(p, u[5], 'd', STEP_N, "q_de")) ||
         !(p->x = plan_out(p, u[6], 'd', STEP_N, "x")) ||
         !(p->d = plan_out(p, u[7], 'd', R, "d")) ||
@@ -209,10 +217,12 @@ fail:
     return NULL;
 }
 
-/* An input array as `step` takes it: float64, C-contiguous (the caller converts), with its
- * shape left to `shaped` to check. NULL with ValueError set for another dtype or layout. */
-static const double *input_array(PyObject *obj, Arg *arg, const char *name) {
-    return arg_array(obj, arg, 'd', -1, 0, name);
+/* obj as a C-contiguous float64 buffer (held in arg), or NULL without an exception: the
+ * caller converts it then (STAGE_CONVERT). */
+static const double *float64_buffer(PyObject *obj, Arg *arg) {
+    const double *x = arg_array(obj, arg, 'd', -1, 0, "");
+    if (!x) PyErr_Clear();
+    return x;
 }
 
 /* Whether the held buffer has shape (d0, d1, d2)[:ndim] (d < 0: any extent). */
@@ -229,6 +239,21 @@ static int all_finite(const double *x, int n) {
     double sum = 0.0;
     for (int i = 0; i < n; i++) sum += x[i] * 0.0;
     return sum == 0.0;
+}
+
+/* `step`'s result: (stage, n_points, K, n_left, n_right, status, iterations, kkt_residual,
+ * max_violation, finite, then the stages' seconds: IK, filter, candidates + arm-arm rows,
+ * QP); sol NULL: a step stopped before the QP. */
+static PyObject *result_of(const Plan *p, int stage, Py_ssize_t K, const Outcome *sol,
+                           int finite) {
+    const int ran = stage == STAGE_DONE || stage == STAGE_ENV, done = stage == STAGE_DONE;
+    const double *t = p->times;
+    return Py_BuildValue("innnniLddOdddd", stage, p->n, K, ran ? p->count[0] : 0,
+                         ran ? p->count[1] : 0, sol ? sol->status : 0,
+                         sol ? (long long)sol->iterations : 0LL, sol ? sol->kkt : 0.0,
+                         sol ? sol->viol : 0.0, finite ? Py_True : Py_False,
+                         done ? t[0] : 0.0, done ? t[1] : 0.0, done ? t[2] + t[3] : 0.0,
+                         done ? t[4] : 0.0);
 }
 
 /* The arm-arm rows, the task term, the QP's rows and box and the QP, on the step held in the
@@ -254,33 +279,31 @@ static PyObject *plan_tail(Plan *p, Py_ssize_t K) {
     const Inputs in = {.n = STEP_N, .m_all = (int)R, .h = p->h, .g = g, .A = p->A, .b = p->b,
                        .lo = lo, .hi = hi, .y_init = p->y, .mask = p->on};
     const Outcome sol = solve_into(&in, p->max_iter, p->tol, p->penalty, p->x, p->y);
+    for (int j = 0; j < STEP_N; j++) p->q_next[j] = p->q[j] + p->x[j];
     p->times[3] = t1 - t0, p->times[4] = now() - t1;
-    return Py_BuildValue("innniLddO", STAGE_DONE, K, p->count[0], p->count[1], sol.status,
-                         sol.iterations, sol.kkt, sol.viol, finite ? Py_True : Py_False);
-}
-
-/* The result of a step that stops before the QP (K: the cloud's size for STAGE_GROW). */
-static PyObject *stage_only(int stage, Py_ssize_t K, const Py_ssize_t *count) {
-    return Py_BuildValue("innniLddO", stage, K, count[0], count[1], 0, 0LL, 0.0, 0.0,
-                         Py_False);
+    return result_of(p, STAGE_DONE, K, &sol, finite);
 }
 
 static PyObject *plan_step(Plan *p, PyObject *a) {
-    PyObject *o[4], *rot_obj = Py_None;
+    PyObject *o[4];
     Arg args[5] = {0};
     PyObject *result = NULL;
-    if (!PyArg_ParseTuple(a, "OOOO|O", &o[0], &o[1], &o[2], &o[3], &rot_obj)) return NULL;
-    p->pending = 0;
-    const double *q = input_array(o[0], &args[0], "q");
-    const double *q_init = q ? arg_array(o[1], &args[1], 'd', STEP_N, 0, "q_init") : NULL;
-    const double *P = q_init ? input_array(o[2], &args[2], "points") : NULL;
-    const double *T = P ? input_array(o[3], &args[3], "targets") : NULL;
-    const double *R_in = T && rot_obj != Py_None ? input_array(rot_obj, &args[4], "target_rot")
-                                                 : NULL;
-    if (!T || (rot_obj != Py_None && !R_in)) goto done;
+    if (!PyArg_ParseTuple(a, "OOOO", &o[0], &o[1], &o[2], &o[3])) return NULL;
+    p->pending = 0, p->n = 0;
+    /* the targets: poses (2, 4, 4), or a tuple (pos (2, 3), rot (2, 3, 3)) */
+    const int pair = PyTuple_Check(o[3]) && PyTuple_GET_SIZE(o[3]) == 2;
+    PyObject *in[5] = {o[0], o[1], o[2], pair ? PyTuple_GET_ITEM(o[3], 0) : o[3],
+                       pair ? PyTuple_GET_ITEM(o[3], 1) : NULL};
+    const double *x[5] = {NULL};
+    for (int i = 0; i < 4 + pair; i++)
+        if (!(x[i] = float64_buffer(in[i], &args[i]))) {
+            result = result_of(p, STAGE_CONVERT, 0, NULL, 0);
+            goto done;
+        }
+    const double *q = x[0], *q_init = x[1], *P = x[2], *T = x[3], *R_in = x[4];
     /* the checks of `Controller._validate`, which names what failed */
     int valid = shaped(&args[0], 1, STEP_N, 0, 0) && all_finite(q, STEP_N) &&
-                shaped(&args[2], 2, -1, 3, 0);
+                arg_count(&args[1]) == STEP_N && shaped(&args[2], 2, -1, 3, 0);
     if (valid && !R_in) { /* poses (2, 4, 4), the last rows too */
         valid = shaped(&args[3], 3, 2, 4, 4) && all_finite(T, 32);
         for (int arm = 0; valid && arm < 2; arm++)
@@ -294,12 +317,12 @@ static PyObject *plan_step(Plan *p, PyObject *a) {
         if (valid) memcpy(p->tp, T, 6 * sizeof(double)), memcpy(p->tr, R_in, 18 * sizeof(double));
     }
     if (!valid) {
-        result = stage_only(STAGE_INVALID, 0, p->count);
+        result = result_of(p, STAGE_INVALID, 0, NULL, 0);
         goto done;
     }
-    const Py_ssize_t n = args[2].view.shape[0];
+    const Py_ssize_t n = p->n = args[2].view.shape[0];
     if (n > p->capacity) {
-        result = stage_only(STAGE_GROW, n, p->count);
+        result = result_of(p, STAGE_GROW, 0, NULL, 0);
         goto done;
     }
     memcpy(p->q, q, STEP_N * sizeof(double));
@@ -316,7 +339,7 @@ static PyObject *plan_step(Plan *p, PyObject *a) {
     vicinity_of(p->S, p->tcp, seg_a, seg_b);
     capsules_world(p->S, p->cap_frame, 12, p->cap_a, p->cap_b, cap_a, cap_b);
     K = filter_core(P, n, seg_a, seg_b, STEP_SEGMENTS, cap_a, cap_b, p->cap_r, p->r_cap,
-                    p->margin, p->kept, p->d_caps);
+                    p->margin, p->kept, p->d_caps, p->warm, p->warm_bytes);
     const double t2 = now();
     link_core(p->d_caps, K, p->link_first, p->link_second, p->env_gate, p->candidates, p->links,
               out, p->val, p->val ? (Py_ssize_t *)(p->val + p->candidates) : NULL, p->count);
@@ -326,7 +349,7 @@ static PyObject *plan_step(Plan *p, PyObject *a) {
     Py_END_ALLOW_THREADS
     if (p->count[0] + p->count[1] > 0) { /* the env rows next, in numpy (then `finish`) */
         p->pending = 1, p->K = K;
-        result = stage_only(STAGE_ENV, K, p->count);
+        result = result_of(p, STAGE_ENV, K, NULL, 0);
     } else {
         result = plan_tail(p, K);
     }
