@@ -44,6 +44,11 @@ typedef struct {
     double lo[3], hi[3];
 } Box;
 
+/* Bytes [lo, hi) to fetch into the caches (`filter_core`'s warm). */
+typedef struct {
+    const char *lo, *hi;
+} Span;
+
 /* Segments a + t d, t in [0, 1], as structure-of-arrays rows (vectorised loops over them),
  * with the box of each block of BLOCK (the last one may be shorter). */
 typedef struct {
@@ -180,15 +185,15 @@ static int clear_of(const Capsules *restrict c, double x, double y, double z, do
 }
 
 /* `filter_points` on plain arrays: P (n, 3), the n_seg vicinity segments sa, sb, the 24
- * capsules ca, cb (24, 3) and radii cr (24,); returns K (kept[:K], d_out[:24 K]). The
- * warm_bytes at warm (NULL: none) are asked for in the caches meanwhile (prefetches, two
- * lines a point of the first pass, the rest after it): memory that the caller reads next,
- * fetched while the filter computes (step.c: the self network's weights, which a step after
- * other work would otherwise wait for, line by line). */
+ * capsules ca, cb (24, 3) and radii cr (24,); returns K (kept[:K], d_out[:24 K]). The n_warm
+ * spans `warm` are asked for in the caches meanwhile (prefetches, two lines a point of the
+ * first pass, the rest after it): memory that the caller reads next, fetched while the
+ * filter computes (step.c: the self network's weights and the step's code, which a step
+ * after other work would otherwise wait for, line by line). */
 static Py_ssize_t filter_core(const double *P, Py_ssize_t n, const double *sa, const double *sb,
                               int n_seg, const double *ca, const double *cb, const double *cr,
                               double r_cap, double margin, int64_t *kept, double *d_out,
-                              const char *warm, size_t warm_bytes) {
+                              const Span *warm, int n_warm) {
     double reach[MAX_SEGMENTS];
     for (int i = 0; i < n_seg; i++) reach[i] = r_cap;
     Segments seg;
@@ -206,20 +211,22 @@ static Py_ssize_t filter_core(const double *P, Py_ssize_t n, const double *sa, c
      * robot and near it (the cheap tests, robot points first: they are most of the points
      * near the arms); then the exact capsule test. */
     Py_ssize_t n_box = 0, n_near = 0, k = 0;
-    const char *line = warm, *const warm_end = warm ? warm + warm_bytes : NULL;
+    int span = 0;
+    const char *line = n_warm ? warm[0].lo : NULL;
     for (Py_ssize_t i = 0; i < n; i++) {
         const double x = P[3 * i], y = P[3 * i + 1], z = P[3 * i + 2];
-        if (line < warm_end) {
+        if (span < n_warm) {
             __builtin_prefetch(line, 0, 2);
             __builtin_prefetch(line + 64, 0, 2);
-            line += 128;
+            if ((line += 128) >= warm[span].hi && ++span < n_warm) line = warm[span].lo;
         }
         /* the isfinite test only matters for an unbounded box (r_cap = inf) */
         kept[n_box] = i;
         n_box += in_box(&all, x, y, z) & (isfinite(x) != 0) & (isfinite(y) != 0) &
                  (isfinite(z) != 0);
     }
-    for (; line < warm_end; line += 64) __builtin_prefetch(line, 0, 2);
+    for (; span < n_warm; line = ++span < n_warm ? warm[span].lo : NULL)
+        for (; line < warm[span].hi; line += 64) __builtin_prefetch(line, 0, 2);
     for (Py_ssize_t j = 0; j < n_box; j++) {
         const double *p = P + 3 * kept[j];
         if (!on_robot(&caps, p[0], p[1], p[2]) && near_any(&seg, p[0], p[1], p[2], r2))

@@ -43,7 +43,26 @@
 #include "problem.c"
 #undef N
 
+#include <link.h> /* dl_iterate_phdr (glibc; Python.h defines _GNU_SOURCE) */
 #include <time.h>
+
+/* This module's code (its executable segment): found at import (`find_code`). */
+static Span code;
+
+static int code_of(struct dl_phdr_info *info, size_t size, void *unused) {
+    (void)size, (void)unused;
+    const char *self = (const char *)(uintptr_t)&code_of;
+    for (int i = 0; i < info->dlpi_phnum; i++) {
+        const ElfW(Phdr) *ph = &info->dlpi_phdr[i];
+        const char *lo = (const char *)(info->dlpi_addr + ph->p_vaddr);
+        if (ph->p_type == PT_LOAD && (ph->p_flags & PF_X) && lo <= self &&
+            self < lo + ph->p_memsz) {
+            code = (Span){lo, lo + ph->p_memsz};
+            return 1;
+        }
+    }
+    return 0;
+}
 
 #define STEP_N 14        /* joints */
 #define STEP_CAPS 24     /* capsules, both arms */
@@ -72,8 +91,8 @@ typedef struct {
     Py_ssize_t candidates;
     double *val; /* link_core's scratch: candidates values, then as many indices */
     Net net;
-    const char *warm; /* the network's weights, in one buffer: warmed during the filter */
-    size_t warm_bytes;
+    Span warm[2]; /* the network's weights (one buffer) and the step's code: `filter_core` */
+    int n_warm;
     const double *moved_by;
     const int64_t *pair_keypoints;
     double self_margin, self_gate;
@@ -184,8 +203,10 @@ static PyObject *plan_new(PyTypeObject *type, PyObject *a, PyObject *kw) {
         !parse_net(s[1], s[2], s[3], s[4], s[5], s[6], b_out, p->args, &p->n_args, &p->net,
                    &p->pair_keypoints))
         goto fail;
-    if (!(p->warm = plan_array(p, s[7], 'f', -1, "warm"))) goto fail;
-    p->warm_bytes = (size_t)p->args[p->n_args - 1].view.len;
+    if (!(p->warm[0].lo = plan_array(p, s[7], 'f', -1, "warm"))) goto fail;
+    p->warm[0].hi = p->warm[0].lo + p->args[p->n_args - 1].view.len;
+    p->warm[1] = code;
+    p->n_warm = code.hi ? 2 : 1;
     /* the QP */
     if (!(p->box_q_min = plan_array(p, pr[0], 'd', STEP_N, "box q_min")) ||
         !(p->box_q_max = plan_array(p, pr[1], 'd', STEP_N, "box q_max")) ||
@@ -329,23 +350,25 @@ static PyObject *plan_step(Plan *p, PyObject *a) {
     Py_ssize_t K;
     int64_t *out[2] = {p->left, p->right};
     Py_BEGIN_ALLOW_THREADS
+    /* the filter first, the code and weights of what follows fetched meanwhile (the IK too:
+     * it does not depend on the filter) */
     const double t0 = now();
-    ik_solve(&p->chain, q_init, p->tp, p->tr, p->tcp, p->q_min, p->q_max, p->ik_iters,
-             p->ik_damping, p->ik_step_clip, p->ik_rot_weight, p->q_de);
-    const double t1 = now();
     double seg_a[3 * STEP_SEGMENTS], seg_b[3 * STEP_SEGMENTS];
     double cap_a[3 * STEP_CAPS], cap_b[3 * STEP_CAPS];
     for (int arm = 0; arm < 2; arm++) arm_frames(&p->chain, arm, q, p->S + arm * 9 * 16);
     vicinity_of(p->S, p->tcp, seg_a, seg_b);
     capsules_world(p->S, p->cap_frame, 12, p->cap_a, p->cap_b, cap_a, cap_b);
     K = filter_core(P, n, seg_a, seg_b, STEP_SEGMENTS, cap_a, cap_b, p->cap_r, p->r_cap,
-                    p->margin, p->kept, p->d_caps, p->warm, p->warm_bytes);
+                    p->margin, p->kept, p->d_caps, p->warm, p->n_warm);
+    const double t1 = now();
+    ik_solve(&p->chain, q_init, p->tp, p->tr, p->tcp, p->q_min, p->q_max, p->ik_iters,
+             p->ik_damping, p->ik_step_clip, p->ik_rot_weight, p->q_de);
     const double t2 = now();
     link_core(p->d_caps, K, p->link_first, p->link_second, p->env_gate, p->candidates, p->links,
               out, p->val, p->val ? (Py_ssize_t *)(p->val + p->candidates) : NULL, p->count);
     memcpy(p->d, p->no_rows, (size_t)p->R * sizeof(double));
     memset(p->grad, 0, (size_t)p->R * STEP_N * sizeof(double));
-    p->times[0] = t1 - t0, p->times[1] = t2 - t1, p->times[2] = now() - t2;
+    p->times[0] = t2 - t1, p->times[1] = t1 - t0, p->times[2] = now() - t2;
     Py_END_ALLOW_THREADS
     if (p->count[0] + p->count[1] > 0) { /* the env rows next, in numpy (then `finish`) */
         p->pending = 1, p->K = K;
@@ -421,6 +444,7 @@ PyMODINIT_FUNC PyInit__step(void) {
 #ifdef HAVE_AVX2
     __builtin_cpu_init();
 #endif
+    dl_iterate_phdr(code_of, NULL); /* (none found: an empty span) */
     if (PyType_Ready(&PlanType) < 0) return NULL;
     PyObject *m = PyModule_Create(&step_module);
     if (!m) return NULL;
