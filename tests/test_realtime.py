@@ -820,3 +820,28 @@ def test_latency_figure_draws_each_panel(tmp_path):
     assert path.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     with pytest.raises(ValueError, match="at least one panel"):
         latency_figure(tmp_path / "x.png", {}, 1000.0, "empty")
+
+
+def test_bench_versus_rev_builds_the_revisions_kernels(pairwise_bundle, robot):
+    """bench_realtime's `--versus-rev`: the controller of a git revision (HEAD here) with its
+    C kernels built as its setup.py lists them, so that its step runs in its own kernel (not
+    the numpy stages), to the tree's dq."""
+    import importlib.util
+
+    from gms_jax.realtime import native
+
+    if not all(native.available().values()):
+        pytest.skip("the C kernels are not built (no compiler)")
+    path = Path(__file__).resolve().parent.parent / "experiments" / "bench_realtime.py"
+    spec = importlib.util.spec_from_file_location("bench_realtime", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    options = {"net_dtype": "float32", "deadline_s": 10.0}
+    old = bench.controller_at("HEAD").from_bundle(pairwise_bundle, **options)
+    new = Controller.from_bundle(pairwise_bundle, **options)
+    assert type(old).__module__ != type(new).__module__ and old._plan is not None
+    assert type(old._plan.plan).__module__ != type(new._plan.plan).__module__
+    q, tp, tr, pts = _state(robot, np.random.default_rng(5))
+    (dq_old, info_old), (dq_new, _) = old.step(q, pts, (tp, tr)), new.step(q, pts, (tp, tr))
+    assert not info_old.hold
+    np.testing.assert_allclose(dq_old, dq_new, rtol=0, atol=1e-6)

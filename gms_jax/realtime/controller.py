@@ -76,7 +76,7 @@ STATUS_NAMES = ("solved", "infeasible", "max_iter", "invalid_input", "deadline_m
 HOLDS = (INVALID_INPUT, DEADLINE_MISSED, STALE_INPUT, INTERNAL_ERROR)
 
 
-@dataclass
+@dataclass(slots=True)
 class StepInfo:
     """Diagnostics of one step.
 
@@ -380,20 +380,17 @@ class Controller:
         except Exception as e:  # never raise inside the control loop
             dq, info.status = np.zeros(14), INTERNAL_ERROR
             info.message = f"{type(e).__name__}: {e}"
-        info.latency_s = time.perf_counter() - t0
-        if not info.hold and info.latency_s > self.deadline_s:
+        info.latency_s = latency = time.perf_counter() - t0
+        if info.status not in HOLDS:
+            if latency <= self.deadline_s:
+                self._q_cmd = self._q_next  # q + dq (q was checked)
+                return dq, info
             dq, info.status = np.zeros(14), DEADLINE_MISSED
-            info.message = (
-                f"step took {1e3 * info.latency_s:.2f} ms > {1e3 * self.deadline_s:.2f} ms"
-            )
-        if info.hold:
-            self._y[:] = 0.0
-        if not info.hold:  # q was checked
-            self._q_cmd = self._q_next  # q + dq
-        else:
-            q_arr = np.asarray(q, np.float64) if np.shape(q) == (14,) else None
-            if q_arr is not None and np.isfinite(q_arr).all():
-                self._q_cmd = q_arr + dq
+            info.message = f"step took {1e3 * latency:.2f} ms > {1e3 * self.deadline_s:.2f} ms"
+        self._y[:] = 0.0  # a hold: the warm starts from q
+        q_arr = np.asarray(q, np.float64) if np.shape(q) == (14,) else None
+        if q_arr is not None and np.isfinite(q_arr).all():
+            self._q_cmd = q_arr + dq
         return dq, info
 
     def _validate(self, q, points, targets, stamp):
