@@ -188,6 +188,8 @@ class _FastStep:
     per-point ones for up to `capacity` points (`reserve`)."""
 
     CAPACITY = 4096  # points, at first
+    __slots__ = ("S", "links", "grad", "q_next", "q_de", "x", "d", "A", "b", "on", "plan",
+                 "kept", "d_caps", "left", "right", "capacity")  # fmt: skip
 
     def __init__(self, Plan, arrays: tuple, y: np.ndarray, no_rows: np.ndarray):
         R = y.shape[0]
@@ -374,7 +376,10 @@ class Controller:
         t0 = time.perf_counter()
         info = StepInfo()
         try:
-            dq = self._step(q, points, targets, stamp, info, t0)
+            if (fast := self._plan) is not None:
+                dq = self._step_fast(fast, q, points, targets, stamp, info)
+            else:
+                dq = self._step(q, points, targets, stamp, info)
         except _Hold as h:
             dq, info.status, info.message = np.zeros(14), h.status, str(h)
         except Exception as e:  # never raise inside the control loop
@@ -410,9 +415,8 @@ class Controller:
             raise _Hold(INVALID_INPUT, f"points must be (N, 3), got {pts.shape}")
         return q, pts, target_pos, target_rot
 
-    def _step(self, q, points, targets, stamp, info: StepInfo, t0: float) -> np.ndarray:
-        if (fast := self._plan) is not None:
-            return self._step_fast(fast, q, points, targets, stamp, info)
+    def _step(self, q, points, targets, stamp, info: StepInfo) -> np.ndarray:
+        """The step stage by stage (`_step_fast` where `_plan` is not None)."""
         q, pts, target_pos, target_rot = self._validate(q, points, targets, stamp)
         info.n_points = pts.shape[0]
         stages = info.stages_s

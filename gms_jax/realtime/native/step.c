@@ -68,6 +68,7 @@ static int code_of(struct dl_phdr_info *info, size_t size, void *unused) {
 #define STEP_CAPS 24     /* capsules, both arms */
 #define STEP_SEGMENTS 16 /* vicinity segments, both arms */
 #define STEP_ARRAYS 39   /* array arguments of Plan, but the hidden layers' */
+#define WARM_MAX_BYTES 16384 /* the largest of the plan's arrays warmed but the weights */
 /* What `step` and `finish` did: the first entry of their result. */
 #define STAGE_DONE 0    /* the whole step: status, iterations, ... are the QP's */
 #define STAGE_ENV 1     /* up to the env rows, which the caller computes, then `finish` */
@@ -91,7 +92,11 @@ typedef struct {
     Py_ssize_t candidates;
     double *val; /* link_core's scratch: candidates values, then as many indices */
     Net net;
-    Span warm[2]; /* the network's weights (one buffer) and the step's code: `filter_core` */
+    /* what the step reads after its filter, fetched into the caches while it runs
+     * (`filter_core`): the self network's weights (one buffer), the plan's smaller arrays
+     * (WARM_MAX_BYTES at most each: not the pair biases, of which a step reads a few rows)
+     * and the step's code */
+    Span warm[STEP_ARRAYS + 2 * MAX_HIDDEN + 2];
     int n_warm;
     const double *moved_by;
     const int64_t *pair_keypoints;
@@ -138,6 +143,12 @@ static void *plan_array(Plan *p, PyObject *obj, char kind, Py_ssize_t count, con
 /* The next output buffer of the plan (writable), held until the plan is freed. */
 static void *plan_out(Plan *p, PyObject *obj, char kind, Py_ssize_t count, const char *name) {
     return arg_array(obj, &p->args[p->n_args++], kind, count, 1, name);
+}
+
+/* The buffer of arg to warm during the filter (`Plan.warm`). */
+static void warm_add(Plan *p, const Arg *arg) {
+    const char *lo = arg->view.buf;
+    p->warm[p->n_warm++] = (Span){lo, lo + arg->view.len};
 }
 
 static void plan_dealloc(Plan *p) {
@@ -203,10 +214,8 @@ static PyObject *plan_new(PyTypeObject *type, PyObject *a, PyObject *kw) {
         !parse_net(s[1], s[2], s[3], s[4], s[5], s[6], b_out, p->args, &p->n_args, &p->net,
                    &p->pair_keypoints))
         goto fail;
-    if (!(p->warm[0].lo = plan_array(p, s[7], 'f', -1, "warm"))) goto fail;
-    p->warm[0].hi = p->warm[0].lo + p->args[p->n_args - 1].view.len;
-    p->warm[1] = code;
-    p->n_warm = code.hi ? 2 : 1;
+    if (!plan_array(p, s[7], 'f', -1, "warm")) goto fail;
+    const int weights = p->n_args - 1;
     /* the QP */
     if (!(p->box_q_min = plan_array(p, pr[0], 'd', STEP_N, "box q_min")) ||
         !(p->box_q_max = plan_array(p, pr[1], 'd', STEP_N, "box q_max")) ||
@@ -232,6 +241,10 @@ static PyObject *plan_new(PyTypeObject *type, PyObject *a, PyObject *kw) {
         !(p->on = plan_out(p, u[10], 'B', R, "on")) ||
         !(p->no_rows = plan_array(p, u[11], 'd', R, "no_rows")))
         goto fail;
+    warm_add(p, &p->args[weights]); /* first: the most of it, read first */
+    for (int i = 0; i < p->n_args; i++)
+        if (i != weights && p->args[i].view.len <= WARM_MAX_BYTES) warm_add(p, &p->args[i]);
+    if (code.hi) p->warm[p->n_warm++] = code;
     return (PyObject *)p;
 fail:
     Py_DECREF(p);
