@@ -132,6 +132,28 @@ def test_other_network_shapes_match_numpy(pairwise_bundle, robot, width, hidden)
     assert seen["finite"] > 4
 
 
+@pytest.mark.parametrize("margin", [0.0, 0.02, 0.1, 0.5])
+@pytest.mark.parametrize("gate", [None, 0.05, 0.3])
+def test_self_pairs_match_numpy(pairwise_bundle, robot, margin, gate):
+    """The kernel's candidate pairs (exact distances only where bounds leave a pair in reach)
+    are `Controller._self_pairs`' (every exact distance), in the kernel's order: by exact
+    distance, then index; on states far apart and close (near the cutoffs)."""
+    from gms_jax.realtime.geometry import capsule_pair_distances
+
+    rt = Controller.from_bundle(pairwise_bundle, self_margin=margin, self_gate=gate)
+    out, counts = np.empty(C.N_CAPSULES**2, np.int64), []
+    for q in _states(robot, 60):
+        a, b = rt._capsules(rt.chain.frames(q))
+        D = capsule_pair_distances(a, b, rt.cap_radius).reshape(-1)
+        ref = rt._self_pairs(a, b, D)
+        inf_gate = np.inf if gate is None else gate
+        m = native.selfdist.self_pairs(a, b, rt.cap_radius, margin, inf_gate, rt.self_rows, out)
+        np.testing.assert_array_equal(out[:m], ref[np.lexsort((ref, D[ref]))])
+        counts.append(m)
+    if 0.0 < margin < 0.5:  # (margin 0: the k nearest; 0.5: often every pair)
+        assert len(set(counts)) > 3 and max(counts) < C.N_CAPSULES**2, counts
+
+
 def test_nan_geometry_as_numpy(pairwise_bundle, robot):
     """NaN capsule endpoints: every pair's output NaN; without a gate NaN rows (the controller
     then holds), with one +inf rows, as the numpy code."""

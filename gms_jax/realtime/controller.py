@@ -188,8 +188,8 @@ class _FastStep:
     per-point ones for up to `capacity` points (`reserve`)."""
 
     CAPACITY = 4096  # points, at first
-    __slots__ = ("S", "links", "grad", "q_next", "q_de", "x", "d", "A", "b", "on", "plan",
-                 "kept", "d_caps", "left", "right", "capacity")  # fmt: skip
+    __slots__ = ("A", "S", "b", "capacity", "d", "d_caps", "grad", "kept", "left", "links", "on",
+                 "plan", "q_de", "q_next", "right", "x")  # fmt: skip
 
     def __init__(self, Plan, arrays: tuple, y: np.ndarray, no_rows: np.ndarray):
         R = y.shape[0]

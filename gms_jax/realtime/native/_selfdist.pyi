@@ -33,3 +33,17 @@ def self_rows(
     self_gate +inf: none; W0 (4, H), pair_bias (144, H) (first bias + pair embedding),
     hidden_W (H, H) and hidden_b (H,) per middle layer, w_out (H,). Raises ValueError on a
     wrong dtype, size or value."""
+
+def self_pairs(
+    cap_a: NDArray[np.float64],
+    cap_b: NDArray[np.float64],
+    cap_radius: NDArray[np.float64],
+    self_margin: float,
+    self_gate: float,
+    k: int,
+    pairs_out: NDArray[np.int64],
+    /,
+) -> int:
+    """The candidate pairs of `self_rows` (`Controller._self_pairs`: those whose exact
+    distance leaves them in reach of a row) into pairs_out (144,)[:m], in the order it
+    evaluates them (by exact distance, then flat index); returns m."""

@@ -9,10 +9,11 @@
  * In one call, from the world capsule endpoints of both arms (12 capsules each; an arm's 24
  * keypoints are the 12 starts a, then the 12 ends b):
  *  1. the capsule pairs whose exact distance leaves them in reach of a row
- *     (`Controller._self_pairs`, `geometry.capsule_pair_distances`), and the squared keypoint
- *     distances sq (24 x 24: left keypoints by right keypoints);
+ *     (`Controller._self_pairs`, `geometry.capsule_pair_distances`; the exact distance only
+ *     of the pairs that bounds by the capsules' midpoints leave in reach: `self_pairs`);
  *  2. the network on those pairs (`NumpyMLP._pairwise_forward`): the pair's four smoothed
- *     keypoint distances sqrt(sq + eps^2) through the first layer W0 plus the pair's bias (the
+ *     keypoint distances sqrt(sq + eps^2) (sq: the squared distance of a left and a right
+ *     keypoint) through the first layer W0 plus the pair's bias (the
  *     first bias + its embedding), silu hidden layers and a linear output;
  *  3. the k smallest outputs ascending (`NumpyMLP.smallest`), those at or above the gate taken
  *     as +inf; for each other the backward pass through the network (float32) to its four
@@ -47,15 +48,12 @@
 
 /* ---- geometry (float64) ------------------------------------------------------------------- */
 
-/* Squared distances sq (24, 24) between the left arm's keypoints kp[0] (rows) and the right
- * arm's kp[1] (columns), kp (2, 24, 3). */
-static void keypoint_sq(const double *kp, double *sq) {
-    for (int l = 0; l < N_KP; l++)
-        for (int r = 0; r < N_KP; r++) {
-            const double *p = kp + 3 * l, *o = kp + 3 * (N_KP + r);
-            const double dx = p[0] - o[0], dy = p[1] - o[1], dz = p[2] - o[2];
-            sq[N_KP * l + r] = dx * dx + dy * dy + dz * dz;
-        }
+/* The squared distance of left keypoint l and right keypoint r (flat = 24 l + r) of kp
+ * (2, 24, 3). */
+static double keypoint_sq(const double *kp, int64_t flat) {
+    const double *p = kp + 3 * (flat / N_KP), *o = kp + 3 * (N_KP + flat % N_KP);
+    const double dx = p[0] - o[0], dy = p[1] - o[1], dz = p[2] - o[2];
+    return dx * dx + dy * dy + dz * dz;
 }
 
 /* max(x, 0) and min(a, b) as numpy's maximum / minimum: NaN propagates. */
@@ -80,41 +78,66 @@ static double unit_ratio(double num, double den, int ok) {
     return c / den;
 }
 
-/* The signed distances D (144,) [m] of every left capsule i and right capsule j (row-major),
- * from their world endpoints cap_a, cap_b (2, 12, 3) and radii (2, 12): the segments' distance
- * by `geometry.capsule_pair_distances`' formula (Ericson's, as
+/* The signed distance [m] of left capsule i and right capsule j from their world endpoints
+ * cap_a, cap_b (2, 12, 3) and radii (2, 12): the segments' distance by
+ * `geometry.capsule_pair_distances`' formula (Ericson's, as
  * gms_jax.geometry.segment_segment_closest) minus both radii. */
-static void pair_distances(const double *cap_a, const double *cap_b, const double *radius,
-                           double *D) {
+static double pair_distance(const double *cap_a, const double *cap_b, const double *radius,
+                            int i, int j) {
     const double eps2 = DBL_EPSILON * DBL_EPSILON, floor = sqrt(DBL_MIN);
+    const double *a0 = cap_a + 3 * i, *a1 = cap_b + 3 * i;
+    const double *b0 = cap_a + 3 * (N_CAPS + j), *b1 = cap_b + 3 * (N_CAPS + j);
+    double d1[3], d2[3], r[3], n[3], c2r[3];
+    for (int x = 0; x < 3; x++) {
+        d1[x] = a1[x] - a0[x];
+        d2[x] = b1[x] - b0[x];
+        r[x] = a0[x] - b0[x];
+    }
+    const double aa = dot3(d1, d1), ee = dot3(d2, d2), bd = dot3(d1, d2);
+    const double c = dot3(d1, r), f = dot3(d2, r);
+    const double scale2 = aa + ee + dot3(r, r);
+    const double lim = eps2 * scale2 > floor ? eps2 * scale2 : floor;
+    const int ok1 = aa > lim, ok2 = ee > lim;
+    cross3(d1, d2, n);
+    cross3(d2, r, c2r);
+    const double nn = dot3(n, n);
+    const int skew = ok1 && ok2 && nn > (eps2 * aa * ee > floor ? eps2 * aa * ee : floor);
+    double sp = unit_ratio(dot3(c2r, n), nn, skew);
+    const double tp = unit_ratio(bd * sp + f, ee, ok2);
+    sp = unit_ratio(bd * tp - c, aa, ok1);
+    double gap = 0.0;
+    for (int x = 0; x < 3; x++) {
+        const double e = r[x] + sp * d1[x] - tp * d2[x];
+        gap += e * e;
+    }
+    return sqrt(gap) - radius[i] - radius[N_CAPS + j];
+}
+
+/* Bounds lo <= D <= hi (144,) on the pair distances (to rounding): the segments' distance
+ * lies between the distance of their midpoints minus both half lengths and the distance of
+ * their midpoints (which lie on them); each minus both radii. */
+static void pair_bounds(const double *cap_a, const double *cap_b, const double *radius,
+                        double *lo, double *hi) {
+    double mid[2 * N_CAPS][3], half[2 * N_CAPS];
+    for (int c = 0; c < 2 * N_CAPS; c++) {
+        double dd = 0.0;
+        for (int x = 0; x < 3; x++) {
+            mid[c][x] = 0.5 * (cap_a[3 * c + x] + cap_b[3 * c + x]);
+            const double e = cap_b[3 * c + x] - cap_a[3 * c + x];
+            dd += e * e;
+        }
+        half[c] = 0.5 * sqrt(dd);
+    }
     for (int i = 0; i < N_CAPS; i++)
         for (int j = 0; j < N_CAPS; j++) {
-            const double *a0 = cap_a + 3 * i, *a1 = cap_b + 3 * i;
-            const double *b0 = cap_a + 3 * (N_CAPS + j), *b1 = cap_b + 3 * (N_CAPS + j);
-            double d1[3], d2[3], r[3], n[3], c2r[3];
+            double dd = 0.0;
             for (int x = 0; x < 3; x++) {
-                d1[x] = a1[x] - a0[x];
-                d2[x] = b1[x] - b0[x];
-                r[x] = a0[x] - b0[x];
+                const double e = mid[i][x] - mid[N_CAPS + j][x];
+                dd += e * e;
             }
-            const double aa = dot3(d1, d1), ee = dot3(d2, d2), bd = dot3(d1, d2);
-            const double c = dot3(d1, r), f = dot3(d2, r);
-            const double scale2 = aa + ee + dot3(r, r);
-            const double lim = eps2 * scale2 > floor ? eps2 * scale2 : floor;
-            const int ok1 = aa > lim, ok2 = ee > lim;
-            cross3(d1, d2, n);
-            cross3(d2, r, c2r);
-            const double nn = dot3(n, n);
-            const int skew = ok1 && ok2 && nn > (eps2 * aa * ee > floor ? eps2 * aa * ee : floor);
-            double sp = unit_ratio(dot3(c2r, n), nn, skew);
-            const double tp = unit_ratio(bd * sp + f, ee, ok2);
-            sp = unit_ratio(bd * tp - c, aa, ok1);
-            double gap = 0.0;
-            for (int x = 0; x < 3; x++) {
-                const double e = r[x] + sp * d1[x] - tp * d2[x];
-                gap += e * e;
-            }
-            D[N_CAPS * i + j] = sqrt(gap) - radius[i] - radius[N_CAPS + j];
+            const double far = sqrt(dd) - radius[i] - radius[N_CAPS + j];
+            hi[N_CAPS * i + j] = far;
+            lo[N_CAPS * i + j] = far - half[i] - half[N_CAPS + j];
         }
 }
 
@@ -139,12 +162,28 @@ static int smallest_k(const double *v, int n, int k, int *out) {
  * for an infinite margin; ascending by (D, pair index). Fills D (144,); returns their count. */
 static int self_pairs(const double *cap_a, const double *cap_b, const double *radius,
                       double margin, double gate, int k, int *pairs, double *D) {
-    pair_distances(cap_a, cap_b, radius, D);
     if (isinf(margin) && margin > 0) {
-        for (int p = 0; p < N_PAIRS; p++) pairs[p] = p;
+        for (int p = 0; p < N_PAIRS; p++) {
+            D[p] = pair_distance(cap_a, cap_b, radius, p / N_CAPS, p % N_CAPS);
+            pairs[p] = p;
+        }
         return N_PAIRS;
     }
+    /* The exact distance only where the bounds leave a pair in reach: D <= hi_k (the k-th
+     * smallest upper bound) for the k-th smallest D, so a pair whose lower bound minus the
+     * margin reaches min(hi_k + margin, gate) (+ slack for the rounding of either) cannot be
+     * a candidate (+inf here). Where such a pair is among the k smallest D, the gate is the
+     * cutoff below with or without it: the same candidates as from every exact distance. */
+    double lo[N_PAIRS], hi[N_PAIRS];
     int order[N_PAIRS];
+    pair_bounds(cap_a, cap_b, radius, lo, hi);
+    smallest_k(hi, N_PAIRS, k, order);
+    double reach = hi[order[k - 1]] + PAIR_SLACK + margin;
+    if (gate < reach) reach = gate;
+    for (int p = 0; p < N_PAIRS; p++)
+        D[p] = lo[p] - PAIR_SLACK - margin >= reach + PAIR_SLACK
+                   ? INFINITY
+                   : pair_distance(cap_a, cap_b, radius, p / N_CAPS, p % N_CAPS);
     smallest_k(D, N_PAIRS, k, order);
     double cutoff = D[order[k - 1]] + margin;
     if (gate < cutoff) cutoff = gate;
@@ -514,13 +553,12 @@ static int rows_of(const double *cap_a, const double *cap_b, const double *hinge
                    const double *hinge_a, const double *moved_by, const double *radius,
                    double margin, double gate, int k,
                    const int64_t *pair_keypoints, const Net *net, double *d, double *grad) {
-    double kp[2 * N_KP * 3], sq[N_KP * N_KP]; /* keypoints (2, 24, 3): a, then b */
+    double kp[2 * N_KP * 3]; /* keypoints (2, 24, 3): a, then b */
     for (int arm = 0; arm < 2; arm++) {
         memcpy(kp + 3 * N_KP * arm, cap_a + 3 * N_CAPS * arm, 3 * N_CAPS * sizeof(double));
         memcpy(kp + 3 * (N_KP * arm + N_CAPS), cap_b + 3 * N_CAPS * arm,
                3 * N_CAPS * sizeof(double));
     }
-    keypoint_sq(kp, sq);
     int pairs[N_PAIRS + ROWS];
     double D[N_PAIRS];
     const int m = self_pairs(cap_a, cap_b, radius, margin, gate, k, pairs, D);
@@ -547,7 +585,7 @@ static int rows_of(const double *cap_a, const double *cap_b, const double *hinge
         for (int r = 0; r < ROWS; r++)
             for (int c = 0; c < 4; c++) {
                 const int64_t flat = pair_keypoints[4 * block[r] + c];
-                dist[flat] = sqrt(sq[flat] + KEYPOINT_EPS * KEYPOINT_EPS);
+                dist[flat] = sqrt(keypoint_sq(kp, flat) + KEYPOINT_EPS * KEYPOINT_EPS);
                 x[4 * r + c] = (float)dist[flat];
             }
         forward(net, block, x, ROWS, s.h0, s.h1, dact, s.out + done);
@@ -703,7 +741,40 @@ done:
     return result;
 }
 
+static PyObject *py_self_pairs(PyObject *self, PyObject *a) {
+    (void)self;
+    PyObject *o[4];
+    Arg args[4] = {0};
+    double margin, gate;
+    int k;
+    if (!PyArg_ParseTuple(a, "OOOddiO", &o[0], &o[1], &o[2], &margin, &gate, &k, &o[3]))
+        return NULL;
+    PyObject *result = NULL;
+    const double *cap_a = arg_array(o[0], &args[0], 'd', 6 * N_CAPS, 0, "cap_a");
+    const double *cap_b = cap_a ? arg_array(o[1], &args[1], 'd', 6 * N_CAPS, 0, "cap_b") : NULL;
+    const double *radius =
+        cap_b ? arg_array(o[2], &args[2], 'd', 2 * N_CAPS, 0, "cap_radius") : NULL;
+    int64_t *out = radius ? arg_array(o[3], &args[3], 'q', N_PAIRS, 1, "pairs_out") : NULL;
+    if (!out) goto done;
+    if (k < 1 || k > N_PAIRS || !(margin >= 0.0)) {
+        PyErr_SetString(PyExc_ValueError, "self_pairs: k in [1, 144] and margin >= 0");
+        goto done;
+    }
+    int pairs[N_PAIRS];
+    double D[N_PAIRS];
+    const int m = self_pairs(cap_a, cap_b, radius, margin, gate, k, pairs, D);
+    for (int i = 0; i < m; i++) out[i] = pairs[i];
+    result = PyLong_FromLong(m);
+done:
+    arrays_release(args, 4);
+    return result;
+}
+
 static PyMethodDef methods[] = {
+    {"self_pairs", py_self_pairs, METH_VARARGS,
+     "self_pairs(cap_a, cap_b, cap_radius, self_margin, self_gate, k, pairs_out) -> m: the "
+     "candidate pairs of `self_rows` (`Controller._self_pairs`) in pairs_out[:m], in the "
+     "order it evaluates them (by exact distance, then index)."},
     {"self_rows", py_self_rows, METH_VARARGS,
      "self_rows(cap_a, cap_b, S, moved_by, cap_radius, self_margin, "
      "self_gate, k, pair_keypoints, W0, pair_bias, hidden_W, hidden_b, w_out, b_out, d_out, "
