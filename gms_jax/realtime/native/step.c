@@ -362,9 +362,9 @@ static PyObject *plan_step(Plan *p, PyObject *a) {
     memcpy(p->q, q, STEP_N * sizeof(double));
     Py_ssize_t K;
     int64_t *out[2] = {p->left, p->right};
-    Py_BEGIN_ALLOW_THREADS
-    /* the filter first, the code and weights of what follows fetched meanwhile (the IK too:
-     * it does not depend on the filter) */
+    /* The filter first, the code and weights of what follows fetched meanwhile (the IK too:
+     * it does not depend on the filter). With the GIL held: releasing and taking it back cost
+     * a step after other work a few us, and the step is short. */
     const double t0 = now();
     double seg_a[3 * STEP_SEGMENTS], seg_b[3 * STEP_SEGMENTS];
     double cap_a[3 * STEP_CAPS], cap_b[3 * STEP_CAPS];
@@ -382,7 +382,6 @@ static PyObject *plan_step(Plan *p, PyObject *a) {
     memcpy(p->d, p->no_rows, (size_t)p->R * sizeof(double));
     memset(p->grad, 0, (size_t)p->R * STEP_N * sizeof(double));
     p->times[0] = t2 - t1, p->times[1] = t1 - t0, p->times[2] = now() - t2;
-    Py_END_ALLOW_THREADS
     if (p->count[0] + p->count[1] > 0) { /* the env rows next, in numpy (then `finish`) */
         p->pending = 1, p->K = K;
         result = result_of(p, STAGE_ENV, K, NULL, 0);
