@@ -26,7 +26,7 @@ filter = _load("filter")  # the point filter and the env candidates
 selfdist = _load("selfdist")  # the arm-arm rows of a pairwise self network
 envnet = _load("envnet")  # the env rows around the env network's matrix products
 problem = _load("problem")  # the step's QP: the task term's clip, g, the box, the rows
-step = _load("step")  # the whole step but the env rows in two calls (the five above's code)
+step = _load("step")  # the whole step in one call, two around the env rows (the five above's code)
 
 KERNELS = {"qp": qp, "kin": kin, "filter": filter, "selfdist": selfdist, "envnet": envnet,
            "problem": problem, "step": step}  # fmt: skip

@@ -441,15 +441,15 @@ static PyTypeObject PlanType = {
     PyVarObject_HEAD_INIT(NULL, 0).tp_name = "gms_jax.realtime.native._step.Plan",
     .tp_basicsize = sizeof(Plan),
     .tp_flags = Py_TPFLAGS_DEFAULT,
-    .tp_doc = "Plan(chain, ik, filter, self_, task, problem, qp, env_rows): the controller's "
-              "fixed arrays for head() and tail() (step.c).",
+    .tp_doc = "Plan(chain, ik, filter, self_, task, problem, qp, env_rows, buffers): the "
+              "controller's fixed arrays and the step's buffers for step() and finish() (step.c).",
     .tp_new = plan_new,
     .tp_dealloc = (destructor)plan_dealloc,
     .tp_methods = plan_methods,
 };
 
 static struct PyModuleDef step_module = {PyModuleDef_HEAD_INIT, "gms_jax.realtime.native._step",
-                                         "The control step in two calls (step.c).", -1, NULL,
+                                         "The control step in one call (step.c).", -1, NULL,
                                          NULL, NULL, NULL, NULL};
 
 PyMODINIT_FUNC PyInit__step(void) {
