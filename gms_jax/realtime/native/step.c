@@ -69,6 +69,7 @@ static int code_of(struct dl_phdr_info *info, size_t size, void *unused) {
 #define STEP_SEGMENTS 16 /* vicinity segments, both arms */
 #define STEP_ARRAYS 39   /* array arguments of Plan, but the hidden layers' */
 #define WARM_MAX_BYTES 16384 /* the largest of the plan's arrays warmed but the weights */
+#define WARM_AFTER_S 2e-3    /* the warming only after a gap this long since the last step */
 /* What `step` and `finish` did: the first entry of their result. */
 #define STAGE_DONE 0    /* the whole step: status, iterations, ... are the QP's */
 #define STAGE_ENV 1     /* up to the env rows, which the caller computes, then `finish` */
@@ -98,6 +99,7 @@ typedef struct {
      * and the step's code */
     Span warm[STEP_ARRAYS + 2 * MAX_HIDDEN + 2];
     int n_warm;
+    double last_end; /* when the last step ended [s, CLOCK_MONOTONIC] */
     const double *moved_by;
     const int64_t *pair_keypoints;
     double self_margin, self_gate;
@@ -314,7 +316,8 @@ static PyObject *plan_tail(Plan *p, Py_ssize_t K) {
                        .lo = lo, .hi = hi, .y_init = p->y, .mask = p->on};
     const Outcome sol = solve_into(&in, p->max_iter, p->tol, p->penalty, p->x, p->y);
     for (int j = 0; j < STEP_N; j++) p->q_next[j] = p->q[j] + p->x[j];
-    p->times[3] = t1 - t0, p->times[4] = now() - t1;
+    p->last_end = now();
+    p->times[3] = t1 - t0, p->times[4] = p->last_end - t1;
     return result_of(p, STAGE_DONE, K, &sol, finite);
 }
 
@@ -366,13 +369,16 @@ static PyObject *plan_step(Plan *p, PyObject *a) {
      * it does not depend on the filter). With the GIL held: releasing and taking it back cost
      * a step after other work a few us, and the step is short. */
     const double t0 = now();
+    /* warmed only after a gap (other work in between, as at 40 Hz beside other processes):
+     * step after step the memory is in the caches already, and the prefetches cost ~1 us */
+    const int n_warm = t0 - p->last_end > WARM_AFTER_S ? p->n_warm : 0;
     double seg_a[3 * STEP_SEGMENTS], seg_b[3 * STEP_SEGMENTS];
     double cap_a[3 * STEP_CAPS], cap_b[3 * STEP_CAPS];
     for (int arm = 0; arm < 2; arm++) arm_frames(&p->chain, arm, q, p->S + arm * 9 * 16);
     vicinity_of(p->S, p->tcp, seg_a, seg_b);
     capsules_world(p->S, p->cap_frame, 12, p->cap_a, p->cap_b, cap_a, cap_b);
     K = filter_core(P, n, seg_a, seg_b, STEP_SEGMENTS, cap_a, cap_b, p->cap_r, p->r_cap,
-                    p->margin, p->kept, p->d_caps, p->warm, p->n_warm);
+                    p->margin, p->kept, p->d_caps, p->warm, n_warm);
     const double t1 = now();
     ik_solve(&p->chain, q_init, p->tp, p->tr, p->tcp, p->q_min, p->q_max, p->ik_iters,
              p->ik_damping, p->ik_step_clip, p->ik_rot_weight, p->q_de);
