@@ -178,7 +178,7 @@ def _one_buffer(arrays: list) -> tuple[np.ndarray, list[np.ndarray]]:
     return buffer, views
 
 
-_STAGE_DONE, _STAGE_ENV, _STAGE_INVALID, _STAGE_GROW, _STAGE_CONVERT = range(5)  # step.c's
+_STAGE_ENV, _STAGE_INVALID, _STAGE_GROW, _STAGE_CONVERT = range(1, 5)  # step.c's (0: done)
 
 
 class _FastStep:
@@ -510,18 +510,19 @@ class Controller:
         if stamp is not None and self.max_age_s is not None:
             if not time.monotonic() - stamp <= self.max_age_s:
                 self._validate(q, points, targets, stamp)  # (raises: q first, then the age)
-        plan, q_cmd = fast.plan, self._q_cmd
-        r = plan.step(q, q if q_cmd is None else q_cmd, points, targets)
+        plan, q_init = fast.plan, q if self._q_cmd is None else self._q_cmd
+        r = plan.step(q, q_init, points, targets)
         if r[0] == _STAGE_CONVERT:  # (not C-contiguous float64 arrays, e.g. lists)
             q, points = _array(q, "q"), _array(points, "points")
             if isinstance(targets, tuple) and len(targets) == 2:
                 targets = (_array(targets[0], "targets"), _array(targets[1], "targets"))
             else:
                 targets = _array(targets, "targets")
-            r = plan.step(q, q if q_cmd is None else q_cmd, points, targets)
+            q_init = q if self._q_cmd is None else self._q_cmd
+            r = plan.step(q, q_init, points, targets)
         if r[0] == _STAGE_GROW:
             fast.reserve(max(r[1], 2 * fast.capacity))
-            r = plan.step(q, q if q_cmd is None else q_cmd, points, targets)
+            r = plan.step(q, q_init, points, targets)
         if r[0] in (_STAGE_INVALID, _STAGE_CONVERT):
             self._validate(q, points, targets, stamp)  # raises the hold naming the check
             raise _Hold(INVALID_INPUT, "invalid input")  # (the kernel's checks are its own)

@@ -46,7 +46,7 @@
 #include <link.h> /* dl_iterate_phdr (glibc; Python.h defines _GNU_SOURCE) */
 #include <time.h>
 
-/* This module's code (its executable segment): found at import (`find_code`). */
+/* This module's code (its executable segment): found at import (`code_of`). */
 static Span code;
 
 static int code_of(struct dl_phdr_info *info, size_t size, void *unused) {
@@ -115,7 +115,7 @@ typedef struct {
     double tol, penalty;
     int env_rows, R;
     /* the step's buffers, bound at construction (frames (2, 9, 4, 4), links (18,), grad
-     * (R, 14), y (R,): the QP's warm start, updated in place, times (5,), q_de, x (14,), d,
+     * (R, 14), y (R,): the QP's warm start, updated in place, q_next, q_de, x (14,), d,
      * b (R,), A (R, 14), on (R,) and the rows' values without a network row, no_rows (R,)) */
     double *S, *grad, *y, *q_next, *q_de, *x, *d, *A, *b;
     uint8_t *links, *on;
@@ -127,6 +127,7 @@ typedef struct {
     Py_ssize_t capacity;
     /* the step between `step` and `finish` (pending) */
     double q[STEP_N], tp[6], tr[18], times[5];
+    double world_a[3 * STEP_CAPS], world_b[3 * STEP_CAPS]; /* the capsules at q (world) */
     Py_ssize_t n, K, count[2];
     int pending;
 } Plan;
@@ -297,11 +298,10 @@ static PyObject *result_of(const Plan *p, int stage, Py_ssize_t K, const Outcome
 static PyObject *plan_tail(Plan *p, Py_ssize_t K) {
     const Py_ssize_t R = p->R;
     const int k_env = 2 * p->env_rows;
-    double cap_a[3 * STEP_CAPS], cap_b[3 * STEP_CAPS], hz[6 * 7], ha[6 * 7];
+    double hz[6 * 7], ha[6 * 7];
     const double t0 = now();
-    capsules_world(p->S, p->cap_frame, 12, p->cap_a, p->cap_b, cap_a, cap_b);
     hinges_of(p->S, hz, ha);
-    if (rows_of(cap_a, cap_b, hz, ha, p->moved_by, p->cap_r, p->self_margin, p->self_gate,
+    if (rows_of(p->world_a, p->world_b, hz, ha, p->moved_by, p->cap_r, p->self_margin, p->self_gate,
                 p->self_rows, p->pair_keypoints, &p->net, p->d + k_env,
                 p->grad + STEP_N * k_env) < 0)
         return NULL; /* out of memory */
@@ -366,18 +366,17 @@ static PyObject *plan_step(Plan *p, PyObject *a) {
     Py_ssize_t K;
     int64_t *out[2] = {p->left, p->right};
     /* The filter first, the code and weights of what follows fetched meanwhile (the IK too:
-     * it does not depend on the filter). With the GIL held: releasing and taking it back cost
-     * a step after other work a few us, and the step is short. */
+     * it does not depend on the filter), only after a gap (other work in between, as at 40 Hz
+     * beside other processes: step after step the memory is in the caches already, and the
+     * prefetches cost ~1 us). With the GIL held: releasing and taking it back cost a step
+     * after other work a few us, and the step is short. */
     const double t0 = now();
-    /* warmed only after a gap (other work in between, as at 40 Hz beside other processes):
-     * step after step the memory is in the caches already, and the prefetches cost ~1 us */
     const int n_warm = t0 - p->last_end > WARM_AFTER_S ? p->n_warm : 0;
     double seg_a[3 * STEP_SEGMENTS], seg_b[3 * STEP_SEGMENTS];
-    double cap_a[3 * STEP_CAPS], cap_b[3 * STEP_CAPS];
     for (int arm = 0; arm < 2; arm++) arm_frames(&p->chain, arm, q, p->S + arm * 9 * 16);
     vicinity_of(p->S, p->tcp, seg_a, seg_b);
-    capsules_world(p->S, p->cap_frame, 12, p->cap_a, p->cap_b, cap_a, cap_b);
-    K = filter_core(P, n, seg_a, seg_b, STEP_SEGMENTS, cap_a, cap_b, p->cap_r, p->r_cap,
+    capsules_world(p->S, p->cap_frame, 12, p->cap_a, p->cap_b, p->world_a, p->world_b);
+    K = filter_core(P, n, seg_a, seg_b, STEP_SEGMENTS, p->world_a, p->world_b, p->cap_r, p->r_cap,
                     p->margin, p->kept, p->d_caps, p->warm, n_warm);
     const double t1 = now();
     ik_solve(&p->chain, q_init, p->tp, p->tr, p->tcp, p->q_min, p->q_max, p->ik_iters,
