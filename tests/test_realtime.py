@@ -3,6 +3,7 @@
 import dataclasses
 import json
 import os
+import pickle
 import shutil
 import subprocess
 import sys
@@ -683,8 +684,9 @@ def test_fast_step_equals_the_stage_by_stage_step(pairwise_bundle, robot):
     """Where every stage has its C kernel (`Controller._plan`), the step runs in its kernel:
     the same numbers as the stage-by-stage step, bit for bit, over a warm-started sequence of
     states near and far from the cloud (rows free and binding), with a non-finite point, a
-    hold and an empty cloud between; the SQP mode, SLSQP and the numpy stages keep the
-    stage-by-stage step."""
+    hold and an empty cloud between; the infos keep their step's numbers after the steps after
+    (the kernel's buffers are the next step's: each info reads its own copy), and print and
+    pickle whole; the SQP mode, SLSQP and the numpy stages keep the stage-by-stage step."""
     from gms_jax.realtime import native
 
     if not all(native.available().values()):
@@ -697,6 +699,9 @@ def test_fast_step_equals_the_stage_by_stage_step(pairwise_bundle, robot):
     assert fast._plan is not None
     rng = np.random.default_rng(21)
     near = binding = 0
+    fields = ("status", "iterations", "n_points", "n_kept", "kkt_residual", "max_violation",
+              "d", "active", "rows", "q_de", "slack", "message")  # fmt: skip
+    steps = []
     for i in range(60):
         q, tp, tr, pts = _state(robot, rng)
         if i % 3 == 0:
@@ -716,13 +721,22 @@ def test_fast_step_equals_the_stage_by_stage_step(pairwise_bundle, robot):
             pts = pts[:0]  # an empty cloud
         (dq, info), (dq_ref, ref) = fast.step(q, pts, (tp, tr)), slow.step(q, pts, (tp, tr))
         np.testing.assert_array_equal(dq, dq_ref)
-        for name in ("status", "iterations", "n_kept", "kkt_residual", "max_violation", "d",
-                     "active", "q_de", "slack", "message"):  # fmt: skip
-            np.testing.assert_equal(getattr(info, name), getattr(ref, name), err_msg=name)
+        if i % 2:  # (the others' fields read only after the last step)
+            for name in fields:
+                np.testing.assert_equal(getattr(info, name), getattr(ref, name), err_msg=name)
         assert info.stages_s.keys() == ref.stages_s.keys()
-        near += info.n_kept > 0
-        binding += info.slack is not None and bool(np.any(info.slack <= 1e-7))
+        near += ref.n_kept > 0
+        binding += ref.slack is not None and bool(np.any(ref.slack <= 1e-7))
+        steps.append((dq, info, dq_ref, ref))
     assert near >= 20 and binding >= 3, (near, binding)
+    for dq, info, dq_ref, ref in steps:
+        np.testing.assert_array_equal(dq, dq_ref)
+        copy = pickle.loads(pickle.dumps(info))
+        for name in fields:
+            np.testing.assert_equal(getattr(info, name), getattr(ref, name), err_msg=name)
+            np.testing.assert_equal(getattr(copy, name), getattr(ref, name), err_msg=name)
+        assert repr(info).startswith(f"StepInfo(status={ref.status},")
+        assert f"n_kept={ref.n_kept}," in repr(info) and "stages_s={" in repr(info)
     # A cloud beyond the kernel's buffers (they grow); inputs the kernel takes only converted
     # (lists, float32, Fortran order); invalid inputs: the same holds, naming the same check
     # (the kernel checks, `_validate` names).

@@ -42,7 +42,6 @@ import functools
 import math
 import numbers
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -76,7 +75,10 @@ STATUS_NAMES = ("solved", "infeasible", "max_iter", "invalid_input", "deadline_m
 HOLDS = (INVALID_INPUT, DEADLINE_MISSED, STALE_INPUT, INTERNAL_ERROR)
 
 
-@dataclass(slots=True)
+_INFO_FIELDS = ("status", "latency_s", "iterations", "kkt_residual", "max_violation", "d",
+                "active", "rows", "n_points", "n_kept", "q_de", "stages_s", "message")  # fmt: skip
+
+
 class StepInfo:
     """Diagnostics of one step.
 
@@ -93,21 +95,48 @@ class StepInfo:
         q_de: (14,) the IK solution [rad].
         stages_s: wall time of each stage [s].
         message: why a hold was returned ('' otherwise).
+
+    The step's kernel (`Controller._step_fast`) leaves its outcome in one copy of its buffers
+    (`_FastStep.out`) and each field is read from that copy when first asked for: a step
+    makes one array and this object, not a dozen arrays and objects, each of which costs a
+    step after other work (as at 40 Hz beside other processes) trips to memory.
     """
 
-    status: int = SOLVED
-    latency_s: float = 0.0
-    iterations: int = 0
-    kkt_residual: float = np.inf
-    max_violation: float = np.inf
-    d: np.ndarray | None = None
-    active: np.ndarray | None = None
-    rows: tuple | None = None  # (A, b, dq) of the QP, for `slack`
-    n_points: int = 0
-    n_kept: int = 0
-    q_de: np.ndarray | None = None
-    stages_s: dict[str, float] = field(default_factory=dict)
-    message: str = ""
+    __slots__ = (*_INFO_FIELDS, "_fast", "_snap")
+    _fast: _FastStep  # (where the kernel's step made it: `_FastStep.info`)
+    _snap: np.ndarray
+
+    def __init__(self, status: int = SOLVED, latency_s: float = 0.0, iterations: int = 0,
+                 kkt_residual: float = np.inf, max_violation: float = np.inf,
+                 d: np.ndarray | None = None, active: np.ndarray | None = None,
+                 rows: tuple | None = None, n_points: int = 0, n_kept: int = 0,
+                 q_de: np.ndarray | None = None, stages_s: dict[str, float] | None = None,
+                 message: str = ""):  # fmt: skip
+        self.status, self.latency_s, self.iterations = status, latency_s, iterations
+        self.kkt_residual, self.max_violation = kkt_residual, max_violation
+        self.d, self.active, self.rows = d, active, rows  # rows: (A, b, dq) of the QP
+        self.n_points, self.n_kept, self.q_de = n_points, n_kept, q_de
+        self.stages_s = {} if stages_s is None else stages_s
+        self.message = message
+
+    def __getattr__(self, name: str):
+        """A field the kernel's step left in its snapshot (`_FastStep.info`), read (once) when
+        first asked for (only called for attributes not set)."""
+        if name not in _INFO_FIELDS:
+            raise AttributeError(f"'StepInfo' object has no attribute '{name}'")
+        try:
+            fast, snap = self._fast, self._snap
+        except AttributeError:
+            raise AttributeError(name) from None
+        value = fast.field(snap, name)
+        setattr(self, name, value)
+        return value
+
+    def __repr__(self) -> str:
+        return "StepInfo(" + ", ".join(f"{k}={getattr(self, k)!r}" for k in _INFO_FIELDS) + ")"
+
+    def __reduce__(self):
+        return StepInfo, tuple(getattr(self, k) for k in _INFO_FIELDS)
 
     @property
     def slack(self) -> np.ndarray | None:
@@ -126,9 +155,9 @@ class StepInfo:
 
 
 class _Hold(Exception):
-    def __init__(self, status: int, message: str):
+    def __init__(self, status: int, message: str, info: StepInfo | None = None):
         super().__init__(message)
-        self.status = status
+        self.status, self.info = status, info  # info: the step's so far, if any
 
 
 def _finite(x: np.ndarray) -> bool:
@@ -178,29 +207,52 @@ def _one_buffer(arrays: list) -> tuple[np.ndarray, list[np.ndarray]]:
     return buffer, views
 
 
-_STAGE_ENV, _STAGE_INVALID, _STAGE_GROW, _STAGE_CONVERT = range(1, 5)  # step.c's (0: done)
+# step.c's stages (0: done) and its STAT_* entries of `stats`
+_STAGE_ENV, _STAGE_INVALID, _STAGE_GROW, _STAGE_CONVERT, _STAGE_NONFINITE = range(1, 6)
+(_STAT_POINTS, _STAT_KEPT, _STAT_LEFT, _STAT_RIGHT, _STAT_STATUS, _STAT_ITERATIONS, _STAT_KKT,
+ _STAT_VIOLATION, _STAT_IK_S, _STAT_FILTER_S, _STAT_ROWS_S, _STAT_QP_S,
+ _STATS) = range(13)  # fmt: skip
+
+
+_new_info = object.__new__  # (StepInfo's fields from the kernel's step: `_FastStep.info`)
 
 
 class _FastStep:
     """The step's kernel (`plan`: a `native.step.Plan` of `Plan` on `arrays`, the controller's
     fixed arrays and parameters) and the buffers it writes in place, bound to it: the fixed
     ones (with y (R,), the QP's warm start, and no_rows (R,): step.c's `Plan`) and the
-    per-point ones for up to `capacity` points (`reserve`)."""
+    per-point ones for up to `capacity` points (`reserve`). What a step leaves for its caller
+    (x, q_next, q_de, d, b, A, on and the counts and outcome `stats`) lies in one float64
+    array `out`, copied once per step: `StepInfo` reads its fields from the copy (`field`)."""
 
     CAPACITY = 4096  # points, at first
-    __slots__ = ("A", "S", "b", "capacity", "d", "d_caps", "grad", "kept", "left", "links", "on",
-                 "plan", "q_de", "q_next", "right", "x")  # fmt: skip
+    __slots__ = ("A", "S", "at", "b", "capacity", "d", "d_caps", "grad", "kept", "left", "links",
+                 "on", "out", "plan", "q_de", "q_next", "right", "stats", "x", "x_at")  # fmt: skip
 
     def __init__(self, Plan, arrays: tuple, y: np.ndarray, no_rows: np.ndarray):
         R = y.shape[0]
+        sizes = {"x": 14, "q_next": 14, "q_de": 14, "d": R, "b": R, "A": 14 * R,
+                 "on": -(-R // 8), "stats": _STATS}  # fmt: skip
+        ends = np.cumsum(list(sizes.values())).tolist()
+        self.at = {k: slice(end - n, end) for (k, n), end in zip(sizes.items(), ends, strict=True)}
+        self.x_at = self.at["x"]
+        self.out = np.zeros(ends[-1])
+        self.x, self.q_next, self.q_de, self.d, self.b, self.stats = (
+            self.out[self.at[k]] for k in ("x", "q_next", "q_de", "d", "b", "stats")
+        )
+        self.A = self.out[self.at["A"]].reshape(R, 14)
+        self.on = self._on(self.out)
         self.S, self.links = np.empty((2, 9, 4, 4)), np.zeros(18, np.uint8)
-        self.grad, self.q_next = np.zeros((R, 14)), np.empty(14)
-        self.q_de, self.x = np.empty(14), np.empty(14)
-        self.d, self.A, self.b = np.empty(R), np.empty((R, 14)), np.empty(R)
-        self.on = np.zeros(R, bool)
+        self.grad = np.zeros((R, 14))
         self.plan = Plan(*arrays, (self.S, self.links, self.grad, y, self.q_next, self.q_de,
-                                   self.x, self.d, self.A, self.b, self.on, no_rows))  # fmt: skip
+                                   self.x, self.d, self.A, self.b, self.on, no_rows,
+                                   self.stats))  # fmt: skip
         self.reserve(self.CAPACITY)
+
+    def _on(self, out: np.ndarray) -> np.ndarray:
+        """The rows switched on (R,) bool in `out` (or a copy of it): bytes of its `on` part."""
+        start = 8 * self.at["on"].start
+        return out.view(np.uint8)[start : start + self.d.shape[0]].view(bool)
 
     def reserve(self, n: int) -> None:
         """Binds per-point buffers for clouds of up to n points."""
@@ -208,6 +260,31 @@ class _FastStep:
         self.left, self.right = np.empty(n, np.int64), np.empty(n, np.int64)
         self.plan.reserve(self.kept, self.d_caps, self.left, self.right)
         self.capacity = n
+
+    def info(self, snap: np.ndarray) -> StepInfo:
+        """The info of the step whose `out` snap is a copy of (its fields read from snap)."""
+        info = _new_info(StepInfo)
+        info._fast, info._snap = self, snap
+        return info
+
+    def field(self, snap: np.ndarray, name: str):
+        """The `StepInfo` field `name` of the step whose `out` snap is a copy of."""
+        s = snap[self.at["stats"]]
+        if name in ("d", "q_de"):
+            return snap[self.at[name]]
+        if name == "active":
+            return self._on(snap)
+        if name == "rows":
+            return snap[self.at["A"]].reshape(-1, 14), snap[self.at["b"]], snap[self.at["x"]]
+        if name == "message":
+            return ""
+        if name == "stages_s":
+            return {"ik": float(s[_STAT_IK_S]), "filter": float(s[_STAT_FILTER_S]),
+                    "distance": float(s[_STAT_ROWS_S]), "qp": float(s[_STAT_QP_S])}  # fmt: skip
+        at = {"status": _STAT_STATUS, "iterations": _STAT_ITERATIONS, "n_points": _STAT_POINTS,
+              "n_kept": _STAT_KEPT, "kkt_residual": _STAT_KKT,
+              "max_violation": _STAT_VIOLATION}[name]  # fmt: skip
+        return float(s[at]) if name in ("kkt_residual", "max_violation") else int(s[at])
 
 
 class Controller:
@@ -374,25 +451,40 @@ class Controller:
             stamp: `time.monotonic()` when the observation was taken (staleness check).
         """
         t0 = time.perf_counter()
-        info = StepInfo()
+        info = None
         try:
             if (fast := self._plan) is not None:
-                dq = self._step_fast(fast, q, points, targets, stamp, info)
+                dq, info = self._step_fast(fast, q, points, targets, stamp)
             else:
+                info = StepInfo()
                 dq = self._step(q, points, targets, stamp, info)
         except _Hold as h:
-            dq, info.status, info.message = np.zeros(14), h.status, str(h)
+            return self._hold(t0, q, info if h.info is None else h.info, h.status, str(h))
         except Exception as e:  # never raise inside the control loop
-            dq, info.status = np.zeros(14), INTERNAL_ERROR
-            info.message = f"{type(e).__name__}: {e}"
+            return self._hold(t0, q, info, INTERNAL_ERROR, f"{type(e).__name__}: {e}")
         info.latency_s = latency = time.perf_counter() - t0
-        if info.status not in HOLDS:
-            if latency <= self.deadline_s:
-                self._q_cmd = self._q_next  # q + dq (q was checked)
-                return dq, info
-            dq, info.status = np.zeros(14), DEADLINE_MISSED
-            info.message = f"step took {1e3 * latency:.2f} ms > {1e3 * self.deadline_s:.2f} ms"
-        self._y[:] = 0.0  # a hold: the warm starts from q
+        if latency <= self.deadline_s:
+            self._q_cmd = self._q_next  # q + dq (q was checked)
+            return dq, info
+        message = f"step took {1e3 * latency:.2f} ms > {1e3 * self.deadline_s:.2f} ms"
+        return self._hold(t0, q, info, DEADLINE_MISSED, message, latency)
+
+    def _hold(
+        self,
+        t0: float,
+        q,
+        info: StepInfo | None,
+        status: int,
+        message: str,
+        latency: float | None = None,
+    ) -> tuple[np.ndarray, StepInfo]:
+        """The hold command dq = 0 with its status (info: the step's so far, if any); the
+        warm starts from q."""
+        info = StepInfo() if info is None else info
+        info.status, info.message = status, message
+        info.latency_s = time.perf_counter() - t0 if latency is None else latency
+        dq = np.zeros(14)
+        self._y[:] = 0.0
         q_arr = np.asarray(q, np.float64) if np.shape(q) == (14,) else None
         if q_arr is not None and np.isfinite(q_arr).all():
             self._q_cmd = q_arr + dq
@@ -503,51 +595,54 @@ class Controller:
         )  # fmt: skip
         return _FastStep(k["step"].Plan, arrays, self._y, self._no_rows)
 
-    def _step_fast(self, fast: _FastStep, q, points, targets, stamp, info: StepInfo):
+    def _step_fast(self, fast: _FastStep, q, points, targets, stamp):
         """`_step` in the step's kernel (`_plan`): its input checks, the stages and the QP in
         one call, two where the env rows run (numpy's matrix products between them). The
-        same C code on the same arrays as the stage-by-stage step, so the same numbers."""
+        same C code on the same arrays as the stage-by-stage step, so the same numbers.
+        Returns (dq, info)."""
         if stamp is not None and self.max_age_s is not None:
             if not time.monotonic() - stamp <= self.max_age_s:
                 self._validate(q, points, targets, stamp)  # (raises: q first, then the age)
         plan, q_init = fast.plan, q if self._q_cmd is None else self._q_cmd
-        r = plan.step(q, q_init, points, targets)
-        if r[0] == _STAGE_CONVERT:  # (not C-contiguous float64 arrays, e.g. lists)
+        stage = plan.step(q, q_init, points, targets)
+        if stage:
+            stage = self._step_fast_rest(fast, stage, q, points, targets, stamp)
+        snap = fast.out.copy()  # (the buffers are the next step's)
+        info = fast.info(snap)
+        if stage == _STAGE_NONFINITE:
+            info.d = info.active = info.rows = None
+            raise _Hold(INVALID_INPUT, "non-finite distance gradient or task term", info)
+        # q + dq, the next IK's warm start: the buffer itself (the next step reads it before
+        # it writes it; a hold sets another)
+        self._q_next = fast.q_next
+        return snap[fast.x_at], info
+
+    def _step_fast_rest(self, fast: _FastStep, stage: int, q, points, targets, stamp) -> int:
+        """The kernel's step after a first call that did not finish it (`stage`): the inputs
+        converted (not C-contiguous float64 arrays, e.g. lists), the buffers grown, the failed
+        check named (a hold), and the env rows computed before the step finishes. Returns the
+        last call's stage (done, or done with a non-finite term)."""
+        plan, stats = fast.plan, fast.stats
+        if stage == _STAGE_CONVERT:
             q, points = _array(q, "q"), _array(points, "points")
             if isinstance(targets, tuple) and len(targets) == 2:
                 targets = (_array(targets[0], "targets"), _array(targets[1], "targets"))
             else:
                 targets = _array(targets, "targets")
-            q_init = q if self._q_cmd is None else self._q_cmd
-            r = plan.step(q, q_init, points, targets)
-        if r[0] == _STAGE_GROW:
-            fast.reserve(max(r[1], 2 * fast.capacity))
-            r = plan.step(q, q_init, points, targets)
-        if r[0] in (_STAGE_INVALID, _STAGE_CONVERT):
+            stage = plan.step(q, q if self._q_cmd is None else self._q_cmd, points, targets)
+        if stage == _STAGE_GROW:
+            fast.reserve(max(int(stats[_STAT_POINTS]), 2 * fast.capacity))
+            stage = plan.step(q, q if self._q_cmd is None else self._q_cmd, points, targets)
+        if stage in (_STAGE_INVALID, _STAGE_CONVERT):
             self._validate(q, points, targets, stamp)  # raises the hold naming the check
             raise _Hold(INVALID_INPUT, "invalid input")  # (the kernel's checks are its own)
-        stage, info.n_points, K, n_left, n_right = r[:5]
         if stage == _STAGE_ENV:
-            t = time.perf_counter()
+            K, n_left, n_right = (int(stats[i]) for i in (_STAT_KEPT, _STAT_LEFT, _STAT_RIGHT))
             self._env_rows(np.asarray(q), fast.S, np.asarray(points)[fast.kept[:K]],
                            [fast.left[:n_left], fast.right[:n_right]], fast.links.view(bool),
                            fast.d, fast.grad)  # fmt: skip
-            env = time.perf_counter() - t
-            r = plan.finish()
-        else:
-            env = 0.0
-        _, _, K, _, _, status, iterations, kkt, violation, finite, ik, filter_, rows, solve = r
-        info.stages_s = {"ik": ik, "filter": filter_, "distance": rows + env, "qp": solve}
-        info.n_kept, info.q_de = K, fast.q_de.copy()
-        if not finite:
-            raise _Hold(INVALID_INPUT, "non-finite distance gradient or task term")
-        info.status, info.iterations = status, iterations
-        info.kkt_residual, info.max_violation = kkt, violation
-        info.d, info.active = fast.d.copy(), fast.on.copy()
-        x = fast.x.copy()  # (the buffers are the next step's)
-        info.rows = (fast.A.copy(), fast.b.copy(), x)
-        self._q_next = fast.q_next.copy()  # q + x
-        return x
+            stage = plan.finish()
+        return stage
 
     # ---- stages ------------------------------------------------------------------------------
 

@@ -7,7 +7,6 @@ from numpy.typing import NDArray
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
 F32 = NDArray[np.float32]
-Result = tuple[int, int, int, int, int, int, int, float, float, bool, float, float, float, float]
 
 class Plan:
     """The controller's fixed arrays and parameters, and the step's buffers, held for the plan's
@@ -40,8 +39,11 @@ class Plan:
         """self_ ends with the self network's float32 weights in one buffer (fetched into the
         caches while the filter runs). buffers: the step's, written in place by every step:
         S (2, 9, 4, 4), links (18,) uint8, grad (R, 14), y (R,) (the QP's warm start, updated
-        in place), q_next, q_de, x (14,), d (R,), A (R, 14), b (R,), on (R,) bool, and no_rows
-        (R,) (read: the rows' values without a network row)."""
+        in place), q_next, q_de, x (14,), d (R,), A (R, 14), b (R,), on (R,) bool, no_rows
+        (R,) (read: the rows' values without a network row) and stats (12,) float64: the
+        cloud's points, the points kept, the env network's points per arm, the QP's status,
+        iterations, KKT residual and largest violation, and the seconds of the IK, the filter,
+        the rows (the env rows' too) and the QP (step.c's STAT_*)."""
     def reserve(self, kept: I64, d_caps: F64, left: I64, right: I64, /) -> None:
         """Binds the per-point buffers (C,), (C, 24), (C,), (C,) for clouds of up to C points."""
     def step(
@@ -51,10 +53,10 @@ class Plan:
         points: F64,
         targets: F64 | tuple[F64, F64],
         /,
-    ) -> Result:
-        """(stage, n_points, K, n_left, n_right, status, iterations, kkt_residual,
-        max_violation, finite, ik_s, filter_s, rows_s, qp_s): stage 0 the whole step (the QP's
-        status ...), 1 up to the env rows (then `finish`), 2 an input failed its check, 3 more
-        points than the buffers hold, 4 an input is no C-contiguous float64 array."""
-    def finish(self) -> Result:
+    ) -> int:
+        """The stage: 0 the whole step (its outcome in the buffers and stats), 1 up to the env
+        rows (then `finish`), 2 an input failed its check, 3 more points than the buffers hold
+        (stats[0]: how many), 4 an input is no C-contiguous float64 array, 5 the whole step
+        but the task term or a row's gradient is not finite (a hold)."""
+    def finish(self) -> int:
         """The rest of the step after stage 1, the env rows in d and grad: as `step`."""

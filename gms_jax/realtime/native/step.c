@@ -8,8 +8,7 @@
  *       written in place by every step), held for the plan's life (see `Plan`);
  *   plan.reserve(kept, d_caps, left, right)
  *       binds the per-point buffers, for clouds of up to len(kept) points;
- *   plan.step(q, q_init, points, targets) -> (stage, n_points, K, n_left, n_right, status,
- *             iterations, kkt_residual, max_violation, finite, ik_s, filter_s, rows_s, qp_s)
+ *   plan.step(q, q_init, points, targets) -> stage
  *       takes the inputs as they come where they are C-contiguous float64 arrays (else
  *       STAGE_CONVERT: nothing done), checks them (q (14,) finite, points (N, 3), targets
  *       poses (2, 4, 4) finite or a tuple (pos (2, 3), rot (2, 3, 3)) finite; else
@@ -21,10 +20,11 @@
  *       step too (STAGE_DONE): the arm-arm rows into d[2 env_rows:], grad[2 env_rows:]
  *       (selfdist.c), the task term, the QP's rows and box (problem.c), the QP (qp.c) into
  *       x, y, A, b, on, and q_next = q + x;
- *   plan.finish() -> as step
+ *   plan.finish() -> stage
  *       after STAGE_ENV, with the env rows in d[:2 env_rows], grad[:2 env_rows] (the
  *       caller's, around numpy's matrix products): the rest of the step.
- * The stages' seconds: the IK's, the filter's, the candidates' and arm-arm rows', the QP's. */
+ * The step's counts and outcome go to the buffer `stats` (STAT_*), not into Python objects:
+ * the caller copies the buffers once (their snapshot) and reads what it needs from it. */
 #pragma GCC diagnostic ignored "-Wunused-function" /* the included files' Python wrappers */
 #define GMS_NATIVE_UNITY
 #include "kin.c"
@@ -70,12 +70,20 @@ static int code_of(struct dl_phdr_info *info, size_t size, void *unused) {
 #define STEP_ARRAYS 39   /* array arguments of Plan, but the hidden layers' */
 #define WARM_MAX_BYTES 16384 /* the largest of the plan's arrays warmed but the weights */
 #define WARM_AFTER_S 2e-3    /* the warming only after a gap this long since the last step */
-/* What `step` and `finish` did: the first entry of their result. */
+/* What `step` and `finish` did: their result. */
 #define STAGE_DONE 0    /* the whole step: status, iterations, ... are the QP's */
 #define STAGE_ENV 1     /* up to the env rows, which the caller computes, then `finish` */
 #define STAGE_INVALID 2 /* an input failed a check: nothing done */
 #define STAGE_GROW 3    /* more points than the bound buffers hold: nothing done */
 #define STAGE_CONVERT 4 /* an input is no C-contiguous float64 array: nothing done */
+#define STAGE_NONFINITE 5 /* the whole step, but the task term or a row's gradient was not
+                           * finite (a hold) */
+/* The entries of `stats` (float64): the cloud's points (also where the buffers are too small),
+ * the points kept, the env network's points per arm, the QP's status, iterations, KKT residual
+ * and largest violation, and the seconds of the IK, the filter, the candidates and rows (the
+ * env rows' too: from step's return to finish) and the QP. Only STAT_POINTS after STAGE_GROW. */
+enum { STAT_POINTS, STAT_KEPT, STAT_LEFT, STAT_RIGHT, STAT_STATUS, STAT_ITERATIONS, STAT_KKT,
+       STAT_VIOLATION, STAT_IK_S, STAT_FILTER_S, STAT_ROWS_S, STAT_QP_S, STATS };
 
 typedef struct {
     PyObject_HEAD
@@ -116,8 +124,9 @@ typedef struct {
     int env_rows, R;
     /* the step's buffers, bound at construction (frames (2, 9, 4, 4), links (18,), grad
      * (R, 14), y (R,): the QP's warm start, updated in place, q_next, q_de, x (14,), d,
-     * b (R,), A (R, 14), on (R,) and the rows' values without a network row, no_rows (R,)) */
-    double *S, *grad, *y, *q_next, *q_de, *x, *d, *A, *b;
+     * b (R,), A (R, 14), on (R,), the rows' values without a network row, no_rows (R,), and
+     * stats (STATS,)) */
+    double *S, *grad, *y, *q_next, *q_de, *x, *d, *A, *b, *stats;
     uint8_t *links, *on;
     const double *no_rows;
     /* the per-point buffers, bound by `reserve` for up to `capacity` points */
@@ -126,7 +135,7 @@ typedef struct {
     double *d_caps;
     Py_ssize_t capacity;
     /* the step between `step` and `finish` (pending) */
-    double q[STEP_N], tp[6], tr[18], times[5];
+    double q[STEP_N], tp[6], tr[18], times[5], env_from;
     double world_a[3 * STEP_CAPS], world_b[3 * STEP_CAPS]; /* the capsules at q (world) */
     Py_ssize_t n, K, count[2];
     int pending;
@@ -163,12 +172,12 @@ static void plan_dealloc(Plan *p) {
 
 static PyObject *plan_new(PyTypeObject *type, PyObject *a, PyObject *kw) {
     (void)kw;
-    PyObject *c[7], *f[6], *s[8], *pr[7], *h, *u[12];
+    PyObject *c[7], *f[6], *s[8], *pr[7], *h, *u[13];
     Plan *p = (Plan *)type->tp_alloc(type, 0);
     if (!p) return NULL;
     double b_out;
     if (!PyArg_ParseTuple(a, "(OOOOOOO)(iddd)(OOOOddOOdn)(OOOOOOOdddiO)(dd)(OOOOOddOOdid)(OLdd)i"
-                          "(OOOOOOOOOOOO)",
+                          "(OOOOOOOOOOOOO)",
                           &c[0], &c[1], &c[2], &c[3], &c[4], &c[5], &c[6], &p->ik_iters,
                           &p->ik_damping, &p->ik_step_clip, &p->ik_rot_weight, &f[0], &f[1],
                           &f[2], &f[3], &p->r_cap, &p->margin, &f[4], &f[5], &p->env_gate,
@@ -178,7 +187,7 @@ static PyObject *plan_new(PyTypeObject *type, PyObject *a, PyObject *kw) {
                           &pr[4], &p->alpha, &p->beta, &pr[5], &pr[6], &p->d_floor, &p->kind,
                           &p->cbf_k, &h, &p->max_iter, &p->tol, &p->penalty, &p->env_rows, &u[0],
                           &u[1], &u[2], &u[3], &u[4], &u[5], &u[6], &u[7], &u[8], &u[9], &u[10],
-                          &u[11]))
+                          &u[11], &u[12]))
         goto fail;
     p->R = 2 * p->env_rows + p->self_rows;
     if (p->env_rows < 1 || p->self_rows < 1 || p->R > QP_MAX_M || p->candidates < 0 ||
@@ -242,7 +251,8 @@ static PyObject *plan_new(PyTypeObject *type, PyObject *a, PyObject *kw) {
         !(p->A = plan_out(p, u[8], 'd', R * STEP_N, "A")) ||
         !(p->b = plan_out(p, u[9], 'd', R, "b")) ||
         !(p->on = plan_out(p, u[10], 'B', R, "on")) ||
-        !(p->no_rows = plan_array(p, u[11], 'd', R, "no_rows")))
+        !(p->no_rows = plan_array(p, u[11], 'd', R, "no_rows")) ||
+        !(p->stats = plan_out(p, u[12], 'd', STATS, "stats")))
         goto fail;
     warm_add(p, &p->args[weights]); /* first: the most of it, read first */
     for (int i = 0; i < p->n_args; i++)
@@ -278,19 +288,20 @@ static int all_finite(const double *x, int n) {
     return sum == 0.0;
 }
 
-/* `step`'s result: (stage, n_points, K, n_left, n_right, status, iterations, kkt_residual,
- * max_violation, finite, then the stages' seconds: IK, filter, candidates + arm-arm rows,
- * QP); sol NULL: a step stopped before the QP. */
-static PyObject *result_of(const Plan *p, int stage, Py_ssize_t K, const Outcome *sol,
-                           int finite) {
-    const int ran = stage == STAGE_DONE || stage == STAGE_ENV, done = stage == STAGE_DONE;
+/* The stage (`step`'s result), its counts and outcome in `stats` (sol NULL: a step stopped
+ * before the QP). */
+static PyObject *result_of(const Plan *p, int stage, Py_ssize_t K, const Outcome *sol) {
+    const int done = stage == STAGE_DONE || stage == STAGE_NONFINITE;
+    const int ran = done || stage == STAGE_ENV;
     const double *t = p->times;
-    return Py_BuildValue("innnniLddOdddd", stage, p->n, K, ran ? p->count[0] : 0,
-                         ran ? p->count[1] : 0, sol ? sol->status : 0,
-                         sol ? (long long)sol->iterations : 0LL, sol ? sol->kkt : 0.0,
-                         sol ? sol->viol : 0.0, finite ? Py_True : Py_False,
-                         done ? t[0] : 0.0, done ? t[1] : 0.0, done ? t[2] + t[3] : 0.0,
-                         done ? t[4] : 0.0);
+    double *s = p->stats;
+    s[STAT_POINTS] = (double)p->n, s[STAT_KEPT] = (double)K;
+    s[STAT_LEFT] = ran ? (double)p->count[0] : 0.0, s[STAT_RIGHT] = ran ? (double)p->count[1] : 0.0;
+    s[STAT_STATUS] = sol ? sol->status : 0, s[STAT_ITERATIONS] = sol ? (double)sol->iterations : 0;
+    s[STAT_KKT] = sol ? sol->kkt : 0.0, s[STAT_VIOLATION] = sol ? sol->viol : 0.0;
+    s[STAT_IK_S] = done ? t[0] : 0.0, s[STAT_FILTER_S] = done ? t[1] : 0.0;
+    s[STAT_ROWS_S] = done ? t[2] + t[3] : 0.0, s[STAT_QP_S] = done ? t[4] : 0.0;
+    return PyLong_FromLong(stage); /* (a cached small int) */
 }
 
 /* The arm-arm rows, the task term, the QP's rows and box and the QP, on the step held in the
@@ -318,14 +329,17 @@ static PyObject *plan_tail(Plan *p, Py_ssize_t K) {
     for (int j = 0; j < STEP_N; j++) p->q_next[j] = p->q[j] + p->x[j];
     p->last_end = now();
     p->times[3] = t1 - t0, p->times[4] = p->last_end - t1;
-    return result_of(p, STAGE_DONE, K, &sol, finite);
+    return result_of(p, finite ? STAGE_DONE : STAGE_NONFINITE, K, &sol);
 }
 
-static PyObject *plan_step(Plan *p, PyObject *a) {
-    PyObject *o[4];
+static PyObject *plan_step(Plan *p, PyObject *const *o, Py_ssize_t n_args) {
     Arg args[5] = {0};
     PyObject *result = NULL;
-    if (!PyArg_ParseTuple(a, "OOOO", &o[0], &o[1], &o[2], &o[3])) return NULL;
+    if (n_args != 4) {
+        PyErr_SetString(PyExc_TypeError, "step: expected 4 arguments (q, q_init, points, "
+                                         "targets)");
+        return NULL;
+    }
     p->pending = 0, p->n = 0;
     /* the targets: poses (2, 4, 4), or a tuple (pos (2, 3), rot (2, 3, 3)) */
     const int pair = PyTuple_Check(o[3]) && PyTuple_GET_SIZE(o[3]) == 2;
@@ -334,7 +348,7 @@ static PyObject *plan_step(Plan *p, PyObject *a) {
     const double *x[5] = {NULL};
     for (int i = 0; i < 4 + pair; i++)
         if (!(x[i] = float64_buffer(in[i], &args[i]))) {
-            result = result_of(p, STAGE_CONVERT, 0, NULL, 0);
+            result = result_of(p, STAGE_CONVERT, 0, NULL);
             goto done;
         }
     const double *q = x[0], *q_init = x[1], *P = x[2], *T = x[3], *R_in = x[4];
@@ -354,12 +368,12 @@ static PyObject *plan_step(Plan *p, PyObject *a) {
         if (valid) memcpy(p->tp, T, 6 * sizeof(double)), memcpy(p->tr, R_in, 18 * sizeof(double));
     }
     if (!valid) {
-        result = result_of(p, STAGE_INVALID, 0, NULL, 0);
+        result = result_of(p, STAGE_INVALID, 0, NULL);
         goto done;
     }
     const Py_ssize_t n = p->n = args[2].view.shape[0];
     if (n > p->capacity) {
-        result = result_of(p, STAGE_GROW, 0, NULL, 0);
+        result = result_of(p, STAGE_GROW, 0, NULL);
         goto done;
     }
     memcpy(p->q, q, STEP_N * sizeof(double));
@@ -389,7 +403,8 @@ static PyObject *plan_step(Plan *p, PyObject *a) {
     p->times[0] = t2 - t1, p->times[1] = t1 - t0, p->times[2] = now() - t2;
     if (p->count[0] + p->count[1] > 0) { /* the env rows next, in numpy (then `finish`) */
         p->pending = 1, p->K = K;
-        result = result_of(p, STAGE_ENV, K, NULL, 0);
+        result = result_of(p, STAGE_ENV, K, NULL);
+        p->env_from = now();
     } else {
         result = plan_tail(p, K);
     }
@@ -405,6 +420,7 @@ static PyObject *plan_finish(Plan *p, PyObject *unused) {
         return NULL;
     }
     p->pending = 0;
+    p->times[2] += now() - p->env_from; /* the env rows' */
     return plan_tail(p, p->K);
 }
 
@@ -431,11 +447,10 @@ static PyObject *plan_reserve(Plan *p, PyObject *a) {
 }
 
 static PyMethodDef plan_methods[] = {
-    {"step", (PyCFunction)plan_step, METH_VARARGS,
-     "step(q, q_init, points, targets[, target_rot]) -> (stage, a, b, status, iterations, "
-     "kkt_residual, max_violation, finite) (step.c)"},
+    {"step", (PyCFunction)(void (*)(void))plan_step, METH_FASTCALL,
+     "step(q, q_init, points, targets) -> stage; counts and outcome in stats (step.c)"},
     {"finish", (PyCFunction)plan_finish, METH_NOARGS,
-     "finish() -> as step: the rest of the step whose env rows are now in d and grad"},
+     "finish() -> stage: the rest of the step whose env rows are now in d and grad"},
     {"reserve", (PyCFunction)plan_reserve, METH_VARARGS,
      "reserve(kept, d_caps, left, right): the per-point buffers, for clouds of up to "
      "len(kept) points"},
