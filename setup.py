@@ -19,7 +19,7 @@ setup(
         Extension(
             f"gms_jax.realtime.native._{name}",
             sources=[f"gms_jax/realtime/native/{name}.c"],
-            depends=["gms_jax/realtime/native/common.h"]
+            depends=["gms_jax/realtime/native/common.h", "gms_jax/realtime/native/dense.h"]
             + [f"gms_jax/realtime/native/{other}.c" for other in DEPENDS.get(name, [])],
             extra_compile_args=FLAGS,
             # without a C compiler the install still succeeds, and each stage takes its numpy

@@ -73,7 +73,38 @@ def test_silu_matches_the_float64_sigmoid():
     assert np.isnan(s4).all() and np.isnan(h4).all()
 
 
+@pytest.mark.parametrize(("rows", "n_in", "n"), [(4, 48, 256), (24, 256, 256), (72, 256, 256),
+                                                (8, 256, 12), (8, 20, 16)])  # fmt: skip
+def test_dense_matches_float64(rows, n_in, n):
+    """The kernel's layer products (AVX2 + FMA blocks of 4 rows where n is a multiple of 8)
+    against float64: within float32 rounding of the sum of |products|, forward (x @ W) and
+    backward (g @ W^T); each row's numbers the same whichever rows are beside it."""
+    rng = np.random.default_rng(rows + n_in + n)
+    x = rng.standard_normal((rows, n_in)).astype(np.float32)
+    W = rng.standard_normal((n_in, n)).astype(np.float32)
+    g = rng.standard_normal((rows, n)).astype(np.float32)
+    out, back = np.full((rows, n), np.nan, np.float32), np.full((rows, n_in), np.nan, np.float32)
+    native.envnet.dense(x, W, out)
+    native.envnet.dense_t(g, W, back)
+    x64, W64, g64 = (a.astype(np.float64) for a in (x, W, g))
+    bound = 4 * n_in * np.finfo(np.float32).eps * (np.abs(x64) @ np.abs(W64))
+    assert np.all(np.abs(out - x64 @ W64) <= bound)
+    bound = 4 * n * np.finfo(np.float32).eps * (np.abs(g64) @ np.abs(W64).T)
+    assert np.all(np.abs(back - g64 @ W64.T) <= bound)
+    shuffled = rng.permutation(rows)
+    again = np.empty_like(out)
+    native.envnet.dense(np.ascontiguousarray(x[shuffled]), W, again)
+    np.testing.assert_array_equal(again, out[shuffled])
+
+
 def test_bad_arguments_raise():
+    x, W = np.zeros((6, 8), np.float32), np.zeros((8, 16), np.float32)
+    with pytest.raises(ValueError, match="multiple of 4"):
+        native.envnet.dense(x, W, np.empty((6, 16), np.float32))
+    with pytest.raises(ValueError, match="do not chain"):
+        native.envnet.dense(x[:4], W, np.empty((4, 8), np.float32))
+    with pytest.raises(ValueError, match="do not chain"):
+        native.envnet.dense_t(np.zeros((4, 8), np.float32), W, np.empty((4, 8), np.float32))
     pre = np.zeros((3, 8), np.float32)
     with pytest.raises(ValueError, match="pre must be"):
         native.envnet.silu(pre, np.zeros(5, np.float32), np.empty_like(pre), np.empty_like(pre))

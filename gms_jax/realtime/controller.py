@@ -22,7 +22,7 @@ the capsule pairs whose exact distance `self_margin` (the network's held-out max
 in reach of a row (`_self_pairs`); the numpy filter's distances are
 float32 (about 1 um; bench_realtime.py measures the effect of each on dq).
 
-Every stage but the env network's matrix products (numpy's BLAS) runs a C kernel of
+Every stage but the env network's output layer (numpy's BLAS) runs a C kernel of
 `gms_jax.realtime.native` where it was built (`kernels="native"`, the default; each kernel is
 tested against the numpy code of its stage, which `kernels="numpy"` runs instead): the same
 numbers to rounding (float32 rounding in the networks; the filter's distances in float64).
@@ -597,7 +597,7 @@ class Controller:
 
     def _step_fast(self, fast: _FastStep, q, points, targets, stamp):
         """`_step` in the step's kernel (`_plan`): its input checks, the stages and the QP in
-        one call, two where the env rows run (numpy's matrix products between them). The
+        one call, two where the env rows run (the env network in Python between them). The
         same C code on the same arrays as the stage-by-stage step, so the same numbers.
         Returns (dq, info)."""
         if stamp is not None and self.max_age_s is not None:
@@ -877,21 +877,31 @@ class Controller:
         }  # fmt: skip
 
     def _env_rows_native(self, q, S, kept, index, links, d, grad):
-        """The env rows of `_distances` by the kernel around numpy's matrix products: fills
-        d[:2k] and grad[:2k] (the numpy code's numbers to float32 rounding)."""
+        """The env rows of `_distances` by the kernel (the hidden layers' products too; the
+        output layer's numpy's): fills d[:2k] and grad[:2k] (the numpy code's numbers to
+        float32 rounding)."""
         kernel, net = self._env_kernel
         k, W, b = self.env_rows, net["kernels"], net["biases"]
         fij = self.chain.frame_in_joint
         world = kept[np.concatenate(index)]
-        pre = np.empty((world.shape[0], W[0].shape[1]), np.float32)
-        kernel.inputs(q, net["q_lo"], net["q_hi"], S, fij, world, len(index[0]), W[0], b[0], pre)
+        P = world.shape[0]
+        # (P rounded up to the kernel's blocks of 4 rows: zero inputs, outputs not read)
+        pre = np.zeros((-(-P // 4) * 4, W[0].shape[1]), np.float32)
+        kernel.inputs(q, net["q_lo"], net["q_hi"], S, fij, world, len(index[0]), W[0], b[0],
+                      pre[:P])  # fmt: skip
         pres, sigmoids = [], []
         for i in range(1, len(W)):  # the hidden layers' activations, then the next products
             s, h = np.empty_like(pre), np.empty_like(pre)
             kernel.silu(pre, b[i - 1] if i > 1 else net["zero_bias"], s, h)
             pres.append(pre)
             sigmoids.append(s)
-            pre = h @ W[i]
+            if i == len(W) - 1:  # the output layer (12 heads: numpy's BLAS takes it faster)
+                pre = h[:P] @ W[i]
+            elif W[i].shape[1] % 8 == 0:  # (the kernel's AVX2 width)
+                pre = np.empty((h.shape[0], W[i].shape[1]), np.float32)
+                kernel.dense(h, W[i], pre)
+            else:
+                pre = h @ W[i]
         pre += b[-1]
         rows, heads = np.empty(2 * k, np.int64), np.empty(2 * k, np.int64)
         kernel.select(pre, net["first"], net["second"], len(index[0]), links.view(np.uint8), k,
@@ -902,7 +912,12 @@ class Controller:
         g = np.ascontiguousarray(W[-1][:, heads[slot][padded]].T)
         for i in range(len(pres) - 1, -1, -1):
             kernel.silu_grad(g, pres[i], sigmoids[i], rows_p, g)
-            g = np.ascontiguousarray((W[i] @ g.T).T)
+            if W[i].shape[1] % 8 == 0:  # (rows_p: a multiple of 8)
+                g_in = np.empty((g.shape[0], W[i].shape[0]), np.float32)
+                kernel.dense_t(g, W[i], g_in)
+                g = g_in
+            else:
+                g = np.ascontiguousarray((W[i] @ g.T).T)
         kernel.grad(q, net["q_lo"], net["q_hi"], S, fij, world[rows_p[: slot.size]], slot, k, g,
                     grad)  # fmt: skip
 

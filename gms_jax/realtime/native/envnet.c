@@ -1,12 +1,17 @@
-/* The env rows' glue around the env network's matrix products (which stay numpy's BLAS): the
- * C kernel of the kinematic env network's inputs, activations, row selection and chain rule
- * in `Controller._distances` (gms_jax/realtime/mlp.py, features.py).
+/* The env rows' kernel: the kinematic env network's inputs, layers, activations, row selection
+ * and chain rule in `Controller._distances` (gms_jax/realtime/mlp.py, features.py).
  *
  *   inputs(q, q_lo, q_hi, S, frame_in_joint, world, n_left, W0, b0, pre_out)
  *       the first layer's pre-activation (P, H) float32 of a `kinematic` env network: the
  *       joint features [x, sin q, cos q] of the point's arm (x = 2 (q - lo) / (hi - lo) - 1)
  *       and the point in the arm's 9 link frames, R_i^T (p - o_i), times W0 (48, H), plus b0;
  *       the first n_left world points (P, 3) belong to the left arm.
+ *   dense(x, W, out)
+ *       out (P, n) = x (P, n_in) @ W (n_in, n), float32, P a multiple of 4 (dense.h: AVX2 +
+ *       FMA where the CPU has them; ~1.3-1.5x numpy's OpenBLAS on the env network's 24-72
+ *       rows by 256, which packs W every call).
+ *   dense_t(g, W, out)
+ *       out (m, n_in) = g (m, n) @ W^T for W (n_in, n), m a multiple of 4: the backward pass.
  *   silu(pre, bias, s_out, h_out)
  *       pre += bias (in place, per row), then s = sigmoid(pre), h = pre s (float32, (P, H)):
  *       a hidden layer's bias and activation.
@@ -32,6 +37,7 @@
 #include <stdint.h>
 
 #include "common.h"
+#include "dense.h"
 
 #define N_ARM 7
 #define N_FRAMES 9
@@ -149,6 +155,64 @@ static void silu_row(float *x, const float *bias, float *s, float *h, Py_ssize_t
         s[i] = 1.0f / (1.0f + e);
         h[i] = x[i] * s[i];
     }
+}
+
+/* The shapes of a layer: W (n_in, n), x (rows, n_in) and out (rows, n), or for its backward
+ * pass (back) g (rows, n) and out (rows, n_in); -1 with ValueError set where they do not
+ * chain or rows is no multiple of ROWS. */
+static int layer_shape(const Arg *x, const Arg *W, const Arg *out, int back, Py_ssize_t *rows,
+                       Py_ssize_t *n_in, Py_ssize_t *n) {
+    if (x->view.ndim != 2 || W->view.ndim != 2 || out->view.ndim != 2) {
+        PyErr_SetString(PyExc_ValueError, "dense: 2-d arrays expected");
+        return -1;
+    }
+    *rows = x->view.shape[0];
+    *n_in = W->view.shape[0], *n = W->view.shape[1];
+    const Py_ssize_t x_cols = back ? *n : *n_in, out_cols = back ? *n_in : *n;
+    if (x->view.shape[1] != x_cols || out->view.shape[0] != *rows ||
+        out->view.shape[1] != out_cols) {
+        PyErr_SetString(PyExc_ValueError, "dense: the shapes do not chain");
+        return -1;
+    }
+    if (*rows % ROWS) {
+        PyErr_Format(PyExc_ValueError, "dense: %zd rows, not a multiple of %d", *rows, ROWS);
+        return -1;
+    }
+    return 0;
+}
+
+/* dense(x, W, out) and dense_t(g, W, out) (back). */
+static PyObject *layer(PyObject *a, int back) {
+    PyObject *o[3];
+    Arg args[3] = {0};
+    PyObject *result = NULL;
+    if (!PyArg_ParseTuple(a, "OOO", &o[0], &o[1], &o[2])) return NULL;
+    const float *x = arg_array(o[0], &args[0], 'f', -1, 0, back ? "g" : "x");
+    const float *W = x ? arg_array(o[1], &args[1], 'f', -1, 0, "W") : NULL;
+    float *out = W ? arg_array(o[2], &args[2], 'f', -1, 1, "out") : NULL;
+    Py_ssize_t rows, n_in, n;
+    if (!out || layer_shape(&args[0], &args[1], &args[2], back, &rows, &n_in, &n) < 0) goto done;
+    const int avx2 = avx2_for((size_t)n);
+    if (back) {
+        dense_back_rows(x, (size_t)rows, (size_t)n, W, (size_t)n_in, out, avx2);
+    } else {
+        memset(out, 0, (size_t)(rows * n) * sizeof(float));
+        dense_rows(x, (size_t)rows, (size_t)n_in, W, (size_t)n, out, avx2);
+    }
+    result = Py_NewRef(Py_None);
+done:
+    arrays_release(args, 3);
+    return result;
+}
+
+static PyObject *py_dense(PyObject *self, PyObject *a) {
+    (void)self;
+    return layer(a, 0);
+}
+
+static PyObject *py_dense_t(PyObject *self, PyObject *a) {
+    (void)self;
+    return layer(a, 1);
 }
 
 static PyObject *py_silu(PyObject *self, PyObject *a) {
@@ -350,6 +414,8 @@ done:
 static PyMethodDef methods[] = {
     {"inputs", py_inputs, METH_VARARGS,
      "inputs(q, q_lo, q_hi, S, frame_in_joint, world, n_left, W0, b0, pre_out)"},
+    {"dense", py_dense, METH_VARARGS, "dense(x, W, out): out = x @ W (float32)"},
+    {"dense_t", py_dense_t, METH_VARARGS, "dense_t(g, W, out): out = g @ W.T (float32)"},
     {"silu", py_silu, METH_VARARGS, "silu(pre, bias, s_out, h_out)"},
     {"silu_grad", py_silu_grad, METH_VARARGS, "silu_grad(g, pre, s, rows, out)"},
     {"select", py_select, METH_VARARGS,
@@ -364,4 +430,9 @@ static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "gms_jax.realtime.nat
                                     "The env rows around the env network's products (envnet.c).",
                                     -1, methods, NULL, NULL, NULL, NULL};
 
-PyMODINIT_FUNC PyInit__envnet(void) { return PyModule_Create(&module); }
+PyMODINIT_FUNC PyInit__envnet(void) {
+#ifdef HAVE_AVX2
+    __builtin_cpu_init(); /* for __builtin_cpu_supports (idempotent) */
+#endif
+    return PyModule_Create(&module);
+}

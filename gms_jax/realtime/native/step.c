@@ -22,7 +22,7 @@
  *       x, y, A, b, on, and q_next = q + x;
  *   plan.finish() -> stage
  *       after STAGE_ENV, with the env rows in d[:2 env_rows], grad[:2 env_rows] (the
- *       caller's, around numpy's matrix products): the rest of the step.
+ *       caller's: the env network, between the calls): the rest of the step.
  * The step's counts and outcome go to the buffer `stats` (STAT_*), not into Python objects:
  * the caller copies the buffers once (their snapshot) and reads what it needs from it. */
 #pragma GCC diagnostic ignored "-Wunused-function" /* the included files' Python wrappers */

@@ -1,0 +1,162 @@
+/* The float32 layers' matrix products of the networks' kernels (selfdist.c, envnet.c):
+ * portable loops and AVX2 + FMA ones, compiled for that target only (`avx2_for` says whether
+ * they may run: the CPU and OS have AVX2 and FMA).
+ *
+ *   dense_c / dense_avx2:           out (rows, n) += x (rows, n_in) @ W (n_in, n)
+ *   dense_back_c / dense_back_avx2: out (rows, n_in) = g (rows, n) @ W^T for W (n_in, n)
+ * The AVX2 loops take rows a multiple of ROWS and n a multiple of 8, and contract the products
+ * and sums to FMAs (the portable loops do not: -ffp-contract=off under -std=c11); each row's
+ * sums run in one order, whichever rows are beside it. */
+#ifndef GMS_DENSE_H
+#define GMS_DENSE_H
+
+#include <stddef.h>
+
+#define ROWS 4  /* rows per block of the AVX2 loops */
+#define LANES 8 /* partial sums of a portable dot product */
+
+/* out (rows, n) += x (rows, n_in) @ W (n_in, n) (out holds the bias). */
+static void dense_c(const float *x, size_t rows, size_t n_in, const float *W, size_t n,
+                    float *out) {
+    for (size_t p = 0; p < rows; p++)
+        for (size_t i = 0; i < n_in; i++) {
+            const float xi = x[p * n_in + i], *w = W + i * n;
+            float *o = out + p * n;
+            for (size_t j = 0; j < n; j++) o[j] += xi * w[j];
+        }
+}
+
+/* out (rows, n_in) = g (rows, n) @ W^T for W (n_in, n): the backward pass of `dense_c`, each
+ * entry the dot product of a row of W with a row of g, in LANES partial sums. */
+static void dense_back_c(const float *g, size_t rows, size_t n, const float *W, size_t n_in,
+                         float *out) {
+    for (size_t p = 0; p < rows; p++)
+        for (size_t a = 0; a < n_in; a++) {
+            const float *w = W + a * n, *gp = g + p * n;
+            float part[LANES] = {0.0f};
+            size_t j = 0;
+            for (; j + LANES <= n; j += LANES)
+                for (int l = 0; l < LANES; l++) part[l] += w[j + l] * gp[j + l];
+            for (; j < n; j++) part[0] += w[j] * gp[j];
+            float sum = 0.0f;
+            for (int l = 0; l < LANES; l++) sum += part[l];
+            out[p * n_in + a] = sum;
+        }
+}
+
+#if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))
+#include <immintrin.h>
+#define HAVE_AVX2 1
+#define AVX2 __attribute__((target("avx2,fma")))
+
+/* `dense_c` on a ROWS x 8 nv block (nv = 1 or 2 registers of columns): the sums stay in
+ * registers over the n_in inputs (8 independent FMA chains for nv = 2), each weight row
+ * loaded once for the ROWS rows. */
+AVX2 static inline __attribute__((always_inline)) void dense_block_avx2(
+    const float *x, size_t n_in, const float *W, size_t n, float *out, int nv) {
+    __m256 acc[ROWS][2];
+    for (int r = 0; r < ROWS; r++)
+        for (int v = 0; v < nv; v++) acc[r][v] = _mm256_loadu_ps(out + r * n + 8 * v);
+    for (size_t i = 0; i < n_in; i++) {
+        __m256 w[2];
+        for (int v = 0; v < nv; v++) w[v] = _mm256_loadu_ps(W + i * n + 8 * v);
+        for (int r = 0; r < ROWS; r++) {
+            const __m256 xr = _mm256_broadcast_ss(x + r * n_in + i);
+            for (int v = 0; v < nv; v++) acc[r][v] = _mm256_fmadd_ps(xr, w[v], acc[r][v]);
+        }
+    }
+    for (int r = 0; r < ROWS; r++)
+        for (int v = 0; v < nv; v++) _mm256_storeu_ps(out + r * n + 8 * v, acc[r][v]);
+}
+
+/* `dense_c` for rows a multiple of ROWS and n of 8. */
+AVX2 static void dense_avx2(const float *x, size_t rows, size_t n_in, const float *W, size_t n,
+                            float *out) {
+    for (size_t p = 0; p < rows; p += ROWS) {
+        const float *xp = x + p * n_in;
+        float *op = out + p * n;
+        size_t j = 0;
+        for (; j + 16 <= n; j += 16) dense_block_avx2(xp, n_in, W + j, n, op + j, 2);
+        if (j < n) dense_block_avx2(xp, n_in, W + j, n, op + j, 1);
+    }
+}
+
+/* The sum of v's 8 lanes. */
+AVX2 static inline float hsum_avx2(__m256 v) {
+    __m128 s = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
+    s = _mm_add_ps(s, _mm_movehl_ps(s, s));
+    return _mm_cvtss_f32(_mm_add_ss(s, _mm_movehdup_ps(s)));
+}
+
+/* `dense_back_c` for rows a multiple of ROWS and n of 8: ROWS rows at a time, each weight row
+ * loaded once for them, two registers of partial sums per row (16 columns a step) to hide the
+ * FMA latency. */
+AVX2 static void dense_back_avx2(const float *g, size_t rows, size_t n, const float *W,
+                                 size_t n_in, float *out) {
+    for (size_t p = 0; p < rows; p += ROWS)
+        for (size_t a = 0; a < n_in; a++) {
+            const float *w = W + a * n, *gp = g + p * n;
+            __m256 part[ROWS][2];
+            for (int r = 0; r < ROWS; r++) part[r][0] = part[r][1] = _mm256_setzero_ps();
+            size_t j = 0;
+            for (; j + 16 <= n; j += 16) {
+                const __m256 w0 = _mm256_loadu_ps(w + j), w1 = _mm256_loadu_ps(w + j + 8);
+                for (int r = 0; r < ROWS; r++) {
+                    part[r][0] = _mm256_fmadd_ps(w0, _mm256_loadu_ps(gp + r * n + j), part[r][0]);
+                    part[r][1] =
+                        _mm256_fmadd_ps(w1, _mm256_loadu_ps(gp + r * n + j + 8), part[r][1]);
+                }
+            }
+            if (j < n) {
+                const __m256 w0 = _mm256_loadu_ps(w + j);
+                for (int r = 0; r < ROWS; r++)
+                    part[r][0] = _mm256_fmadd_ps(w0, _mm256_loadu_ps(gp + r * n + j), part[r][0]);
+            }
+            for (int r = 0; r < ROWS; r++)
+                out[(p + r) * n_in + a] = hsum_avx2(_mm256_add_ps(part[r][0], part[r][1]));
+        }
+}
+#endif
+
+/* Whether the AVX2 loops run for width H: the CPU (and OS) have AVX2 and FMA, and H is a
+ * multiple of their 8 lanes. */
+static int avx2_for(size_t H) {
+#ifdef HAVE_AVX2
+    return H % 8 == 0 && __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma");
+#else
+    (void)H;
+    return 0;
+#endif
+}
+
+/* out (rows, n) += x @ W by the AVX2 loop where avx2 (rows a multiple of ROWS, n of 8), else
+ * the portable one. */
+static void dense_rows(const float *x, size_t rows, size_t n_in, const float *W, size_t n,
+                       float *out, int avx2) {
+#ifdef HAVE_AVX2
+    if (avx2) {
+        dense_avx2(x, rows, n_in, W, n, out);
+        return;
+    }
+#else
+    (void)avx2;
+#endif
+    dense_c(x, rows, n_in, W, n, out);
+}
+
+/* out (rows, n_in) = g @ W^T by the AVX2 loop where avx2 (rows a multiple of ROWS, n of 8),
+ * else the portable one. */
+static void dense_back_rows(const float *g, size_t rows, size_t n, const float *W, size_t n_in,
+                            float *out, int avx2) {
+#ifdef HAVE_AVX2
+    if (avx2) {
+        dense_back_avx2(g, rows, n, W, n_in, out);
+        return;
+    }
+#else
+    (void)avx2;
+#endif
+    dense_back_c(g, rows, n, W, n_in, out);
+}
+
+#endif
