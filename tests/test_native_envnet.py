@@ -78,7 +78,8 @@ def test_silu_matches_the_float64_sigmoid():
 def test_dense_matches_float64(rows, n_in, n):
     """The kernel's layer products (AVX2 + FMA blocks of 4 rows where n is a multiple of 8)
     against float64: within float32 rounding of the sum of |products|, forward (x @ W) and
-    backward (g @ W^T); each row's numbers the same whichever rows are beside it."""
+    backward (g @ W^T); each row's numbers the same whichever rows are beside it (and with
+    the next layer's weights fetched meanwhile)."""
     rng = np.random.default_rng(rows + n_in + n)
     x = rng.standard_normal((rows, n_in)).astype(np.float32)
     W = rng.standard_normal((n_in, n)).astype(np.float32)
@@ -93,7 +94,7 @@ def test_dense_matches_float64(rows, n_in, n):
     assert np.all(np.abs(back - g64 @ W64.T) <= bound)
     shuffled = rng.permutation(rows)
     again = np.empty_like(out)
-    native.envnet.dense(np.ascontiguousarray(x[shuffled]), W, again)
+    native.envnet.dense(np.ascontiguousarray(x[shuffled]), W, again, W)  # (W fetched meanwhile)
     np.testing.assert_array_equal(again, out[shuffled])
 
 

@@ -887,8 +887,9 @@ class Controller:
         P = world.shape[0]
         # (P rounded up to the kernel's blocks of 4 rows: zero inputs, outputs not read)
         pre = np.zeros((-(-P // 4) * 4, W[0].shape[1]), np.float32)
-        kernel.inputs(q, net["q_lo"], net["q_hi"], S, fij, world, len(index[0]), W[0], b[0],
-                      pre[:P])  # fmt: skip
+        kernel.inputs(
+            q, net["q_lo"], net["q_hi"], S, fij, world, len(index[0]), W[0], b[0], pre[:P], W[1]
+        )  # fmt: skip (W[1] fetched meanwhile)
         pres, sigmoids = [], []
         for i in range(1, len(W)):  # the hidden layers' activations, then the next products
             s, h = np.empty_like(pre), np.empty_like(pre)
@@ -899,7 +900,7 @@ class Controller:
                 pre = h[:P] @ W[i]
             elif W[i].shape[1] % 8 == 0:  # (the kernel's AVX2 width)
                 pre = np.empty((h.shape[0], W[i].shape[1]), np.float32)
-                kernel.dense(h, W[i], pre)
+                kernel.dense(h, W[i], pre, W[i + 1])  # (W[i + 1] fetched meanwhile)
             else:
                 pre = h @ W[i]
         pre += b[-1]

@@ -70,14 +70,26 @@ AVX2 static inline __attribute__((always_inline)) void dense_block_avx2(
 }
 
 /* `dense_c` for rows a multiple of ROWS and n of 8. */
+/* `dense_c` for rows a multiple of ROWS and n of 8, asking the caches meanwhile for the
+ * `next_bytes` at `next` (the next layer's weights; none for 0), evenly over its blocks:
+ * fetched while this layer computes, not when the next one first reads them. */
 AVX2 static void dense_avx2(const float *x, size_t rows, size_t n_in, const float *W, size_t n,
-                            float *out) {
+                            float *out, const char *next, size_t next_bytes) {
+    const size_t blocks = rows / ROWS * ((n + 15) / 16);
+    const size_t lines = next ? (next_bytes + 63) / 64 : 0;
+    const size_t per = blocks ? (lines + blocks - 1) / blocks : 0;
+    const char *line = next, *end = next ? next + 64 * lines : next;
     for (size_t p = 0; p < rows; p += ROWS) {
         const float *xp = x + p * n_in;
         float *op = out + p * n;
-        size_t j = 0;
-        for (; j + 16 <= n; j += 16) dense_block_avx2(xp, n_in, W + j, n, op + j, 2);
-        if (j < n) dense_block_avx2(xp, n_in, W + j, n, op + j, 1);
+        for (size_t j = 0; j < n; j += 16) {
+            if (j + 16 <= n) /* (nv a constant in each call: the sums stay in registers) */
+                dense_block_avx2(xp, n_in, W + j, n, op + j, 2);
+            else
+                dense_block_avx2(xp, n_in, W + j, n, op + j, 1);
+            for (size_t k = 0; k < per && line < end; k++, line += 64)
+                __builtin_prefetch(line, 0, 2);
+        }
     }
 }
 
@@ -130,16 +142,16 @@ static int avx2_for(size_t H) {
 }
 
 /* out (rows, n) += x @ W by the AVX2 loop where avx2 (rows a multiple of ROWS, n of 8), else
- * the portable one. */
+ * the portable one; the next_bytes at next (NULL: none) fetched into the caches meanwhile. */
 static void dense_rows(const float *x, size_t rows, size_t n_in, const float *W, size_t n,
-                       float *out, int avx2) {
+                       float *out, int avx2, const void *next, size_t next_bytes) {
 #ifdef HAVE_AVX2
     if (avx2) {
-        dense_avx2(x, rows, n_in, W, n, out);
+        dense_avx2(x, rows, n_in, W, n, out, next, next ? next_bytes : 0);
         return;
     }
 #else
-    (void)avx2;
+    (void)avx2, (void)next, (void)next_bytes;
 #endif
     dense_c(x, rows, n_in, W, n, out);
 }

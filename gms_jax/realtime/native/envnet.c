@@ -1,15 +1,16 @@
 /* The env rows' kernel: the kinematic env network's inputs, layers, activations, row selection
  * and chain rule in `Controller._distances` (gms_jax/realtime/mlp.py, features.py).
  *
- *   inputs(q, q_lo, q_hi, S, frame_in_joint, world, n_left, W0, b0, pre_out)
+ *   inputs(q, q_lo, q_hi, S, frame_in_joint, world, n_left, W0, b0, pre_out[, next])
  *       the first layer's pre-activation (P, H) float32 of a `kinematic` env network: the
  *       joint features [x, sin q, cos q] of the point's arm (x = 2 (q - lo) / (hi - lo) - 1)
  *       and the point in the arm's 9 link frames, R_i^T (p - o_i), times W0 (48, H), plus b0;
  *       the first n_left world points (P, 3) belong to the left arm.
- *   dense(x, W, out)
+ *   dense(x, W, out[, next])
  *       out (P, n) = x (P, n_in) @ W (n_in, n), float32, P a multiple of 4 (dense.h: AVX2 +
- *       FMA where the CPU has them; ~1.3-1.5x numpy's OpenBLAS on the env network's 24-72
- *       rows by 256, which packs W every call).
+ *       FMA where the CPU has them; 1.2-1.9x numpy's OpenBLAS on the env network's 8-24 rows
+ *       by 256, which packs W every call); the array `next` (the next layer's weights) is
+ *       fetched into the caches meanwhile.
  *   dense_t(g, W, out)
  *       out (m, n_in) = g (m, n) @ W^T for W (n_in, n), m a multiple of 4: the backward pass.
  *   silu(pre, bias, s_out, h_out)
@@ -86,12 +87,12 @@ static void axpy(float *y, float a, const float *x, Py_ssize_t n) {
 
 static PyObject *py_inputs(PyObject *self, PyObject *a) {
     (void)self;
-    PyObject *o[9];
-    Arg args[9] = {0};
+    PyObject *o[10] = {NULL};
+    Arg args[10] = {0};
     PyObject *result = NULL;
     Py_ssize_t n_left;
-    if (!PyArg_ParseTuple(a, "OOOOOOnOOO", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5], &n_left,
-                          &o[6], &o[7], &o[8]))
+    if (!PyArg_ParseTuple(a, "OOOOOOnOOO|O", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5], &n_left,
+                          &o[6], &o[7], &o[8], &o[9]))
         return NULL;
     const double *q = arg_array(o[0], &args[0], 'd', 2 * N_ARM, 0, "q");
     const double *lo = q ? arg_array(o[1], &args[1], 'd', N_ARM, 0, "q_lo") : NULL;
@@ -106,6 +107,12 @@ static PyObject *py_inputs(PyObject *self, PyObject *a) {
     const float *W0 = arg_array(o[6], &args[6], 'f', (N_Q + N_X) * H, 0, "W0");
     float *pre = W0 ? arg_array(o[8], &args[8], 'f', P * H, 1, "pre_out") : NULL;
     if (!pre) goto done;
+    const char *next = o[9] ? arg_array(o[9], &args[9], 'f', -1, 0, "next") : NULL;
+    if (o[9] && !next) goto done;
+    /* the next layer's weights fetched into the caches meanwhile, evenly over the points */
+    const size_t lines = next ? ((size_t)args[9].view.len + 63) / 64 : 0;
+    const size_t per = P ? (lines + (size_t)P - 1) / (size_t)P : 0;
+    const char *line = next, *end = next ? next + 64 * lines : next;
     if (3 * P != arg_count(&args[5]) || n_left < 0 || n_left > P || H > MAX_HIDDEN) {
         PyErr_SetString(PyExc_ValueError, "world must be (P, 3) with 0 <= n_left <= P");
         goto done;
@@ -123,6 +130,7 @@ static PyObject *py_inputs(PyObject *self, PyObject *a) {
         const int arm = p >= n_left;
         const double *x = world + 3 * p;
         float *row = pre + p * H;
+        for (size_t k = 0; k < per && line < end; k++, line += 64) __builtin_prefetch(line, 0, 2);
         memcpy(row, joint[arm], H * sizeof(float));
         for (int i = 0; i < N_FRAMES; i++) { /* R_i^T (p - o_i) */
             const double v[3] = {x[0] - org[arm][i][0], x[1] - org[arm][i][1],
@@ -136,7 +144,7 @@ static PyObject *py_inputs(PyObject *self, PyObject *a) {
     }
     result = Py_NewRef(Py_None);
 done:
-    arrays_release(args, 9);
+    arrays_release(args, 10);
     return result;
 }
 
@@ -181,27 +189,30 @@ static int layer_shape(const Arg *x, const Arg *W, const Arg *out, int back, Py_
     return 0;
 }
 
-/* dense(x, W, out) and dense_t(g, W, out) (back). */
+/* dense(x, W, out[, next]) and dense_t(g, W, out) (back). */
 static PyObject *layer(PyObject *a, int back) {
-    PyObject *o[3];
-    Arg args[3] = {0};
+    PyObject *o[4] = {NULL, NULL, NULL, NULL};
+    Arg args[4] = {0};
     PyObject *result = NULL;
-    if (!PyArg_ParseTuple(a, "OOO", &o[0], &o[1], &o[2])) return NULL;
+    if (!PyArg_ParseTuple(a, back ? "OOO" : "OOO|O", &o[0], &o[1], &o[2], &o[3])) return NULL;
     const float *x = arg_array(o[0], &args[0], 'f', -1, 0, back ? "g" : "x");
     const float *W = x ? arg_array(o[1], &args[1], 'f', -1, 0, "W") : NULL;
     float *out = W ? arg_array(o[2], &args[2], 'f', -1, 1, "out") : NULL;
     Py_ssize_t rows, n_in, n;
     if (!out || layer_shape(&args[0], &args[1], &args[2], back, &rows, &n_in, &n) < 0) goto done;
+    const float *next = o[3] ? arg_array(o[3], &args[3], 'f', -1, 0, "next") : NULL;
+    if (o[3] && !next) goto done;
     const int avx2 = avx2_for((size_t)n);
     if (back) {
         dense_back_rows(x, (size_t)rows, (size_t)n, W, (size_t)n_in, out, avx2);
     } else {
         memset(out, 0, (size_t)(rows * n) * sizeof(float));
-        dense_rows(x, (size_t)rows, (size_t)n_in, W, (size_t)n, out, avx2);
+        dense_rows(x, (size_t)rows, (size_t)n_in, W, (size_t)n, out, avx2, next,
+                   next ? (size_t)args[3].view.len : 0);
     }
     result = Py_NewRef(Py_None);
 done:
-    arrays_release(args, 3);
+    arrays_release(args, 4);
     return result;
 }
 
@@ -414,7 +425,8 @@ done:
 static PyMethodDef methods[] = {
     {"inputs", py_inputs, METH_VARARGS,
      "inputs(q, q_lo, q_hi, S, frame_in_joint, world, n_left, W0, b0, pre_out)"},
-    {"dense", py_dense, METH_VARARGS, "dense(x, W, out): out = x @ W (float32)"},
+    {"dense", py_dense, METH_VARARGS,
+     "dense(x, W, out[, next]): out = x @ W (float32), next fetched into the caches"},
     {"dense_t", py_dense_t, METH_VARARGS, "dense_t(g, W, out): out = g @ W.T (float32)"},
     {"silu", py_silu, METH_VARARGS, "silu(pre, bias, s_out, h_out)"},
     {"silu_grad", py_silu_grad, METH_VARARGS, "silu_grad(g, pre, s, rows, out)"},

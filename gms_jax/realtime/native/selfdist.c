@@ -288,7 +288,7 @@ typedef struct {
 /* The layers' loops, AVX2 or portable (`Net.avx2`); rows a multiple of ROWS. */
 static void dense(const Net *net, const float *x, size_t rows, size_t n_in, const float *W,
                   size_t n, float *out) {
-    dense_rows(x, rows, n_in, W, n, out, net->avx2);
+    dense_rows(x, rows, n_in, W, n, out, net->avx2, NULL, 0);
 }
 
 static void dense_back(const Net *net, const float *g, size_t rows, size_t n, const float *W,
