@@ -73,10 +73,13 @@ def test_silu_matches_the_float64_sigmoid():
     assert np.isnan(s4).all() and np.isnan(h4).all()
 
 
-@pytest.mark.parametrize(("rows", "n_in", "n"), [(4, 48, 256), (24, 256, 256), (72, 256, 256),
-                                                (8, 256, 12), (8, 20, 16)])  # fmt: skip
+SHAPES = [(4, 48, 256), (24, 256, 256), (72, 256, 256), (8, 256, 12), (8, 20, 16), (4, 16, 32)]
+
+
+@pytest.mark.parametrize(("rows", "n_in", "n"), SHAPES)
 def test_dense_matches_float64(rows, n_in, n):
-    """The kernel's layer products (AVX2 + FMA blocks of 4 rows where n is a multiple of 8)
+    """The kernel's layer products (AVX2 + FMA blocks of 4 rows by 24, 16 or 8 columns where n
+    is a multiple of 8)
     against float64: within float32 rounding of the sum of |products|, forward (x @ W) and
     backward (g @ W^T); each row's numbers the same whichever rows are beside it (and with
     the next layer's weights fetched meanwhile)."""

@@ -908,12 +908,12 @@ class Controller:
         kernel.select(pre, net["first"], net["second"], len(index[0]), links.view(np.uint8), k,
                       d[: 2 * k], rows, heads)  # fmt: skip
         slot = np.flatnonzero(rows >= 0)
-        padded = _padded(slot.size)  # OpenBLAS takes 8 columns faster than 3 to 6
+        padded = _padded(slot.size, 4)  # (the kernel's blocks of 4 rows)
         rows_p = rows[slot][padded]
         g = np.ascontiguousarray(W[-1][:, heads[slot][padded]].T)
         for i in range(len(pres) - 1, -1, -1):
             kernel.silu_grad(g, pres[i], sigmoids[i], rows_p, g)
-            if W[i].shape[1] % 8 == 0:  # (rows_p: a multiple of 8)
+            if W[i].shape[1] % 8 == 0:  # (rows_p: a multiple of 4)
                 g_in = np.empty((g.shape[0], W[i].shape[0]), np.float32)
                 kernel.dense_t(g, W[i], g_in)
                 g = g_in

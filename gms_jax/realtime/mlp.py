@@ -85,9 +85,9 @@ def _act_grad(name: str, x: np.ndarray, aux: Any) -> np.ndarray:
 
 
 @functools.cache
-def _padded(k: int) -> np.ndarray:
-    """Indices 0 .. k - 1, then k - 1 repeated up to the next multiple of 8."""
-    return np.minimum(np.arange(-(-k // 8) * 8), k - 1)
+def _padded(k: int, multiple: int = 8) -> np.ndarray:
+    """Indices 0 .. k - 1, then k - 1 repeated up to the next multiple of `multiple`."""
+    return np.minimum(np.arange(-(-k // multiple) * multiple), k - 1)
 
 
 @dataclass(frozen=True, eq=False)
