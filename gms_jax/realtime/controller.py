@@ -214,6 +214,11 @@ _STAGE_ENV, _STAGE_INVALID, _STAGE_GROW, _STAGE_CONVERT, _STAGE_NONFINITE = rang
  _STATS) = range(13)  # fmt: skip
 
 
+# the scalar StepInfo fields in `stats`: (type, entry)
+_STAT_FIELDS = {"status": (int, _STAT_STATUS), "iterations": (int, _STAT_ITERATIONS),
+                "n_points": (int, _STAT_POINTS), "n_kept": (int, _STAT_KEPT),
+                "kkt_residual": (float, _STAT_KKT),
+                "max_violation": (float, _STAT_VIOLATION)}  # fmt: skip
 _new_info = object.__new__  # (StepInfo's fields from the kernel's step: `_FastStep.info`)
 
 
@@ -281,10 +286,8 @@ class _FastStep:
         if name == "stages_s":
             return {"ik": float(s[_STAT_IK_S]), "filter": float(s[_STAT_FILTER_S]),
                     "distance": float(s[_STAT_ROWS_S]), "qp": float(s[_STAT_QP_S])}  # fmt: skip
-        at = {"status": _STAT_STATUS, "iterations": _STAT_ITERATIONS, "n_points": _STAT_POINTS,
-              "n_kept": _STAT_KEPT, "kkt_residual": _STAT_KKT,
-              "max_violation": _STAT_VIOLATION}[name]  # fmt: skip
-        return float(s[at]) if name in ("kkt_residual", "max_violation") else int(s[at])
+        kind, at = _STAT_FIELDS[name]
+        return kind(s[at])
 
 
 class Controller:
@@ -629,10 +632,12 @@ class Controller:
                 targets = (_array(targets[0], "targets"), _array(targets[1], "targets"))
             else:
                 targets = _array(targets, "targets")
-            stage = plan.step(q, q if self._q_cmd is None else self._q_cmd, points, targets)
+        q_init = q if self._q_cmd is None else self._q_cmd
+        if stage == _STAGE_CONVERT:
+            stage = plan.step(q, q_init, points, targets)
         if stage == _STAGE_GROW:
             fast.reserve(max(int(stats[_STAT_POINTS]), 2 * fast.capacity))
-            stage = plan.step(q, q if self._q_cmd is None else self._q_cmd, points, targets)
+            stage = plan.step(q, q_init, points, targets)
         if stage in (_STAGE_INVALID, _STAGE_CONVERT):
             self._validate(q, points, targets, stamp)  # raises the hold naming the check
             raise _Hold(INVALID_INPUT, "invalid input")  # (the kernel's checks are its own)

@@ -151,7 +151,7 @@ static void dense_rows(const float *x, size_t rows, size_t n_in, const float *W,
                        float *out, int avx2, const void *next, size_t next_bytes) {
 #ifdef HAVE_AVX2
     if (avx2) {
-        dense_avx2(x, rows, n_in, W, n, out, next, next ? next_bytes : 0);
+        dense_avx2(x, rows, n_in, W, n, out, next, next_bytes);
         return;
     }
 #else
