@@ -114,3 +114,27 @@ def test_bad_arguments_raise():
         native.envnet.silu(pre, np.zeros(5, np.float32), np.empty_like(pre), np.empty_like(pre))
     with pytest.raises(ValueError, match="expected dtype"):
         native.envnet.silu(pre.astype(np.float64), np.zeros(8, np.float32), pre, pre)
+
+
+def test_rows_bad_arguments_raise(pairwise_bundle):
+    """`rows` names what does not fit: the env tuple, k, the world points, grad_out."""
+    rt = Controller.from_bundle(pairwise_bundle, net_dtype="float32", deadline_s=10.0)
+    kernel, env = rt._env_kernel
+    q, S = C.Q_HOME.copy(), rt._frames(C.Q_HOME)
+    world, links = np.zeros((5, 3)), np.ones(18, np.uint8)
+    d, grad = np.empty(8), np.zeros((12, 14))
+    kernel.rows(env, q, S, world, 2, links, 4, d, grad)  # (fits)
+    with pytest.raises(ValueError, match="env: expected"):
+        kernel.rows(env[:5], q, S, world, 2, links, 4, d, grad)
+    with pytest.raises(ValueError, match=r"2 \.\. 16 layers"):
+        kernel.rows((*env[:5], env[5][:1], env[6][:1]), q, S, world, 2, links, 4, d, grad)
+    with pytest.raises(ValueError, match="env kernels"):
+        kernel.rows((*env[:5], env[5][::-1], env[6]), q, S, world, 2, links, 4, d, grad)
+    with pytest.raises(ValueError, match="heads out of range"):
+        kernel.rows((env[0] + 99, *env[1:]), q, S, world, 2, links, 4, d, grad)
+    with pytest.raises(ValueError, match="k: expected"):
+        kernel.rows(env, q, S, world, 2, links, 10, np.empty(20), grad)
+    with pytest.raises(ValueError, match="world must be"):
+        kernel.rows(env, q, S, world, 6, links, 4, d, grad)
+    with pytest.raises(ValueError, match="grad_out must be"):
+        kernel.rows(env, q, S, world, 2, links, 4, d, grad[:7])

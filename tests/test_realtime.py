@@ -767,6 +767,24 @@ def test_fast_step_equals_the_stage_by_stage_step(pairwise_bundle, robot):
     assert fast._plan.capacity > big.shape[0] - 7
     for other in ({"qp_solver": "slsqp"}, {"kernels": "numpy"}, {"net_dtype": "float64"}):
         assert Controller.from_bundle(pairwise_bundle, **options | other)._plan is None
+    # The env network on every kept point (its scratch in the plan grows past its first 64
+    # points), and a plan without the env network (the numpy env rows between its two calls).
+    wide = {**options, "candidates": None}
+    for plan_env in (True, False):
+        fast, slow = (Controller.from_bundle(pairwise_bundle, **wide) for _ in range(2))
+        slow.__dict__["_plan"] = None
+        if not plan_env:
+            fast.__dict__["_env_kernel"] = slow.__dict__["_env_kernel"] = None
+        most = 0
+        for i in range(6):
+            q, tp, tr, pts = _state(robot, rng)
+            tcp = np.asarray(_TCP["f"](jnp.asarray(q))[0])[0]
+            pts = np.concatenate([pts, tcp + rng.normal(0, 0.08, (40 * i, 3))])
+            (dq, info), (dq_ref, ref) = fast.step(q, pts, (tp, tr)), slow.step(q, pts, (tp, tr))
+            np.testing.assert_array_equal(dq, dq_ref)
+            np.testing.assert_equal(info.d, ref.d)
+            most = max(most, int(fast._plan.stats[2] + fast._plan.stats[3]))
+        assert most > 64, most
 
 
 @pytest.mark.skipif(not os.environ.get("CI"), reason="on CI, where the install builds them")

@@ -22,14 +22,13 @@ the capsule pairs whose exact distance `self_margin` (the network's held-out max
 in reach of a row (`_self_pairs`); the numpy filter's distances are
 float32 (about 1 um; bench_realtime.py measures the effect of each on dq).
 
-Every stage but the env network's output layer (numpy's BLAS) runs a C kernel of
-`gms_jax.realtime.native` where it was built (`kernels="native"`, the default; each kernel is
-tested against the numpy code of its stage, which `kernels="numpy"` runs instead): the same
-numbers to rounding (float32 rounding in the networks; the filter's distances in float64).
-Where every stage has its kernel (the bundle's controller as exported), `step` runs them,
-its input checks included, in one call of `native.step` (native/step.c, which includes the
-other kernels' code) on buffers bound to it once, two calls where the env rows run between
-(`_step_fast`: the same numbers, bit for bit; a step far from obstacles in about half the
+Every stage runs a C kernel of `gms_jax.realtime.native` where it was built
+(`kernels="native"`, the default; each kernel is tested against the numpy code of its stage,
+which `kernels="numpy"` runs instead): the same numbers to rounding (float32 rounding in the
+networks; the filter's distances in float64). Where every stage has its kernel (the bundle's
+controller as exported), `step` runs them, its input checks included, in one call of
+`native.step` (native/step.c, which includes the other kernels' code) on buffers bound to it
+once (`_step_fast`: the same numbers, bit for bit; a step far from obstacles in about half the
 time of the stages called one by one).
 
 `step` never raises: invalid input (NaN, wrong shape), stale input, a missed deadline or an
@@ -58,7 +57,6 @@ from gms_jax.realtime.geometry import (
     point_features,
 )
 from gms_jax.realtime.kinematics import HAND, ArmChain, damped_pinv_apply, ik_dls, pose_error
-from gms_jax.realtime.mlp import _padded
 
 SOLVED, INFEASIBLE, MAX_ITER, INVALID_INPUT = (
     qp.SOLVED,
@@ -595,13 +593,15 @@ class Controller:
              float(p["d_floor"]), kind, float(p["cbf_k"])),
             (self._h, int(self.solver_iters), float(qp.DEFAULT_TOL), float(qp.DEFAULT_PENALTY)),
             self.env_rows,
+            None if self._env_kernel is None else self._env_kernel[1],
         )  # fmt: skip
         return _FastStep(k["step"].Plan, arrays, self._y, self._no_rows)
 
     def _step_fast(self, fast: _FastStep, q, points, targets, stamp):
         """`_step` in the step's kernel (`_plan`): its input checks, the stages and the QP in
-        one call, two where the env rows run (the env network in Python between them). The
-        same C code on the same arrays as the stage-by-stage step, so the same numbers.
+        one call (the env network's rows too, where `_env_kernel` applies; else two, the numpy
+        env rows between them). The same C code on the same arrays as the stage-by-stage
+        step, so the same numbers.
         Returns (dq, info)."""
         if stamp is not None and self.max_age_s is not None:
             if not time.monotonic() - stamp <= self.max_age_s:
@@ -865,67 +865,33 @@ class Controller:
 
     @functools.cached_property
     def _env_kernel(self):
-        """The env rows' kernel and the env network's arrays, where it applies (a kinematic
-        float32 silu network; else None: the numpy code)."""
+        """The env rows' kernel and the env network as it takes it (`envnet.c`'s `EnvNet`:
+        the output layer zero-padded to the AVX2 loop's 8 columns), where it applies (a
+        kinematic float32 silu network; else None: the numpy code)."""
         net, kernel = self.env_net, self.kernels["envnet"]
+        widths = [W.shape[1] for W in net.kernels[:-1]]
         if kernel is None or not (net.kinematic and net.activation == "silu"
                                   and net.dtype == np.float32 and net.n_joints == 7
-                                  and net.kernels[0].shape[1] <= 2048):  # fmt: skip
+                                  and len(net.kernels) <= 16 and max(widths) <= 2048):  # fmt: skip
             return None
         c = np.ascontiguousarray
         heads = net._link_heads or (np.arange(9), np.arange(9))
-        return kernel, {
-            "first": c(heads[0], np.int64), "second": c(heads[1], np.int64),
-            "kernels": tuple(map(c, net.kernels)), "biases": tuple(map(c, net.biases)),
-            "q_lo": c(net.q_lo, np.float64), "q_hi": c(net.q_hi, np.float64),
-            "zero_bias": np.zeros(net.kernels[0].shape[1], np.float32),
-        }  # fmt: skip
+        n_out = net.kernels[-1].shape[1]
+        pad = -n_out % 8
+        kernels = (*map(c, net.kernels[:-1]), c(np.pad(net.kernels[-1], ((0, 0), (0, pad)))))
+        biases = (*map(c, net.biases[:-1]), c(np.pad(net.biases[-1], (0, pad))))
+        env = (c(heads[0], np.int64), c(heads[1], np.int64), c(net.q_lo, np.float64),
+               c(net.q_hi, np.float64), c(self.chain.frame_in_joint), kernels, biases)  # fmt: skip
+        return kernel, env
 
     def _env_rows_native(self, q, S, kept, index, links, d, grad):
-        """The env rows of `_distances` by the kernel (the hidden layers' products too; the
-        output layer's numpy's): fills d[:2k] and grad[:2k] (the numpy code's numbers to
+        """The env rows of `_distances` by the kernel (`envnet.rows`, which the step's kernel
+        runs inside its step too): fills d[:2k] and grad[:2k] (the numpy code's numbers to
         float32 rounding)."""
-        kernel, net = self._env_kernel
-        k, W, b = self.env_rows, net["kernels"], net["biases"]
-        fij = self.chain.frame_in_joint
+        kernel, env = self._env_kernel
+        k = self.env_rows
         world = kept[np.concatenate(index)]
-        P = world.shape[0]
-        # (P rounded up to the kernel's blocks of 4 rows: zero inputs, outputs not read)
-        pre = np.zeros((-(-P // 4) * 4, W[0].shape[1]), np.float32)
-        kernel.inputs(
-            q, net["q_lo"], net["q_hi"], S, fij, world, len(index[0]), W[0], b[0], pre[:P], W[1]
-        )  # fmt: skip (W[1] fetched meanwhile)
-        pres, sigmoids = [], []
-        for i in range(1, len(W)):  # the hidden layers' activations, then the next products
-            s, h = np.empty_like(pre), np.empty_like(pre)
-            kernel.silu(pre, b[i - 1] if i > 1 else net["zero_bias"], s, h)
-            pres.append(pre)
-            sigmoids.append(s)
-            if i == len(W) - 1:  # the output layer (12 heads: numpy's BLAS takes it faster)
-                pre = h[:P] @ W[i]
-            elif W[i].shape[1] % 8 == 0:  # (the kernel's AVX2 width)
-                pre = np.empty((h.shape[0], W[i].shape[1]), np.float32)
-                kernel.dense(h, W[i], pre, W[i + 1])  # (W[i + 1] fetched meanwhile)
-            else:
-                pre = h @ W[i]
-        pre += b[-1]
-        rows, heads = np.empty(2 * k, np.int64), np.empty(2 * k, np.int64)
-        kernel.select(pre, net["first"], net["second"], len(index[0]), links.view(np.uint8), k,
-                      d[: 2 * k], rows, heads)  # fmt: skip
-        slot = np.flatnonzero(rows >= 0)
-        padded = _padded(slot.size, 4)  # (the kernel's blocks of 4 rows)
-        rows_p = rows[slot][padded]
-        g = np.ascontiguousarray(W[-1][:, heads[slot][padded]].T)
-        for i in range(len(pres) - 1, -1, -1):
-            kernel.silu_grad(g, pres[i], sigmoids[i], rows_p, g)
-            if W[i].shape[1] % 8 == 0:  # (rows_p: a multiple of 4)
-                g_in = np.empty((g.shape[0], W[i].shape[0]), np.float32)
-                kernel.dense_t(g, W[i], g_in)
-                g = g_in
-            else:
-                g = np.ascontiguousarray((W[i] @ g.T).T)
-        kernel.grad(q, net["q_lo"], net["q_hi"], S, fij, world[rows_p[: slot.size]], slot, k, g,
-                    grad)  # fmt: skip
+        kernel.rows(env, q, S, world, len(index[0]), links.view(np.uint8), k, d[: 2 * k], grad)
 
     @functools.cached_property
     def _self_kernel(self):

@@ -1,5 +1,5 @@
 """Typed stub of the C kernel `step.c` (the control step in one call, two around the env
-rows: gms_jax.realtime.Controller._step_fast)."""
+rows where the plan has no env network: gms_jax.realtime.Controller._step_fast)."""
 
 import numpy as np
 from numpy.typing import NDArray
@@ -20,8 +20,9 @@ class Plan:
     (tuples), w_out (H,), b_out, self_margin, self_gate (+inf: none), self_rows); task
     (pinv_damping, task_gain); problem (q_min, q_max, dq_min, dq_max, task_clip (14,), alpha,
     beta, thresholds, activations (R,), d_floor, kind (0 log, 1 paper, 2 cbf), cbf_k); qp (h
-    (14,), max_iter, tol, penalty); env_rows. Raises ValueError on a wrong dtype, size or
-    value."""
+    (14,), max_iter, tol, penalty); env_rows; env (envnet.c's `rows` env tuple, run inside
+    the step; None: the caller's, between `step` and `finish`). Raises ValueError on a wrong
+    dtype, size or value."""
 
     def __init__(
         self,
@@ -33,6 +34,7 @@ class Plan:
         problem: tuple,
         qp: tuple[F64, int, float, float],
         env_rows: int,
+        env: tuple | None,
         buffers: tuple,
         /,
     ) -> None:
@@ -55,8 +57,9 @@ class Plan:
         /,
     ) -> int:
         """The stage: 0 the whole step (its outcome in the buffers and stats), 1 up to the env
-        rows (then `finish`), 2 an input failed its check, 3 more points than the buffers hold
-        (stats[0]: how many), 4 an input is no C-contiguous float64 array, 5 the whole step
-        but the task term or a row's gradient is not finite (a hold)."""
+        rows where the plan has no env network (then `finish`), 2 an input failed its check,
+        3 more points than the buffers hold (stats[0]: how many), 4 an input is no
+        C-contiguous float64 array, 5 the whole step but the task term or a row's gradient is
+        not finite (a hold)."""
     def finish(self) -> int:
         """The rest of the step after stage 1, the env rows in d and grad: as `step`."""

@@ -1,11 +1,21 @@
 /* The env rows' kernel: the kinematic env network's inputs, layers, activations, row selection
- * and chain rule in `Controller._distances` (gms_jax/realtime/mlp.py, features.py).
+ * and chain rule in `Controller._distances` (gms_jax/realtime/mlp.py, features.py), in one
+ * call (`rows`; step.c runs the same `env_rows` inside its step).
  *
- *   inputs(q, q_lo, q_hi, S, frame_in_joint, world, n_left, W0, b0, pre_out[, next])
- *       the first layer's pre-activation (P, H) float32 of a `kinematic` env network: the
- *       joint features [x, sin q, cos q] of the point's arm (x = 2 (q - lo) / (hi - lo) - 1)
- *       and the point in the arm's 9 link frames, R_i^T (p - o_i), times W0 (48, H), plus b0;
- *       the first n_left world points (P, 3) belong to the left arm.
+ *   rows(env, q, S, world, n_left, links, k, d_out, grad_out) -> (m_left, m_right)
+ *       env = (first, second, q_lo, q_hi, frame_in_joint, kernels, biases): a kinematic
+ *       float32 silu env network (`EnvNet`); the network on the world points (P, 3) (the
+ *       first n_left the left arm's): its first layer's inputs the joint features
+ *       [x, sin q, cos q] of the point's arm (x = 2 (q - lo) / (hi - lo) - 1) and the point in
+ *       the arm's 9 link frames, R_i^T (p - o_i); then per arm the k links nearest the cloud
+ *       by the network among the gated-in ones (links (18,)), ascending (stable): a link's
+ *       distance at a point is the smaller of its two heads' outputs (`NumpyMLP.per_link`;
+ *       first = second for one head per link), its row the arm's point of the smallest (the
+ *       first on ties), into d_out (2 k,) (inf where an arm has fewer links); and their
+ *       joint gradients by the backward pass of the chosen rows into grad_out (R, 14) (row
+ *       slot, the arm's seven columns; the other rows untouched): through the joint features,
+ *       and through the link-frame coordinates by the hinges (d x / d q_j = z_j x (x - a_j),
+ *       `KinematicFeatures.env_grad`). Returns the links taken per arm.
  *   dense(x, W, out[, next])
  *       out (P, n) = x (P, n_in) @ W (n_in, n), float32, P a multiple of 4 (dense.h: AVX2 +
  *       FMA where the CPU has them; 1.2-1.9x numpy's OpenBLAS on the env network's 8-24 rows
@@ -16,26 +26,16 @@
  *   silu(pre, bias, s_out, h_out)
  *       pre += bias (in place, per row), then s = sigmoid(pre), h = pre s (float32, (P, H)):
  *       a hidden layer's bias and activation.
- *   silu_grad(g, pre, s, rows, out)
- *       out = g * silu'(pre[rows]) with silu' = s (1 + x (1 - s)) at the chosen rows.
- *   select(out, first, second, n_left, links, k, d_out, rows_out, head_out)
- *       -> (m_left, m_right): per arm the k links nearest the cloud by the network, ascending
- *       (stable; gated-out links excluded): a link's distance at a point is the smaller of its
- *       two heads' outputs (`NumpyMLP.per_link`; first = second for one head per link), its
- *       row the arm's point of the smallest (the first on ties), head_out the output index.
- *   grad(q, q_lo, q_hi, S, frame_in_joint, world, slots, k, g, out)
- *       the joint gradients of the chosen rows (row slots[r] of out (R, 14), the arm's seven
- *       columns: slots below k are the left arm's) from the gradients g (m, 48) w.r.t. the
- *       network inputs: through the joint features, and through the link-frame coordinates
- *       by the hinges (d x / d q_j = z_j x (x - a_j), `KinematicFeatures.env_grad`).
+ * (dense, dense_t and silu: the layers of `rows`, bound for their tests.)
  *
  * sigmoid uses `expf_poly` (common.h: ~1 ulp in float32, as numpy's exp) so that the loop
- * vectorises; the functions are
- * compiled twice, for x86-64-v3 (AVX2) and for the x86-64 baseline, and the loader picks one
- * (the products are not contracted to FMA: -std=c11 keeps -ffp-contract=off).
+ * vectorises; the activation loops are compiled twice, for x86-64-v3 (AVX2) and for the
+ * x86-64 baseline, and the loader picks one (the products are not contracted to FMA:
+ * -std=c11 keeps -ffp-contract=off; dense.h's AVX2 products are FMAs).
  */
 #include <float.h>
 #include <stdint.h>
+#include <stdlib.h>
 
 #include "common.h"
 #include "dense.h"
@@ -44,7 +44,7 @@
 #define N_FRAMES 9
 #define N_Q 21         /* joint features per arm: x, sin q, cos q */
 #define N_X 27         /* link-frame coordinates of a point: 9 frames x 3 */
-#define MAX_HIDDEN 2048
+#define MAX_HIDDEN_WIDTH 2048 /* the widest hidden layer */
 
 #if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__)
 #define MULTIVERSION __attribute__((target_clones("arch=x86-64-v3", "default")))
@@ -85,75 +85,13 @@ static void axpy(float *y, float a, const float *x, Py_ssize_t n) {
     for (Py_ssize_t h = 0; h < n; h++) y[h] += a * x[h];
 }
 
-static PyObject *py_inputs(PyObject *self, PyObject *a) {
-    (void)self;
-    PyObject *o[10] = {NULL};
-    Arg args[10] = {0};
-    PyObject *result = NULL;
-    Py_ssize_t n_left;
-    if (!PyArg_ParseTuple(a, "OOOOOOnOOO|O", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5], &n_left,
-                          &o[6], &o[7], &o[8], &o[9]))
-        return NULL;
-    const double *q = arg_array(o[0], &args[0], 'd', 2 * N_ARM, 0, "q");
-    const double *lo = q ? arg_array(o[1], &args[1], 'd', N_ARM, 0, "q_lo") : NULL;
-    const double *hi = lo ? arg_array(o[2], &args[2], 'd', N_ARM, 0, "q_hi") : NULL;
-    const double *S = hi ? arg_array(o[3], &args[3], 'd', 2 * N_FRAMES * 16, 0, "S") : NULL;
-    const double *fij =
-        S ? arg_array(o[4], &args[4], 'd', 2 * N_FRAMES * 16, 0, "frame_in_joint") : NULL;
-    const double *world = fij ? arg_array(o[5], &args[5], 'd', -1, 0, "world") : NULL;
-    const float *b0 = world ? arg_array(o[7], &args[7], 'f', -1, 0, "b0") : NULL;
-    if (!b0) goto done;
-    const Py_ssize_t P = arg_count(&args[5]) / 3, H = arg_count(&args[7]);
-    const float *W0 = arg_array(o[6], &args[6], 'f', (N_Q + N_X) * H, 0, "W0");
-    float *pre = W0 ? arg_array(o[8], &args[8], 'f', P * H, 1, "pre_out") : NULL;
-    if (!pre) goto done;
-    const char *next = o[9] ? arg_array(o[9], &args[9], 'f', -1, 0, "next") : NULL;
-    if (o[9] && !next) goto done;
-    /* the next layer's weights fetched into the caches meanwhile, evenly over the points */
-    const size_t lines = next ? ((size_t)args[9].view.len + 63) / 64 : 0;
-    const size_t per = P ? (lines + (size_t)P - 1) / (size_t)P : 0;
-    const char *line = next, *end = next ? next + 64 * lines : next;
-    if (3 * P != arg_count(&args[5]) || n_left < 0 || n_left > P || H > MAX_HIDDEN) {
-        PyErr_SetString(PyExc_ValueError, "world must be (P, 3) with 0 <= n_left <= P");
-        goto done;
-    }
-    float joint[2][MAX_HIDDEN];
-    double R[2][N_FRAMES][9], org[2][N_FRAMES][3];
-    for (int arm = 0; arm < 2; arm++) {
-        double f[N_Q];
-        joint_features(q, lo, hi, arm, f);
-        memcpy(joint[arm], b0, H * sizeof(float));
-        for (int j = 0; j < N_Q; j++) axpy(joint[arm], (float)f[j], W0 + j * H, H);
-        link_frames(S, fij, arm, R[arm], org[arm]);
-    }
-    for (Py_ssize_t p = 0; p < P; p++) {
-        const int arm = p >= n_left;
-        const double *x = world + 3 * p;
-        float *row = pre + p * H;
-        for (size_t k = 0; k < per && line < end; k++, line += 64) __builtin_prefetch(line, 0, 2);
-        memcpy(row, joint[arm], H * sizeof(float));
-        for (int i = 0; i < N_FRAMES; i++) { /* R_i^T (p - o_i) */
-            const double v[3] = {x[0] - org[arm][i][0], x[1] - org[arm][i][1],
-                                 x[2] - org[arm][i][2]};
-            for (int c = 0; c < 3; c++) {
-                const double *Ri = R[arm][i];
-                const double u = Ri[c] * v[0] + Ri[3 + c] * v[1] + Ri[6 + c] * v[2];
-                axpy(row, (float)u, W0 + (N_Q + 3 * i + c) * H, H);
-            }
-        }
-    }
-    result = Py_NewRef(Py_None);
-done:
-    arrays_release(args, 10);
-    return result;
-}
-
 /* ---- silu ------------------------------------------------------------------------------- */
 
 MULTIVERSION
 static void silu_row(float *x, const float *bias, float *s, float *h, Py_ssize_t n) {
+    if (bias)
+        for (Py_ssize_t i = 0; i < n; i++) x[i] += bias[i];
     for (Py_ssize_t i = 0; i < n; i++) {
-        x[i] += bias[i];
         /* sigmoid(x) = 1 / (1 + e^-x), e^-x capped at e^80 as mlp._sigmoid (and at e^-87,
          * where 1 + e^-x is 1 in float32) */
         float v = -x[i]; /* (comparisons, not fminf / fmaxf: those do not vectorise) */
@@ -256,81 +194,114 @@ static void silu_grad_row(const float *g, const float *x, const float *s, float 
     for (Py_ssize_t i = 0; i < n; i++) out[i] = g[i] * (s[i] * (1.0f + x[i] * (1.0f - s[i])));
 }
 
-static PyObject *py_silu_grad(PyObject *self, PyObject *a) {
-    (void)self;
-    PyObject *o[5];
-    Arg args[5] = {0};
-    PyObject *result = NULL;
-    if (!PyArg_ParseTuple(a, "OOOOO", &o[0], &o[1], &o[2], &o[3], &o[4])) return NULL;
-    const float *g = arg_array(o[0], &args[0], 'f', -1, 0, "g");
-    const long long *rows = g ? arg_array(o[3], &args[3], 'q', -1, 0, "rows") : NULL;
-    const float *x = rows ? arg_array(o[1], &args[1], 'f', -1, 0, "pre") : NULL;
-    if (!x) goto done;
-    const Py_ssize_t m = arg_count(&args[3]), H = m ? arg_count(&args[0]) / m : 0;
-    const Py_ssize_t P = H ? arg_count(&args[1]) / H : 0;
-    const float *s = arg_array(o[2], &args[2], 'f', P * H, 0, "s");
-    float *out = s ? arg_array(o[4], &args[4], 'f', m * H, 1, "out") : NULL;
-    if (!out) goto done;
-    if (m * H != arg_count(&args[0]) || P * H != arg_count(&args[1])) {
-        PyErr_SetString(PyExc_ValueError, "g must be (m, H) and pre (P, H)");
-        goto done;
+/* ---- the env rows ----------------------------------------------------------------------- */
+
+#define ENV_MAX_LAYERS 16                   /* weight matrices: first, hidden ones, output */
+#define ENV_ARRAYS (5 + 2 * ENV_MAX_LAYERS) /* the array arguments of a spec */
+#define ENV_MAX_K 9                         /* env rows per arm (links) */
+#define G_ROWS ((2 * ENV_MAX_K + ROWS - 1) / ROWS * ROWS) /* backward rows, padded */
+
+/* A kinematic float32 silu env network as `rows` takes it: its L weight matrices W[0]
+ * (48, n[0]), W[l] (n[l - 1], n[l]) and biases b[l] (n[l],) (b[0] in the first layer's
+ * pre-activation, b[l] for l >= 1 added before the activation, the output layer's after its
+ * product; the output layer may be zero-padded to 8 columns), the heads first, second (9,) of
+ * each link, the input normalisation's joint limits q_lo, q_hi (7,) and frame_in_joint
+ * (2, 9, 4, 4). */
+typedef struct {
+    int layers;
+    const float *W[ENV_MAX_LAYERS], *b[ENV_MAX_LAYERS];
+    size_t n[ENV_MAX_LAYERS];
+    const int64_t *first, *second;
+    const double *q_lo, *q_hi, *fij;
+} EnvNet;
+
+/* Parses spec = (first, second, q_lo, q_hi, frame_in_joint, kernels, biases) into net, the
+ * buffers held in args[*n_args ...] (ENV_ARRAYS at most); 0 with ValueError set where the
+ * arrays do not chain. */
+static int env_net_of(PyObject *spec, Arg *args, int *n_args, EnvNet *net) {
+    PyObject *o[5], *W, *b;
+    if (!PyTuple_Check(spec) ||
+        !PyArg_ParseTuple(spec, "OOOOOO!O!", &o[0], &o[1], &o[2], &o[3], &o[4], &PyTuple_Type, &W,
+                          &PyTuple_Type, &b)) {
+        PyErr_SetString(PyExc_ValueError, "env: expected (first, second, q_lo, q_hi, "
+                                          "frame_in_joint, kernels, biases)");
+        return 0;
     }
-    for (Py_ssize_t j = 0; j < m; j++) {
-        if (rows[j] < 0 || rows[j] >= P) {
-            PyErr_Format(PyExc_ValueError, "rows: %lld out of range", rows[j]);
-            goto done;
+    const Py_ssize_t L = PyTuple_GET_SIZE(W);
+    if (L < 2 || L > ENV_MAX_LAYERS || PyTuple_GET_SIZE(b) != L) {
+        PyErr_Format(PyExc_ValueError, "env: kernels, biases: 2 .. %d layers each",
+                     ENV_MAX_LAYERS);
+        return 0;
+    }
+    net->layers = (int)L;
+    if (!(net->first = arg_array(o[0], &args[(*n_args)++], 'q', 9, 0, "env first")) ||
+        !(net->second = arg_array(o[1], &args[(*n_args)++], 'q', 9, 0, "env second")) ||
+        !(net->q_lo = arg_array(o[2], &args[(*n_args)++], 'd', N_ARM, 0, "env q_lo")) ||
+        !(net->q_hi = arg_array(o[3], &args[(*n_args)++], 'd', N_ARM, 0, "env q_hi")) ||
+        !(net->fij = arg_array(o[4], &args[(*n_args)++], 'd', 2 * N_FRAMES * 16, 0,
+                               "env frame_in_joint")))
+        return 0;
+    size_t n_in = N_Q + N_X;
+    for (int l = 0; l < L; l++) {
+        Arg *bias = &args[(*n_args)++];
+        if (!(net->b[l] = arg_array(PyTuple_GET_ITEM(b, l), bias, 'f', -1, 0, "env biases")))
+            return 0;
+        net->n[l] = (size_t)arg_count(bias);
+        if (net->n[l] < 1 || (l < L - 1 && net->n[l] > MAX_HIDDEN_WIDTH)) {
+            PyErr_Format(PyExc_ValueError, "env biases: hidden widths 1 .. %d", MAX_HIDDEN_WIDTH);
+            return 0;
         }
-        silu_grad_row(g + j * H, x + rows[j] * H, s + rows[j] * H, out + j * H, H);
+        if (!(net->W[l] = arg_array(PyTuple_GET_ITEM(W, l), &args[(*n_args)++], 'f',
+                                    (Py_ssize_t)(n_in * net->n[l]), 0, "env kernels")))
+            return 0;
+        n_in = net->n[l];
     }
-    result = Py_NewRef(Py_None);
-done:
-    arrays_release(args, 5);
-    return result;
+    for (int l = 0; l < 9; l++)
+        if (net->first[l] < 0 || net->second[l] < 0 || (size_t)net->first[l] >= n_in ||
+            (size_t)net->second[l] >= n_in) {
+            PyErr_SetString(PyExc_ValueError, "env first, second: heads out of range");
+            return 0;
+        }
+    return 1;
 }
 
-/* ---- the rows --------------------------------------------------------------------------- */
+/* n rounded up to a multiple of m. */
+static size_t round_to(size_t n, size_t m) { return (n + m - 1) / m * m; }
 
-static PyObject *py_select(PyObject *self, PyObject *a) {
-    (void)self;
-    PyObject *o[7];
-    Arg args[7] = {0};
-    PyObject *result = NULL;
-    Py_ssize_t n_left;
-    int k;
-    if (!PyArg_ParseTuple(a, "OOOnOiOOO", &o[0], &o[1], &o[2], &n_left, &o[3], &k, &o[4], &o[5],
-                          &o[6]))
-        return NULL;
-    const float *out = arg_array(o[0], &args[0], 'f', -1, 0, "out");
-    const long long *first = out ? arg_array(o[1], &args[1], 'q', 9, 0, "first") : NULL;
-    const long long *second = first ? arg_array(o[2], &args[2], 'q', 9, 0, "second") : NULL;
-    const unsigned char *links = second ? arg_array(o[3], &args[3], 'B', 18, 0, "links") : NULL;
-    double *d = links ? arg_array(o[4], &args[4], 'd', 2 * (Py_ssize_t)k, 1, "d_out") : NULL;
-    long long *rows = d ? arg_array(o[5], &args[5], 'q', 2 * (Py_ssize_t)k, 1, "rows_out") : NULL;
-    long long *head = rows ? arg_array(o[6], &args[6], 'q', 2 * (Py_ssize_t)k, 1, "head_out")
-                           : NULL;
-    if (!head) goto done;
-    long long n_out = 0;
-    for (int l = 0; l < 9; l++) n_out = first[l] + 1 > n_out ? first[l] + 1 : n_out;
-    for (int l = 0; l < 9; l++) n_out = second[l] + 1 > n_out ? second[l] + 1 : n_out;
-    const Py_ssize_t P = n_out ? arg_count(&args[0]) / n_out : 0;
-    if (P * n_out != arg_count(&args[0]) || n_left < 0 || n_left > P || k < 1 || k > 9) {
-        PyErr_SetString(PyExc_ValueError,
-                        "out must be (P, outputs), 0 <= n_left <= P and 1 <= k <= 9");
-        goto done;
+/* The floats of `env_rows`' scratch for P points (each part 64-byte aligned, as the whole). */
+static size_t env_scratch_floats(const EnvNet *net, Py_ssize_t P) {
+    const size_t rows = round_to((size_t)P, ROWS);
+    size_t widest = N_Q + N_X, floats = round_to(rows * N_X, 16);
+    for (int l = 0; l < net->layers - 1; l++) {
+        floats += 2 * round_to(rows * net->n[l], 16); /* pre-activation, sigmoid */
+        widest = net->n[l] > widest ? net->n[l] : widest;
     }
-    Py_ssize_t count[2] = {0, 0};
+    floats += round_to(rows * widest, 16);                          /* activation */
+    floats += round_to(rows * net->n[net->layers - 1], 16);         /* outputs */
+    return floats + 2 * round_to(G_ROWS * widest, 16);              /* backward */
+}
+
+/* Per arm the k links nearest the cloud by the network's outputs out (P, stride), ascending
+ * (stable; gated-out links excluded): a link's distance at a point is the smaller of its two
+ * heads' outputs (the first head on ties), its row the arm's point of the smallest (the first
+ * on ties), head the output index; d, rows, head (2 k,) (the unused slots inf, -1, -1),
+ * count the links taken per arm. */
+static void select_rows(const float *out, size_t stride, Py_ssize_t P, Py_ssize_t n_left,
+                        const int64_t *first, const int64_t *second, const uint8_t *links, int k,
+                        double *d, int64_t *rows, int64_t *head, Py_ssize_t count[2]) {
     for (int arm = 0; arm < 2; arm++) {
         const Py_ssize_t start = arm ? n_left : 0, stop = arm ? P : n_left;
         float best[9];
         Py_ssize_t at[9];
-        long long from[9];
+        int64_t from[9];
         int order[9], n = 0;
         for (int l = 0; l < 9; l++) { /* the link's minimum over the arm's points */
             best[l] = INFINITY, at[l] = -1, from[l] = first[l];
             for (Py_ssize_t p = start; p < stop; p++) {
-                const float u = out[n_out * p + first[l]], w = out[n_out * p + second[l]];
+                const float u = out[stride * p + first[l]], w = out[stride * p + second[l]];
                 const float v = w < u ? w : u;
-                if (at[l] < 0 || v < best[l]) best[l] = v, at[l] = p, from[l] = w < u ? second[l] : first[l];
+                if (at[l] < 0 || v < best[l])
+                    best[l] = v, at[l] = p, from[l] = w < u ? second[l] : first[l];
             }
             if (at[l] >= 0 && links[9 * arm + l] && isfinite(best[l])) {
                 int i = n++; /* insertion sort, stable: equal values keep the link order */
@@ -338,6 +309,7 @@ static PyObject *py_select(PyObject *self, PyObject *a) {
                 order[i] = l;
             }
         }
+        count[arm] = 0;
         for (int i = 0; i < k; i++) {
             const int slot = k * arm + i;
             if (i < n) {
@@ -349,58 +321,31 @@ static PyObject *py_select(PyObject *self, PyObject *a) {
             }
         }
     }
-    result = Py_BuildValue("nn", count[0], count[1]);
-done:
-    arrays_release(args, 7);
-    return result;
 }
 
-static PyObject *py_grad(PyObject *self, PyObject *a) {
-    (void)self;
-    PyObject *o[9];
-    Arg args[9] = {0};
-    PyObject *result = NULL;
-    int k;
-    if (!PyArg_ParseTuple(a, "OOOOOOOiOO", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5], &o[6], &k,
-                          &o[7], &o[8]))
-        return NULL;
-    const double *q = arg_array(o[0], &args[0], 'd', 2 * N_ARM, 0, "q");
-    const double *lo = q ? arg_array(o[1], &args[1], 'd', N_ARM, 0, "q_lo") : NULL;
-    const double *hi = lo ? arg_array(o[2], &args[2], 'd', N_ARM, 0, "q_hi") : NULL;
-    const double *S = hi ? arg_array(o[3], &args[3], 'd', 2 * N_FRAMES * 16, 0, "S") : NULL;
-    const double *fij =
-        S ? arg_array(o[4], &args[4], 'd', 2 * N_FRAMES * 16, 0, "frame_in_joint") : NULL;
-    const long long *slots = fij ? arg_array(o[6], &args[6], 'q', -1, 0, "slots") : NULL;
-    if (!slots) goto done;
-    const Py_ssize_t m = arg_count(&args[6]);
-    const double *world = arg_array(o[5], &args[5], 'd', 3 * m, 0, "world");
-    const float *g = world ? arg_array(o[7], &args[7], 'f', -1, 0, "g") : NULL;
-    double *out = g ? arg_array(o[8], &args[8], 'd', -1, 1, "out") : NULL;
-    if (!out) goto done;
-    const Py_ssize_t n_rows = arg_count(&args[8]) / (2 * N_ARM);
-    if (arg_count(&args[7]) < m * (N_Q + N_X) || n_rows * 2 * N_ARM != arg_count(&args[8])) {
-        PyErr_SetString(PyExc_ValueError, "g must hold (m, 48) and out be (R, 14)");
-        goto done;
-    }
+/* The joint gradients of the m chosen rows into row slot[r] of grad (., 14) (the arm's seven
+ * columns: slots below k are the left arm's), from the gradients g (., 48) w.r.t. the network
+ * inputs at the world points world[at[r]]: through the joint features, and through the
+ * link-frame coordinates by the hinges (d x / d q_j = z_j x (x - a_j),
+ * `KinematicFeatures.env_grad`). */
+static void grad_rows(const EnvNet *net, const double *q, const double *S, const double *world,
+                      const int64_t *at, const int *slot, int m, int k, const float *g,
+                      double *grad) {
     double R[2][N_FRAMES][9], org[2][N_FRAMES][3];
-    for (int arm = 0; arm < 2; arm++) link_frames(S, fij, arm, R[arm], org[arm]);
-    for (Py_ssize_t r = 0; r < m; r++) {
-        if (slots[r] < 0 || slots[r] >= n_rows || slots[r] >= 2 * (Py_ssize_t)k) {
-            PyErr_Format(PyExc_ValueError, "slots: %lld out of range", slots[r]);
-            goto done;
-        }
-        const int arm = slots[r] >= k;
+    for (int arm = 0; arm < 2; arm++) link_frames(S, net->fij, arm, R[arm], org[arm]);
+    for (int r = 0; r < m; r++) {
+        const int arm = slot[r] >= k;
         const float *gr = g + r * (N_Q + N_X);
-        double *dq = out + slots[r] * 2 * N_ARM + arm * N_ARM;
+        double *dq = grad + slot[r] * 2 * N_ARM + arm * N_ARM;
         for (int j = 0; j < N_ARM; j++) { /* through [x, sin q, cos q] */
             const double v = q[arm * N_ARM + j];
-            dq[j] = gr[j] * (2.0 / (hi[j] - lo[j])) + gr[N_ARM + j] * cos(v) -
+            dq[j] = gr[j] * (2.0 / (net->q_hi[j] - net->q_lo[j])) + gr[N_ARM + j] * cos(v) -
                     gr[2 * N_ARM + j] * sin(v);
         }
         /* through R_i^T (p - o_i): the world-frame cotangent R_i g_i of frame i, summed over
          * the frames after joint j (G_j), gives -z_j . ((p - a_j) x G_j) */
         double G[3] = {0.0, 0.0, 0.0};
-        const double *p = world + 3 * r;
+        const double *p = world + 3 * at[r];
         for (int i = N_FRAMES - 1; i >= 1; i--) {
             const double *Ri = R[arm][i];
             const float *gi = gr + N_Q + 3 * i;
@@ -416,31 +361,159 @@ static PyObject *py_grad(PyObject *self, PyObject *a) {
             dq[j] -= z[0] * cx + z[1] * cy + z[2] * cz;
         }
     }
-    result = Py_NewRef(Py_None);
+}
+
+/* The env rows of `Controller._distances`: the network on the P world points (P, 3) (the
+ * first n_left the left arm's), the k nearest gated-in links (links (18,)) per arm into the
+ * slots of d (2 k,) and rows of grad (., 14) (the slots' rows only), the links taken per arm
+ * in count; scratch: `env_scratch_floats(net, P)` floats, 64-byte aligned. Each layer's next
+ * one's weights are fetched into the caches while it computes. Rows run in blocks of ROWS
+ * (the padding rows zero inputs, their outputs not read); each row's numbers are independent
+ * of the rows beside it. */
+static void env_rows(const EnvNet *net, const double *q, const double *S, const double *world,
+                     Py_ssize_t P, Py_ssize_t n_left, const uint8_t *links, int k,
+                     float *scratch, double *d, double *grad, Py_ssize_t count[2]) {
+    const int L = net->layers;
+    const size_t rows = round_to((size_t)P, ROWS), H0 = net->n[0];
+    float *feats = scratch, *pre[ENV_MAX_LAYERS], *sig[ENV_MAX_LAYERS];
+    float *next = feats + round_to(rows * N_X, 16);
+    size_t widest = N_Q + N_X;
+    for (int l = 0; l < L - 1; l++) {
+        pre[l] = next, sig[l] = pre[l] + round_to(rows * net->n[l], 16);
+        next = sig[l] + round_to(rows * net->n[l], 16);
+        widest = net->n[l] > widest ? net->n[l] : widest;
+    }
+    float *h = next, *out = h + round_to(rows * widest, 16);
+    float *g = out + round_to(rows * net->n[L - 1], 16), *g_in = g + round_to(G_ROWS * widest, 16);
+    /* the first layer: b0 and the joint features' rows per arm, then the link-frame
+     * coordinates R_i^T (p - o_i) (27 a point) through W0's last rows */
+    float joint[2][MAX_HIDDEN_WIDTH];
+    double R[2][N_FRAMES][9], org[2][N_FRAMES][3];
+    for (int arm = 0; arm < 2; arm++) {
+        double f[N_Q];
+        joint_features(q, net->q_lo, net->q_hi, arm, f);
+        memcpy(joint[arm], net->b[0], H0 * sizeof(float));
+        for (int j = 0; j < N_Q; j++) axpy(joint[arm], (float)f[j], net->W[0] + j * H0, H0);
+        link_frames(S, net->fij, arm, R[arm], org[arm]);
+    }
+    for (size_t p = 0; p < rows; p++) {
+        float *x = feats + p * N_X, *row = pre[0] + p * H0;
+        if (p >= (size_t)P) {
+            memset(x, 0, N_X * sizeof(float)), memset(row, 0, H0 * sizeof(float));
+            continue;
+        }
+        const int arm = (Py_ssize_t)p >= n_left;
+        const double *w = world + 3 * p;
+        for (int i = 0; i < N_FRAMES; i++) {
+            const double v[3] = {w[0] - org[arm][i][0], w[1] - org[arm][i][1],
+                                 w[2] - org[arm][i][2]};
+            const double *Ri = R[arm][i];
+            for (int c = 0; c < 3; c++)
+                x[3 * i + c] = (float)(Ri[c] * v[0] + Ri[3 + c] * v[1] + Ri[6 + c] * v[2]);
+        }
+        memcpy(row, joint[arm], H0 * sizeof(float));
+    }
+    dense_rows(feats, rows, N_X, net->W[0] + N_Q * H0, H0, pre[0], avx2_for(H0), net->W[1],
+               net->n[0] * net->n[1] * sizeof(float));
+    /* the hidden layers' activations, each followed by the next product */
+    for (int l = 1; l < L; l++) {
+        const size_t n_in = net->n[l - 1], n = net->n[l];
+        for (size_t p = 0; p < rows; p++)
+            silu_row(pre[l - 1] + p * n_in, l > 1 ? net->b[l - 1] : NULL, sig[l - 1] + p * n_in,
+                     h + p * n_in, (Py_ssize_t)n_in);
+        float *y = l < L - 1 ? pre[l] : out;
+        memset(y, 0, rows * n * sizeof(float));
+        dense_rows(h, rows, n_in, net->W[l], n, y, avx2_for(n), l + 1 < L ? net->W[l + 1] : NULL,
+                   l + 1 < L ? n * net->n[l + 1] * sizeof(float) : 0);
+    }
+    const size_t n_out = net->n[L - 1];
+    for (Py_ssize_t p = 0; p < P; p++)
+        for (size_t j = 0; j < n_out; j++) out[p * n_out + j] += net->b[L - 1][j];
+    int64_t at[2 * ENV_MAX_K], head[2 * ENV_MAX_K];
+    select_rows(out, n_out, P, n_left, net->first, net->second, links, k, d, at, head, count);
+    /* the backward pass of the chosen rows (padded to ROWS by the last one) */
+    int m = 0, slot[2 * ENV_MAX_K];
+    int64_t row_of[G_ROWS], head_of[G_ROWS];
+    for (int s = 0; s < 2 * k; s++)
+        if (at[s] >= 0) slot[m] = s, row_of[m] = at[s], head_of[m] = head[s], m++;
+    if (m == 0) return;
+    const size_t m_rows = round_to((size_t)m, ROWS), H = net->n[L - 2];
+    for (size_t r = (size_t)m; r < m_rows; r++) row_of[r] = row_of[m - 1], head_of[r] = head_of[m - 1];
+    for (size_t r = 0; r < m_rows; r++) /* d out / d h: the head's column of the output layer */
+        for (size_t a = 0; a < H; a++) g[r * H + a] = net->W[L - 1][a * n_out + head_of[r]];
+    for (int l = L - 2; l >= 0; l--) {
+        const size_t n = net->n[l], n_in = l ? net->n[l - 1] : N_Q + N_X;
+        for (size_t r = 0; r < m_rows; r++)
+            silu_grad_row(g + r * n, pre[l] + row_of[r] * n, sig[l] + row_of[r] * n, g + r * n,
+                          (Py_ssize_t)n);
+        dense_back_rows(g, m_rows, n, net->W[l], n_in, g_in, avx2_for(n));
+        float *t = g;
+        g = g_in, g_in = t;
+    }
+    grad_rows(net, q, S, world, row_of, slot, m, k, g, grad);
+}
+
+static PyObject *py_rows(PyObject *self, PyObject *a) {
+    (void)self;
+    PyObject *spec, *o[6];
+    Arg args[6 + ENV_ARRAYS] = {0};
+    int n_args = 6, k;
+    Py_ssize_t n_left;
+    PyObject *result = NULL;
+    float *scratch = NULL;
+    if (!PyArg_ParseTuple(a, "OOOOnOiOO", &spec, &o[0], &o[1], &o[2], &n_left, &o[3], &k, &o[4],
+                          &o[5]))
+        return NULL;
+    EnvNet net;
+    if (!env_net_of(spec, args, &n_args, &net)) goto done;
+    const double *q = arg_array(o[0], &args[0], 'd', 2 * N_ARM, 0, "q");
+    const double *S = q ? arg_array(o[1], &args[1], 'd', 2 * N_FRAMES * 16, 0, "S") : NULL;
+    const double *world = S ? arg_array(o[2], &args[2], 'd', -1, 0, "world") : NULL;
+    const uint8_t *links = world ? arg_array(o[3], &args[3], 'B', 18, 0, "links") : NULL;
+    if (!links) goto done;
+    if (k < 1 || k > ENV_MAX_K) {
+        PyErr_Format(PyExc_ValueError, "k: expected 1 .. %d rows per arm, got %d", ENV_MAX_K, k);
+        goto done;
+    }
+    const Py_ssize_t P = arg_count(&args[2]) / 3;
+    double *d = arg_array(o[4], &args[4], 'd', 2 * (Py_ssize_t)k, 1, "d_out");
+    double *grad = d ? arg_array(o[5], &args[5], 'd', -1, 1, "grad_out") : NULL;
+    if (!grad) goto done;
+    if (3 * P != arg_count(&args[2]) || n_left < 0 || n_left > P) {
+        PyErr_SetString(PyExc_ValueError, "world must be (P, 3) with 0 <= n_left <= P");
+        goto done;
+    }
+    if (arg_count(&args[5]) % (2 * N_ARM) || arg_count(&args[5]) < 2 * k * 2 * N_ARM) {
+        PyErr_SetString(PyExc_ValueError, "grad_out must be (R, 14) with R >= 2 k");
+        goto done;
+    }
+    if (!(scratch = aligned_alloc(64, round_to(env_scratch_floats(&net, P) * sizeof(float), 64)))) {
+        PyErr_NoMemory();
+        goto done;
+    }
+    Py_ssize_t count[2];
+    env_rows(&net, q, S, world, P, n_left, links, k, scratch, d, grad, count);
+    result = Py_BuildValue("nn", count[0], count[1]);
 done:
-    arrays_release(args, 9);
+    free(scratch);
+    arrays_release(args, n_args);
     return result;
 }
 
+#ifndef GMS_NATIVE_UNITY /* step.c includes this file for its functions */
 static PyMethodDef methods[] = {
-    {"inputs", py_inputs, METH_VARARGS,
-     "inputs(q, q_lo, q_hi, S, frame_in_joint, world, n_left, W0, b0, pre_out)"},
     {"dense", py_dense, METH_VARARGS,
      "dense(x, W, out[, next]): out = x @ W (float32), next fetched into the caches"},
     {"dense_t", py_dense_t, METH_VARARGS, "dense_t(g, W, out): out = g @ W.T (float32)"},
     {"silu", py_silu, METH_VARARGS, "silu(pre, bias, s_out, h_out)"},
-    {"silu_grad", py_silu_grad, METH_VARARGS, "silu_grad(g, pre, s, rows, out)"},
-    {"select", py_select, METH_VARARGS,
-     "select(out, first, second, n_left, links, k, d_out, rows_out, head_out) -> (m_left, "
-     "m_right)"},
-    {"grad", py_grad, METH_VARARGS,
-     "grad(q, q_lo, q_hi, S, frame_in_joint, world, slots, k, g, out)"},
+    {"rows", py_rows, METH_VARARGS,
+     "rows(env, q, S, world, n_left, links, k, d_out, grad_out) -> (m_left, m_right)"},
     {NULL, NULL, 0, NULL},
 };
 
 static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "gms_jax.realtime.native._envnet",
-                                    "The env rows around the env network's products (envnet.c).",
-                                    -1, methods, NULL, NULL, NULL, NULL};
+                                    "The env rows of a kinematic env network (envnet.c).", -1,
+                                    methods, NULL, NULL, NULL, NULL};
 
 PyMODINIT_FUNC PyInit__envnet(void) {
 #ifdef HAVE_AVX2
@@ -448,3 +521,4 @@ PyMODINIT_FUNC PyInit__envnet(void) {
 #endif
     return PyModule_Create(&module);
 }
+#endif

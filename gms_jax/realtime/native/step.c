@@ -1,11 +1,13 @@
-/* The control step in one call (two where the env network runs): the C kernel of
- * `Controller._step_fast` (gms_jax/realtime/controller.py), the stages of kin.c, filter.c,
- * selfdist.c, problem.c and qp.c one after the other without Python between them (this file
- * includes theirs: the same functions, so the same numbers as the stage-by-stage step).
+/* The control step in one call: the C kernel of `Controller._step_fast`
+ * (gms_jax/realtime/controller.py), the stages of kin.c, filter.c, envnet.c, selfdist.c,
+ * problem.c and qp.c one after the other without Python between them (this file includes
+ * theirs: the same functions, so the same numbers as the stage-by-stage step).
  *
- *   plan = Plan(chain, ik, filter, self_, task, problem, qp, env_rows, buffers)
+ *   plan = Plan(chain, ik, filter, self_, task, problem, qp, env_rows, env, buffers)
  *       the controller's fixed arrays and parameters, and the step's buffers (`buffers`:
- *       written in place by every step), held for the plan's life (see `Plan`);
+ *       written in place by every step), held for the plan's life (see `Plan`); env: the
+ *       env network as envnet.c's `rows` takes it, or None (a network it does not run: the
+ *       caller's, between `step` and `finish`);
  *   plan.reserve(kept, d_caps, left, right)
  *       binds the per-point buffers, for clouds of up to len(kept) points;
  *   plan.step(q, q_init, points, targets) -> stage
@@ -15,14 +17,16 @@
  *       STAGE_INVALID, and `Controller._validate` says which failed), then runs the IK from
  *       q_init (`kinematics.ik_dls`), the joint frames S at q, the point filter (kept[:K],
  *       d_caps[:24 K], `Controller._filter`; meanwhile the self network's weights are
- *       fetched into the caches) and the env candidates (links, left[:n_left],
- *       right[:n_right], `Controller._link_points`); where there are none, the rest of the
- *       step too (STAGE_DONE): the arm-arm rows into d[2 env_rows:], grad[2 env_rows:]
- *       (selfdist.c), the task term, the QP's rows and box (problem.c), the QP (qp.c) into
- *       x, y, A, b, on, and q_next = q + x;
+ *       fetched into the caches), the env candidates (links, left[:n_left],
+ *       right[:n_right], `Controller._link_points`) and their env rows into d[:2 env_rows],
+ *       grad[:2 env_rows] (envnet.c's `env_rows`), then the rest of the step (STAGE_DONE):
+ *       the arm-arm rows into d[2 env_rows:], grad[2 env_rows:] (selfdist.c), the task term,
+ *       the QP's rows and box (problem.c), the QP (qp.c) into x, y, A, b, on, and
+ *       q_next = q + x; without an env network, where there are candidates, it stops before
+ *       their rows (STAGE_ENV);
  *   plan.finish() -> stage
  *       after STAGE_ENV, with the env rows in d[:2 env_rows], grad[:2 env_rows] (the
- *       caller's: the env network, between the calls): the rest of the step.
+ *       caller's, between the calls): the rest of the step.
  * The step's counts and outcome go to the buffer `stats` (STAT_*), not into Python objects:
  * the caller copies the buffers once (their snapshot) and reads what it needs from it. */
 #pragma GCC diagnostic ignored "-Wunused-function" /* the included files' Python wrappers */
@@ -42,6 +46,9 @@
 #include "qp.c"
 #include "problem.c"
 #undef N
+#undef N_ARM
+#undef N_FRAMES
+#include "envnet.c"
 
 #include <link.h> /* dl_iterate_phdr (glibc; Python.h defines _GNU_SOURCE) */
 #include <time.h>
@@ -67,12 +74,17 @@ static int code_of(struct dl_phdr_info *info, size_t size, void *unused) {
 #define STEP_N 14        /* joints */
 #define STEP_CAPS 24     /* capsules, both arms */
 #define STEP_SEGMENTS 16 /* vicinity segments, both arms */
-#define STEP_ARRAYS 39   /* array arguments of Plan, but the hidden layers' */
+#define STEP_ARRAYS 39   /* array arguments of Plan, but the networks' layers' */
+#define ENV_POINTS 64    /* env network points the plan's scratch holds at first without
+                          * candidates (with c candidates: the most there can be, 18 c, up
+                          * to ENV_MAX_POINTS) */
+#define ENV_MAX_POINTS 1024
 #define WARM_MAX_BYTES 16384 /* the largest of the plan's arrays warmed but the weights */
 #define WARM_AFTER_S 2e-3    /* the warming only after a gap this long since the last step */
 /* What `step` and `finish` did: their result. */
 #define STAGE_DONE 0    /* the whole step: status, iterations, ... are the QP's */
-#define STAGE_ENV 1     /* up to the env rows, which the caller computes, then `finish` */
+#define STAGE_ENV 1     /* up to the env rows, which the caller computes (a plan without an
+                         * env network), then `finish` */
 #define STAGE_INVALID 2 /* an input failed a check: nothing done */
 #define STAGE_GROW 3    /* more points than the bound buffers hold: nothing done */
 #define STAGE_CONVERT 4 /* an input is no C-contiguous float64 array: nothing done */
@@ -81,13 +93,13 @@ static int code_of(struct dl_phdr_info *info, size_t size, void *unused) {
 /* The entries of `stats` (float64): the cloud's points (also where the buffers are too small),
  * the points kept, the env network's points per arm, the QP's status, iterations, KKT residual
  * and largest violation, and the seconds of the IK, the filter, the candidates and rows (the
- * env rows' too: from step's return to finish) and the QP. Only STAT_POINTS after STAGE_GROW. */
+ * env rows' too; the caller's: from step's return to finish) and the QP. Only STAT_POINTS after STAGE_GROW. */
 enum { STAT_POINTS, STAT_KEPT, STAT_LEFT, STAT_RIGHT, STAT_STATUS, STAT_ITERATIONS, STAT_KKT,
        STAT_VIOLATION, STAT_IK_S, STAT_FILTER_S, STAT_ROWS_S, STAT_QP_S, STATS };
 
 typedef struct {
     PyObject_HEAD
-    Arg args[STEP_ARRAYS + 2 * MAX_HIDDEN];
+    Arg args[STEP_ARRAYS + 2 * MAX_HIDDEN + ENV_ARRAYS];
     int n_args;
     Chain chain;
     const double *tcp, *q_min, *q_max;
@@ -101,6 +113,13 @@ typedef struct {
     Py_ssize_t candidates;
     double *val; /* link_core's scratch: candidates values, then as many indices */
     Net net;
+    /* the env network, where the plan runs it (has_env), and its scratch: the world points
+     * (env_world) and `env_rows`' (env_scratch) for up to env_points points */
+    EnvNet env;
+    int has_env;
+    float *env_mem, *env_scratch;
+    double *env_world;
+    Py_ssize_t env_points;
     /* what the step reads after its filter, fetched into the caches while it runs
      * (`filter_core`): the self network's weights (one buffer), the plan's smaller arrays
      * (WARM_MAX_BYTES at most each: not the pair biases, of which a step reads a few rows)
@@ -167,16 +186,37 @@ static void plan_dealloc(Plan *p) {
     arrays_release(p->args, p->n_args);
     arrays_release(p->point_args, 4);
     PyMem_Free(p->val);
+    free(p->env_mem);
     Py_TYPE(p)->tp_free((PyObject *)p);
+}
+
+/* The env scratch for n points (grown only; 0 with MemoryError set where out of memory),
+ * written once: its pages mapped here, not in a later step. */
+static int env_reserve(Plan *p, Py_ssize_t n) {
+    if (n <= p->env_points) return 1;
+    n = n > 2 * p->env_points ? n : 2 * p->env_points;
+    const size_t world = round_to(6 * (size_t)n, 16); /* (n, 3) float64, in floats */
+    const size_t floats = world + env_scratch_floats(&p->env, n);
+    const size_t bytes = round_to(floats * sizeof(float), 64);
+    float *mem = aligned_alloc(64, bytes);
+    if (!mem) {
+        PyErr_NoMemory();
+        return 0;
+    }
+    memset(mem, 0, bytes);
+    free(p->env_mem);
+    p->env_mem = mem, p->env_world = (double *)mem, p->env_scratch = mem + world;
+    p->env_points = n;
+    return 1;
 }
 
 static PyObject *plan_new(PyTypeObject *type, PyObject *a, PyObject *kw) {
     (void)kw;
-    PyObject *c[7], *f[6], *s[8], *pr[7], *h, *u[13];
+    PyObject *c[7], *f[6], *s[8], *pr[7], *h, *env, *u[13];
     Plan *p = (Plan *)type->tp_alloc(type, 0);
     if (!p) return NULL;
     double b_out;
-    if (!PyArg_ParseTuple(a, "(OOOOOOO)(iddd)(OOOOddOOdn)(OOOOOOOdddiO)(dd)(OOOOOddOOdid)(OLdd)i"
+    if (!PyArg_ParseTuple(a, "(OOOOOOO)(iddd)(OOOOddOOdn)(OOOOOOOdddiO)(dd)(OOOOOddOOdid)(OLdd)iO"
                           "(OOOOOOOOOOOOO)",
                           &c[0], &c[1], &c[2], &c[3], &c[4], &c[5], &c[6], &p->ik_iters,
                           &p->ik_damping, &p->ik_step_clip, &p->ik_rot_weight, &f[0], &f[1],
@@ -185,7 +225,7 @@ static PyObject *plan_new(PyTypeObject *type, PyObject *a, PyObject *kw) {
                           &b_out, &p->self_margin, &p->self_gate, &p->self_rows, &s[7],
                           &p->pinv_damping, &p->task_gain, &pr[0], &pr[1], &pr[2], &pr[3],
                           &pr[4], &p->alpha, &p->beta, &pr[5], &pr[6], &p->d_floor, &p->kind,
-                          &p->cbf_k, &h, &p->max_iter, &p->tol, &p->penalty, &p->env_rows, &u[0],
+                          &p->cbf_k, &h, &p->max_iter, &p->tol, &p->penalty, &p->env_rows, &env, &u[0],
                           &u[1], &u[2], &u[3], &u[4], &u[5], &u[6], &u[7], &u[8], &u[9], &u[10],
                           &u[11], &u[12]))
         goto fail;
@@ -228,6 +268,14 @@ static PyObject *plan_new(PyTypeObject *type, PyObject *a, PyObject *kw) {
         goto fail;
     if (!plan_array(p, s[7], 'f', -1, "warm")) goto fail;
     const int weights = p->n_args - 1;
+    /* the env network (None: the caller's, between step and finish) */
+    const int first_env = p->n_args;
+    p->has_env = env != Py_None && p->env_rows <= ENV_MAX_K;
+    if (p->has_env && (!env_net_of(env, p->args, &p->n_args, &p->env) ||
+                       !env_reserve(p, p->candidates && p->candidates <= ENV_MAX_POINTS / 18
+                                           ? 18 * p->candidates : ENV_POINTS)))
+        goto fail;
+    const int after_env = p->n_args;
     /* the QP */
     if (!(p->box_q_min = plan_array(p, pr[0], 'd', STEP_N, "box q_min")) ||
         !(p->box_q_max = plan_array(p, pr[1], 'd', STEP_N, "box q_max")) ||
@@ -255,8 +303,10 @@ static PyObject *plan_new(PyTypeObject *type, PyObject *a, PyObject *kw) {
         !(p->stats = plan_out(p, u[12], 'd', STATS, "stats")))
         goto fail;
     warm_add(p, &p->args[weights]); /* first: the most of it, read first */
-    for (int i = 0; i < p->n_args; i++)
-        if (i != weights && p->args[i].view.len <= WARM_MAX_BYTES) warm_add(p, &p->args[i]);
+    for (int i = 0; i < p->n_args; i++) /* (not the env network's: not every step reads it) */
+        if (i != weights && (i < first_env || i >= after_env) &&
+            p->args[i].view.len <= WARM_MAX_BYTES)
+            warm_add(p, &p->args[i]);
     if (code.hi) p->warm[p->n_warm++] = code;
     return (PyObject *)p;
 fail:
@@ -401,7 +451,19 @@ static PyObject *plan_step(Plan *p, PyObject *const *o, Py_ssize_t n_args) {
     memcpy(p->d, p->no_rows, (size_t)p->R * sizeof(double));
     memset(p->grad, 0, (size_t)p->R * STEP_N * sizeof(double));
     p->times[0] = t2 - t1, p->times[1] = t1 - t0, p->times[2] = now() - t2;
-    if (p->count[0] + p->count[1] > 0) { /* the env rows next, in numpy (then `finish`) */
+    const Py_ssize_t n_env = p->count[0] + p->count[1];
+    if (n_env > 0 && p->has_env && env_reserve(p, n_env)) { /* the env rows here */
+        for (Py_ssize_t i = 0; i < n_env; i++) {
+            const int64_t j = i < p->count[0] ? p->left[i] : p->right[i - p->count[0]];
+            memcpy(p->env_world + 3 * i, P + 3 * p->kept[j], 3 * sizeof(double));
+        }
+        Py_ssize_t taken[2];
+        env_rows(&p->env, p->q, p->S, p->env_world, n_env, p->count[0], p->links, p->env_rows,
+                 p->env_scratch, p->d, p->grad, taken);
+        p->times[2] = now() - t2;
+        result = plan_tail(p, K);
+    } else if (n_env > 0) { /* the env rows next, the caller's (then `finish`) */
+        PyErr_Clear(); /* (env_reserve's MemoryError: the caller's env rows allocate their own) */
         p->pending = 1, p->K = K;
         result = result_of(p, STAGE_ENV, K, NULL);
         p->env_from = now();
@@ -461,7 +523,7 @@ static PyTypeObject PlanType = {
     PyVarObject_HEAD_INIT(NULL, 0).tp_name = "gms_jax.realtime.native._step.Plan",
     .tp_basicsize = sizeof(Plan),
     .tp_flags = Py_TPFLAGS_DEFAULT,
-    .tp_doc = "Plan(chain, ik, filter, self_, task, problem, qp, env_rows, buffers): the "
+    .tp_doc = "Plan(chain, ik, filter, self_, task, problem, qp, env_rows, env, buffers): the "
               "controller's fixed arrays and the step's buffers for step() and finish() (step.c).",
     .tp_new = plan_new,
     .tp_dealloc = (destructor)plan_dealloc,
