@@ -30,11 +30,12 @@ def _inputs(rt, S):
     return seg_a.reshape(-1, 3), seg_b.reshape(-1, 3), a.reshape(-1, 3), b.reshape(-1, 3)
 
 
-def _filter(rt, S, pts):
-    """The kernel's kept indices (K,) and capsule distances (K, 24)."""
+def _filter(rt, S, pts, float32=True):
+    """The kernel's kept indices (K,) and capsule distances (K, 24) (float32: its float32
+    pre-tests where the CPU has AVX2; else the float64 ones)."""
     kept, d = np.empty(pts.shape[0], np.int64), np.empty((pts.shape[0], 24))
     k = native.filter.filter_points(pts, *_inputs(rt, S), rt.cap_r_flat, rt.r_cap, rt.margin,
-                                    kept, d)  # fmt: skip
+                                    kept, d, float32)  # fmt: skip
     return kept[:k], d[:k]
 
 
@@ -78,13 +79,17 @@ def _configurations(robot, rng, n):
 def test_filter_points_matches_numpy(ref, robot):
     """40 configurations with clouds of points near the arms, on their capsules, far away and
     non-finite: the kernel keeps the numpy filter's points (same order), and their capsule
-    distances agree to ATOL_D."""
+    distances agree to ATOL_D; its float32 pre-tests and its float64 ones give the same
+    numbers, bit for bit."""
     rng = np.random.default_rng(5)
     kept_any, worst = 0, 0.0
     for q in _configurations(robot, rng, 40):
         S = ref.chain.frames(q)
         pts, on_surface = _cloud(ref, S, rng)
         kept, d = _filter(ref, S, pts)
+        kept64, d64 = _filter(ref, S, pts, float32=False)
+        np.testing.assert_array_equal(kept, kept64)
+        np.testing.assert_array_equal(d, d64)
         ref_pts, ref_d = ref._filter(S, pts)
         assert np.all(np.diff(kept) > 0)
         np.testing.assert_array_equal(pts[kept], ref_pts)
@@ -135,16 +140,19 @@ def test_filter_points_direct_distances_and_degenerate_segments():
     assert 20 < k < near.any(axis=1).sum() - 5  # some removed by the capsules
 
 
-def test_filter_points_boundaries():
-    """Points 1e-12 m inside and outside r + margin of a capsule and r_cap of the vicinity
-    segment (its side and its end caps): the exact tests decide, not the kernel's boxes or
-    its squared pre-test (whose slack is ~6e-11 m here)."""
+@pytest.mark.parametrize("float32", [True, False])
+@pytest.mark.parametrize("delta", [1e-12, 1e-6, 1e-3])
+def test_filter_points_boundaries(delta, float32):
+    """Points delta inside and outside r + margin of a capsule and r_cap of the vicinity
+    segment (its side and its end caps): the exact tests decide, not the kernel's boxes or its
+    pre-tests (the float64 one's slack ~6e-11 m here; the float32 ones' 128 u R ~1.3e-4 m, R
+    ~17 m to the far capsules: 1e-12 and 1e-6 m fall in their shell, 1e-3 m outside)."""
     rng = np.random.default_rng(9)
     seg_a, seg_b = np.zeros((1, 3)), np.array([[0.4, 0.0, 0.0]])
     cap_a, cap_b = np.full((24, 3), 10.0), np.full((24, 3), 10.0)
     cap_a[0], cap_b[0] = seg_a[0], seg_b[0]  # one capsule on the segment, the others far
     cap_r = np.full(24, 0.05)
-    r_cap, margin, delta = 0.25, 0.01, 1e-12
+    r_cap, margin = 0.25, 0.01
     radius = np.array([0.06 + delta, 0.06 - delta, r_cap - delta, r_cap + delta])
     keep = np.array([True, False, True, False])
     u = rng.normal(size=(40, 3))
@@ -158,7 +166,7 @@ def test_filter_points_boundaries():
     expect = np.flatnonzero(np.repeat(keep, 80))
     kept, d = np.empty(len(pts), np.int64), np.empty((len(pts), 24))
     k = native.filter.filter_points(pts, seg_a, seg_b, cap_a, cap_b, cap_r, r_cap, margin, kept,
-                                    d)  # fmt: skip
+                                    d, float32)  # fmt: skip
     np.testing.assert_array_equal(kept[:k], expect)
     np.testing.assert_allclose(d[:k, 0], np.repeat(radius[keep], 80) - 0.05, rtol=0, atol=1e-15)
 

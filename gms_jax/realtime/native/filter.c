@@ -1,10 +1,12 @@
 /* The paper's point filter and the env network's candidate points: the C kernel of
  * `Controller._filter` and `Controller._link_points` (gms_jax/realtime/controller.py).
  *
- *   filter_points(points, seg_a, seg_b, cap_a, cap_b, cap_r, r_cap, margin, kept_out, d_out)
+ *   filter_points(points, seg_a, seg_b, cap_a, cap_b, cap_r, r_cap, margin, kept_out, d_out
+ *                 [, float32=True])
  *       -> K: the points within r_cap of a vicinity segment and at least `margin` from every
  *       capsule; their indices (ascending) in kept_out[:K], their signed distances to the 24
- *       capsules in d_out[:24 K] (row j: kept point j).
+ *       capsules in d_out[:24 K] (row j: kept point j). float32=False: the float64 pre-tests
+ *       only (the same numbers; for the tests).
  *   link_points(d_caps, link_first, link_second, env_gate, candidates, links_out, left_out,
  *               right_out) -> (n_left, n_right): the 18 gated-in links (links_out) and per arm
  *       the indices of the points the env network runs on (left_out[:n_left],
@@ -16,17 +18,33 @@
  * Unlike numpy's expanded form (|p - a|^2 - t (2 (p - a) . d - t |d|^2), ~1e-16 m^2 of
  * cancellation) it loses nothing to cancellation.
  *
- * The work per point is bounded by boxes: first the segments' box +- r_cap (as numpy's), then
- * per block of BLOCK segments or capsules the box of their endpoints padded by the reach of
- * the test. A point in the global box lies in ~1.4 of the 4 vicinity blocks' boxes and ~0.8 of
- * the 6 capsule blocks' (the paper scenario's clouds), so most segment distances are never
- * computed; within a block they are one vectorised loop. The points on the arms (most of those
- * in the box) go first, by a squared pre-test without square roots; only the points left get
- * all 24 exact capsule distances. (GCC vectorises the three loops over segments only where it
- * judges them hot: check with -fopt-info-vec after changing the code around them.) */
+ * Three passes over the points: the segments' box +- r_cap (as numpy's; four points a vector
+ * where the CPU has AVX2); the points not surely on the robot and near a segment; the exact
+ * capsule test of those (all 24 distances, in 4 lanes of float64 where the CPU has AVX2: the
+ * same operations, so the same numbers). The second pass, where the CPU has AVX2 and FMA, by
+ * float32 pre-tests of all segments and capsules at once that decide only where they are sure
+ * (below: the float64 tests in the shell between); without AVX2, by float64 tests bounded by
+ * boxes: per block of BLOCK segments or capsules the box of their endpoints padded by the
+ * reach of the test (a point in the global box lies in ~1.4 of the 4 vicinity blocks' boxes
+ * and ~0.8 of the 6 capsule blocks', the paper scenario's clouds), the points on the arms
+ * first by a squared pre-test without square roots. (GCC vectorises the loops over segments
+ * only where it judges them hot: check with -fopt-info-vec after changing the code around
+ * them.) */
 #include <float.h>
 
 #include "common.h"
+
+#if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))
+#include <immintrin.h>
+#define FILTER_AVX2 1
+#ifndef AVX2
+#define AVX2 __attribute__((target("avx2,fma")))
+#endif
+/* Whether the CPU (and OS) have AVX2 and FMA. */
+static int avx2_filter(void) {
+    return __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma");
+}
+#endif
 
 #define N_CAPS 24       /* capsules: left arm 12, then right 12 */
 #define N_LINKS 18      /* links: left arm 9, then right 9 */
@@ -184,6 +202,227 @@ static int clear_of(const Capsules *restrict c, double x, double y, double z, do
     return clear == N_CAPS;
 }
 
+/* The cursor over the spans to warm (`filter_core`), and its next two lines fetched. */
+typedef struct {
+    const Span *spans;
+    int n, at;
+    const char *line;
+} Warm;
+
+static inline void warm_step(Warm *w) {
+    if (w->at < w->n) {
+        __builtin_prefetch(w->line, 0, 2);
+        __builtin_prefetch(w->line + 64, 0, 2);
+        if ((w->line += 128) >= w->spans[w->at].hi && ++w->at < w->n) w->line = w->spans[w->at].lo;
+    }
+}
+
+#ifdef FILTER_AVX2
+/* The first pass on points [0, n4) (n4 a multiple of 4) of a bounded box: four points' 12
+ * coordinates in three vectors against the bounds in the same order (x0 y0 z0 x1 | y1 z1 x2
+ * y2 | z2 x3 y3 z3), a point in the box where its three bits are set (ordered comparisons: a
+ * NaN or an infinite coordinate is in no bounded box); returns how many, their indices in
+ * kept. */
+AVX2 static Py_ssize_t box_pass_avx2(const double *P, Py_ssize_t n4, const Box *b, int64_t *kept,
+                                     Warm *w) {
+    const double *lo = b->lo, *hi = b->hi;
+    const __m256d lo0 = _mm256_setr_pd(lo[0], lo[1], lo[2], lo[0]),
+                  lo1 = _mm256_setr_pd(lo[1], lo[2], lo[0], lo[1]),
+                  lo2 = _mm256_setr_pd(lo[2], lo[0], lo[1], lo[2]),
+                  hi0 = _mm256_setr_pd(hi[0], hi[1], hi[2], hi[0]),
+                  hi1 = _mm256_setr_pd(hi[1], hi[2], hi[0], hi[1]),
+                  hi2 = _mm256_setr_pd(hi[2], hi[0], hi[1], hi[2]);
+    Py_ssize_t n_box = 0;
+    for (Py_ssize_t i = 0; i < n4; i += 4) {
+        for (int k = 0; k < 4; k++) warm_step(w);
+        const double *p = P + 3 * i;
+        const __m256d v0 = _mm256_loadu_pd(p), v1 = _mm256_loadu_pd(p + 4),
+                      v2 = _mm256_loadu_pd(p + 8);
+        const int m0 = _mm256_movemask_pd(_mm256_and_pd(_mm256_cmp_pd(v0, lo0, _CMP_GE_OQ),
+                                                        _mm256_cmp_pd(v0, hi0, _CMP_LE_OQ)));
+        const int m1 = _mm256_movemask_pd(_mm256_and_pd(_mm256_cmp_pd(v1, lo1, _CMP_GE_OQ),
+                                                        _mm256_cmp_pd(v1, hi1, _CMP_LE_OQ)));
+        const int m2 = _mm256_movemask_pd(_mm256_and_pd(_mm256_cmp_pd(v2, lo2, _CMP_GE_OQ),
+                                                        _mm256_cmp_pd(v2, hi2, _CMP_LE_OQ)));
+        const int m = m0 | m1 << 4 | m2 << 8;
+        for (int k = 0; k < 4; k++) {
+            kept[n_box] = i + k;
+            n_box += ((m >> (3 * k)) & 7) == 7;
+        }
+    }
+    return n_box;
+}
+#endif
+
+/* The third pass: in place in kept[:n], the points `clear_of` the capsules, their distances in
+ * d_out; returns how many. Compiled for x86-64-v3 too (the loop over the capsules in 4 lanes
+ * of float64, not 2: the same IEEE operations in the same order, so the same numbers, as
+ * -std=c11 contracts none to FMA), the loader picking one. */
+#if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__)
+__attribute__((target_clones("arch=x86-64-v3", "default")))
+#endif
+static Py_ssize_t clear_pass(const double *P, int64_t *kept, Py_ssize_t n,
+                             const Capsules *restrict caps, double margin, double *d_out) {
+    Py_ssize_t k = 0;
+    for (Py_ssize_t j = 0; j < n; j++) {
+        const double *p = P + 3 * kept[j];
+        /* row k is scratch until the point is kept */
+        if (clear_of(caps, p[0], p[1], p[2], margin, d_out + N_CAPS * k)) kept[k++] = kept[j];
+    }
+    return k;
+}
+
+/* ---- the float32 pre-tests (AVX2) -------------------------------------------------------
+ * Where the CPU has AVX2 and FMA, the second pass tests each point in the box against all 24
+ * capsules and all vicinity segments at once, eight a vector in float32 and without a branch
+ * on the outcome, instead of the float64 tests block by block (a branch per block whose
+ * outcome follows no pattern over a new cloud). The float32 distances are used only where
+ * they decide surely, so the kept points are the float64 tests': coordinates relative to the
+ * centre c of the global box, all of them (the box's corners, the segments' and capsules'
+ * endpoints) within R of c, are rounded to float32 (each by <= u R, u = 2^-24; the segments'
+ * d = b - a by <= 2 u R) and the distance of the rounded point to the rounded segment moves
+ * by <= 7 u R; the clamped projection in float32 then errs by <= ~16 u R (a component of
+ * e = p - a - t d by <= ~9 u R whatever t in [0, 1] the rounding gives: e stays a vector to a
+ * point of the segment, and t's error along it only second order), so by < F32_SLACK = 128
+ * u R in all. A point is surely near (kept for the exact capsule test) below r_cap -
+ * F32_SLACK from a segment, surely not above r_cap + F32_SLACK from all; in between (a
+ * shell ~2e-5 m thick at R ~ 1 m) the float64 `near_any` decides. A point below r + margin -
+ * F32_SLACK from a capsule is surely on the robot (the exact test would drop it); the others
+ * go on to it. Non-finite segments or capsules: the float64 tests. */
+#define F32_SLACK 128.0 /* in u R, u = 2^-24 */
+#define LANES32 8
+#define F32_SEGMENTS ((MAX_SEGMENTS + LANES32 - 1) / LANES32 * LANES32)
+
+/* The float32 lanes of the segments (padded to 8 with far-away points, whose squared
+ * distances overflow to inf: never near) and capsules, and their thresholds (squared, rounded
+ * toward the safe side). */
+typedef struct {
+    float ax[F32_SEGMENTS], ay[F32_SEGMENTS], az[F32_SEGMENTS];
+    float dx[F32_SEGMENTS], dy[F32_SEGMENTS], dz[F32_SEGMENTS], inv_dd[F32_SEGMENTS];
+    int groups;
+} Lanes;
+
+typedef struct {
+    Lanes seg, caps;
+    float robot_sq[N_CAPS]; /* (r + margin - slack)^2 rounded down; -1 (never) where <= 0 */
+    float near_lo, near_hi; /* (r_cap - slack)^2 rounded down, (r_cap + slack)^2 up */
+    double c[3];
+} Float32Tests;
+
+/* x rounded to float32 toward zero (below), or away from it (above): a threshold on the safe
+ * side of x. */
+static float f32_below(double x) {
+    float f = (float)x;
+    return (double)f > x ? nextafterf(f, -INFINITY) : f;
+}
+static float f32_above(double x) {
+    float f = (float)x;
+    return (double)f < x ? nextafterf(f, INFINITY) : f;
+}
+
+/* The largest |coordinate - c| of the n segments of s (a and a + d); -1 where one is not
+ * finite. */
+static double extent_of(const Segments *s, const double c[3], double R) {
+    for (int i = 0; i < s->n; i++) {
+        const double a[3] = {s->ax[i], s->ay[i], s->az[i]}, d[3] = {s->dx[i], s->dy[i], s->dz[i]};
+        for (int k = 0; k < 3; k++) {
+            const double e = fmax(fabs(a[k] - c[k]), fabs(a[k] + d[k] - c[k]));
+            if (!isfinite(e) || !isfinite(s->inv_dd[i])) return -1.0;
+            R = fmax(R, e);
+        }
+    }
+    return R;
+}
+
+static void lanes_of(const Segments *s, const double c[3], Lanes *L) {
+    L->groups = (s->n + LANES32 - 1) / LANES32;
+    for (int i = 0; i < L->groups * LANES32; i++) {
+        const int in = i < s->n;
+        L->ax[i] = in ? (float)(s->ax[i] - c[0]) : 1e30f;
+        L->ay[i] = in ? (float)(s->ay[i] - c[1]) : 1e30f;
+        L->az[i] = in ? (float)(s->az[i] - c[2]) : 1e30f;
+        L->dx[i] = in ? (float)s->dx[i] : 0.0f;
+        L->dy[i] = in ? (float)s->dy[i] : 0.0f;
+        L->dz[i] = in ? (float)s->dz[i] : 0.0f;
+        L->inv_dd[i] = in ? (float)s->inv_dd[i] : 0.0f; /* (may overflow to inf: see sq8) */
+    }
+}
+
+/* The float32 tests of the segments and capsules within the box `all`, or 0 where they do not
+ * apply (a non-finite coordinate). */
+static int float32_tests_of(const Segments *seg, const Capsules *caps, const Box *all,
+                            double r_cap, double margin, Float32Tests *t) {
+    double R = 0.0;
+    for (int k = 0; k < 3; k++) {
+        t->c[k] = 0.5 * (all->lo[k] + all->hi[k]);
+        R = fmax(R, 0.5 * (all->hi[k] - all->lo[k]));
+    }
+    R = extent_of(&caps->seg, t->c, extent_of(seg, t->c, R));
+    if (!(R >= 0.0) || !isfinite(R) || !isfinite(r_cap) || !isfinite(margin)) return 0;
+    const double slack = F32_SLACK * 0x1p-24 * R;
+    lanes_of(seg, t->c, &t->seg);
+    lanes_of(&caps->seg, t->c, &t->caps);
+    for (int i = 0; i < N_CAPS; i++) {
+        const double sure = caps->r[i] + margin - slack;
+        t->robot_sq[i] = sure > 0.0 ? f32_below(sure * sure) : -1.0f;
+    }
+    const double lo = r_cap - slack, hi = r_cap + slack;
+    t->near_lo = lo > 0.0 ? f32_below(lo * lo) : -1.0f;
+    t->near_hi = f32_above(hi * hi);
+    return 1;
+}
+
+#ifdef FILTER_AVX2
+/* Squared distances of p to the 8 segments of L at `at`: the clamped projection (max then min
+ * return their second operand, 0 or 1, for a NaN t: inf * 0 of an overflowed inv_dd). */
+AVX2 static inline __m256 sq8(const Lanes *L, int at, __m256 px, __m256 py, __m256 pz) {
+    const __m256 dx = _mm256_loadu_ps(L->dx + at), dy = _mm256_loadu_ps(L->dy + at),
+                 dz = _mm256_loadu_ps(L->dz + at);
+    const __m256 ex = _mm256_sub_ps(px, _mm256_loadu_ps(L->ax + at)),
+                 ey = _mm256_sub_ps(py, _mm256_loadu_ps(L->ay + at)),
+                 ez = _mm256_sub_ps(pz, _mm256_loadu_ps(L->az + at));
+    __m256 t = _mm256_fmadd_ps(ez, dz, _mm256_fmadd_ps(ey, dy, _mm256_mul_ps(ex, dx)));
+    t = _mm256_mul_ps(t, _mm256_loadu_ps(L->inv_dd + at));
+    t = _mm256_min_ps(_mm256_max_ps(t, _mm256_setzero_ps()), _mm256_set1_ps(1.0f));
+    const __m256 fx = _mm256_fnmadd_ps(t, dx, ex), fy = _mm256_fnmadd_ps(t, dy, ey),
+                 fz = _mm256_fnmadd_ps(t, dz, ez);
+    return _mm256_fmadd_ps(fz, fz, _mm256_fmadd_ps(fy, fy, _mm256_mul_ps(fx, fx)));
+}
+
+/* The second pass by the float32 tests: in place in kept[:n_box], the points not surely on
+ * the robot and near a segment (surely, or by `near_any` in the shell between); returns how
+ * many. */
+AVX2 static Py_ssize_t near_points_avx2(const double *P, int64_t *kept, Py_ssize_t n_box,
+                                        const Float32Tests *t, const Segments *seg, double r2) {
+    const __m256 lo = _mm256_set1_ps(t->near_lo), hi = _mm256_set1_ps(t->near_hi);
+    Py_ssize_t n = 0;
+    for (Py_ssize_t j = 0; j < n_box; j++) {
+        const int64_t i = kept[j];
+        const double *p = P + 3 * i;
+        const __m256 px = _mm256_set1_ps((float)(p[0] - t->c[0])),
+                     py = _mm256_set1_ps((float)(p[1] - t->c[1])),
+                     pz = _mm256_set1_ps((float)(p[2] - t->c[2]));
+        __m256 robot = _mm256_setzero_ps(), sure = robot, maybe = robot;
+        for (int v = 0; v < N_CAPS; v += LANES32)
+            robot = _mm256_or_ps(robot, _mm256_cmp_ps(sq8(&t->caps, v, px, py, pz),
+                                                      _mm256_loadu_ps(t->robot_sq + v),
+                                                      _CMP_LT_OQ));
+        for (int v = 0; v < t->seg.groups * LANES32; v += LANES32) {
+            const __m256 d2 = sq8(&t->seg, v, px, py, pz);
+            sure = _mm256_or_ps(sure, _mm256_cmp_ps(d2, lo, _CMP_LT_OQ));
+            maybe = _mm256_or_ps(maybe, _mm256_cmp_ps(d2, hi, _CMP_LE_OQ));
+        }
+        const int off = _mm256_movemask_ps(robot) == 0;
+        int near = _mm256_movemask_ps(sure) != 0;
+        if (off & !near & (_mm256_movemask_ps(maybe) != 0)) /* (rare: one branch) */
+            near = near_any(seg, p[0], p[1], p[2], r2);
+        kept[n] = i;
+        n += off & near;
+    }
+    return n;
+}
+#endif
+
 /* `filter_points` on plain arrays: P (n, 3), the n_seg vicinity segments sa, sb, the 24
  * capsules ca, cb (24, 3) and radii cr (24,); returns K (kept[:K], d_out[:24 K]). The n_warm
  * spans `warm` are asked for in the caches meanwhile (prefetches, two lines a point of the
@@ -193,7 +432,7 @@ static int clear_of(const Capsules *restrict c, double x, double y, double z, do
 static Py_ssize_t filter_core(const double *P, Py_ssize_t n, const double *sa, const double *sb,
                               int n_seg, const double *ca, const double *cb, const double *cr,
                               double r_cap, double margin, int64_t *kept, double *d_out,
-                              const Span *warm, int n_warm) {
+                              const Span *warm, int n_warm, int float32) {
     double reach[MAX_SEGMENTS];
     for (int i = 0; i < n_seg; i++) reach[i] = r_cap;
     Segments seg;
@@ -210,34 +449,37 @@ static Py_ssize_t filter_core(const double *P, Py_ssize_t n, const double *sa, c
      * point cost ~5 us of the ~30 of 2,000 points in a new order); those not surely on the
      * robot and near it (the cheap tests, robot points first: they are most of the points
      * near the arms); then the exact capsule test. */
-    Py_ssize_t n_box = 0, n_near = 0, k = 0;
-    int span = 0;
-    const char *line = n_warm ? warm[0].lo : NULL;
-    for (Py_ssize_t i = 0; i < n; i++) {
+    Py_ssize_t n_box = 0, n_near = 0, start = 0;
+    Warm w = {warm, n_warm, 0, n_warm ? warm[0].lo : NULL};
+#ifdef FILTER_AVX2
+    int bounded = 1;
+    for (int k = 0; k < 3; k++) bounded &= isfinite(all.lo[k]) && isfinite(all.hi[k]);
+    if (bounded && avx2_filter()) n_box = box_pass_avx2(P, start = n / 4 * 4, &all, kept, &w);
+#endif
+    for (Py_ssize_t i = start; i < n; i++) {
         const double x = P[3 * i], y = P[3 * i + 1], z = P[3 * i + 2];
-        if (span < n_warm) {
-            __builtin_prefetch(line, 0, 2);
-            __builtin_prefetch(line + 64, 0, 2);
-            if ((line += 128) >= warm[span].hi && ++span < n_warm) line = warm[span].lo;
-        }
+        warm_step(&w);
         /* the isfinite test only matters for an unbounded box (r_cap = inf) */
         kept[n_box] = i;
         n_box += in_box(&all, x, y, z) & (isfinite(x) != 0) & (isfinite(y) != 0) &
                  (isfinite(z) != 0);
     }
-    for (; span < n_warm; line = ++span < n_warm ? warm[span].lo : NULL)
-        for (; line < warm[span].hi; line += 64) __builtin_prefetch(line, 0, 2);
-    for (Py_ssize_t j = 0; j < n_box; j++) {
-        const double *p = P + 3 * kept[j];
-        if (!on_robot(&caps, p[0], p[1], p[2]) && near_any(&seg, p[0], p[1], p[2], r2))
-            kept[n_near++] = kept[j];
-    }
-    for (Py_ssize_t j = 0; j < n_near; j++) {
-        const double *p = P + 3 * kept[j];
-        /* row k is scratch until the point is kept */
-        if (clear_of(&caps, p[0], p[1], p[2], margin, d_out + N_CAPS * k)) kept[k++] = kept[j];
-    }
-    return k;
+    for (; w.at < n_warm; w.line = ++w.at < n_warm ? warm[w.at].lo : NULL)
+        for (; w.line < warm[w.at].hi; w.line += 64) __builtin_prefetch(w.line, 0, 2);
+#ifdef FILTER_AVX2
+    Float32Tests f32;
+    if (float32 && avx2_filter() && float32_tests_of(&seg, &caps, &all, r_cap, margin, &f32))
+        n_near = near_points_avx2(P, kept, n_box, &f32, &seg, r2);
+    else
+#else
+    (void)float32;
+#endif
+        for (Py_ssize_t j = 0; j < n_box; j++) {
+            const double *p = P + 3 * kept[j];
+            if (!on_robot(&caps, p[0], p[1], p[2]) && near_any(&seg, p[0], p[1], p[2], r2))
+                kept[n_near++] = kept[j];
+        }
+    return clear_pass(P, kept, n_near, &caps, margin, d_out);
 }
 
 static PyObject *py_filter_points(PyObject *self, PyObject *a) {
@@ -246,8 +488,9 @@ static PyObject *py_filter_points(PyObject *self, PyObject *a) {
     Arg args[8] = {0};
     PyObject *result = NULL;
     double r_cap, margin;
-    if (!PyArg_ParseTuple(a, "OOOOOOddOO", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5], &r_cap,
-                          &margin, &o[6], &o[7]))
+    int float32 = 1;
+    if (!PyArg_ParseTuple(a, "OOOOOOddOO|p", &o[0], &o[1], &o[2], &o[3], &o[4], &o[5], &r_cap,
+                          &margin, &o[6], &o[7], &float32))
         return NULL;
     const double *P = arg_array(o[0], &args[0], 'd', -1, 0, "points");
     if (!P) goto done;
@@ -273,7 +516,7 @@ static PyObject *py_filter_points(PyObject *self, PyObject *a) {
     if (!d_out) goto done;
 
     const Py_ssize_t k = filter_core(P, n, sa, sb, (int)n_seg, ca, cb, cr, r_cap, margin, kept,
-                                     d_out, NULL, 0);
+                                     d_out, NULL, 0, float32);
     result = PyLong_FromSsize_t(k);
 done:
     arrays_release(args, 8);
@@ -423,5 +666,10 @@ static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "gms_jax.realtime.nat
                                     "The point filter and the env candidates (filter.c).", -1,
                                     methods, NULL, NULL, NULL, NULL};
 
-PyMODINIT_FUNC PyInit__filter(void) { return PyModule_Create(&module); }
+PyMODINIT_FUNC PyInit__filter(void) {
+#ifdef FILTER_AVX2
+    __builtin_cpu_init(); /* for __builtin_cpu_supports (idempotent) */
+#endif
+    return PyModule_Create(&module);
+}
 #endif

@@ -441,7 +441,7 @@ static PyObject *plan_step(Plan *p, PyObject *const *o, Py_ssize_t n_args) {
     vicinity_of(p->S, p->tcp, seg_a, seg_b);
     capsules_world(p->S, p->cap_frame, 12, p->cap_a, p->cap_b, p->world_a, p->world_b);
     K = filter_core(P, n, seg_a, seg_b, STEP_SEGMENTS, p->world_a, p->world_b, p->cap_r, p->r_cap,
-                    p->margin, p->kept, p->d_caps, p->warm, n_warm);
+                    p->margin, p->kept, p->d_caps, p->warm, n_warm, 1);
     const double t1 = now();
     ik_solve(&p->chain, q_init, p->tp, p->tr, p->tcp, p->q_min, p->q_max, p->ik_iters,
              p->ik_damping, p->ik_step_clip, p->ik_rot_weight, p->q_de);
