@@ -52,6 +52,11 @@ static inline void *arg_array(PyObject *obj, Arg *arg, char kind, Py_ssize_t cou
     return arg->view.buf;
 }
 
+/* fmin / fmax (where one operand is NaN, the other) as inline comparisons: GCC calls libm's
+ * for them unless it may assume no NaN (-ffinite-math-only). */
+static inline double min_of(double a, double b) { return isnan(a) ? b : b < a ? b : a; }
+static inline double max_of(double a, double b) { return isnan(a) ? b : b > a ? b : a; }
+
 static inline Py_ssize_t arg_count(const Arg *arg) { return arg->view.len / arg->view.itemsize; }
 
 static inline void arrays_release(Arg *args, int n) {

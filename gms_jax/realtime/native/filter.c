@@ -85,14 +85,15 @@ typedef struct {
     double r[N_CAPS], reject_sq[N_CAPS];
 } Capsules;
 
-/* The box of the endpoints of segments [start, end) padded by `pad`. A NaN endpoint gives a
- * NaN bound, which no point passes. */
+/* The box of the endpoints of segments [start, end) padded by `pad`. A NaN coordinate is
+ * skipped (fmin / fmax semantics: `min_of`); a segment with one is near no point (its
+ * distances are NaN), and where all are NaN the box is empty. */
 static Box box_of(const double *a, const double *b, int start, int end, double pad) {
     Box box = {{INFINITY, INFINITY, INFINITY}, {-INFINITY, -INFINITY, -INFINITY}};
     for (int i = start; i < end; i++)
         for (int k = 0; k < 3; k++) {
-            box.lo[k] = fmin(box.lo[k], fmin(a[3 * i + k], b[3 * i + k]));
-            box.hi[k] = fmax(box.hi[k], fmax(a[3 * i + k], b[3 * i + k]));
+            box.lo[k] = min_of(box.lo[k], min_of(a[3 * i + k], b[3 * i + k]));
+            box.hi[k] = max_of(box.hi[k], max_of(a[3 * i + k], b[3 * i + k]));
         }
     for (int k = 0; k < 3; k++) box.lo[k] -= pad, box.hi[k] += pad;
     return box;
@@ -126,7 +127,7 @@ static void segments_of(const double *a, const double *b, const double *reach, i
     for (int start = 0; start < n; start += BLOCK) {
         const int end = start + BLOCK < n ? start + BLOCK : n;
         double pad = 0.0;
-        for (int i = start; i < end; i++) pad = fmax(pad, reach[i]);
+        for (int i = start; i < end; i++) pad = max_of(pad, reach[i]);
         s->box[start / BLOCK] = box_of(a, b, start, end, pad * (1.0 + SLACK));
     }
 }
@@ -326,9 +327,9 @@ static double extent_of(const Segments *s, const double c[3], double R) {
     for (int i = 0; i < s->n; i++) {
         const double a[3] = {s->ax[i], s->ay[i], s->az[i]}, d[3] = {s->dx[i], s->dy[i], s->dz[i]};
         for (int k = 0; k < 3; k++) {
-            const double e = fmax(fabs(a[k] - c[k]), fabs(a[k] + d[k] - c[k]));
+            const double e = max_of(fabs(a[k] - c[k]), fabs(a[k] + d[k] - c[k]));
             if (!isfinite(e) || !isfinite(s->inv_dd[i])) return -1.0;
-            R = fmax(R, e);
+            R = max_of(R, e);
         }
     }
     return R;
@@ -355,7 +356,7 @@ static int float32_tests_of(const Segments *seg, const Capsules *caps, const Box
     double R = 0.0;
     for (int k = 0; k < 3; k++) {
         t->c[k] = 0.5 * (all->lo[k] + all->hi[k]);
-        R = fmax(R, 0.5 * (all->hi[k] - all->lo[k]));
+        R = max_of(R, 0.5 * (all->hi[k] - all->lo[k]));
     }
     R = extent_of(&caps->seg, t->c, extent_of(seg, t->c, R));
     if (!(R >= 0.0) || !isfinite(R) || !isfinite(r_cap) || !isfinite(margin)) return 0;

@@ -103,7 +103,7 @@ static void rotation_error(const double *Rt, const double *R, double *out) {
     const double x = 0.5 * (e[7] - e[5]), y = 0.5 * (e[2] - e[6]), z = 0.5 * (e[3] - e[1]);
     const double trace = e[0] + e[4] + e[8];
     const double s = sqrt(x * x + y * y + z * z);
-    const double c = fmin(fmax(0.5 * (trace - 1.0), -1.0), 1.0);
+    const double c = min_of(max_of(0.5 * (trace - 1.0), -1.0), 1.0);
     const double angle = atan2(s, c);
     if (c < 0) { /* the axis from the symmetric part (E + E^T) / 2 - c I = (1 - c) u u^T */
         double outer[9];
@@ -113,12 +113,12 @@ static void rotation_error(const double *Rt, const double *R, double *out) {
         int i = 0;
         for (int k = 1; k < 3; k++)
             if (outer[4 * k] > outer[4 * i]) i = k;
-        const double scale = 1.0 / sqrt(fmax(outer[4 * i] * (1.0 - c), DBL_MIN));
+        const double scale = 1.0 / sqrt(max_of(outer[4 * i] * (1.0 - c), DBL_MIN));
         const double col[3] = {outer[i] * scale, outer[3 + i] * scale, outer[6 + i] * scale};
         const double sign = col[0] * x + col[1] * y + col[2] * z < 0 ? -angle : angle;
         for (int k = 0; k < 3; k++) out[k] = sign * col[k];
     } else { /* angle / s -> 1 as s -> 0 */
-        const double f = angle / fmax(s, DBL_MIN);
+        const double f = angle / max_of(s, DBL_MIN);
         out[0] = x * f, out[1] = y * f, out[2] = z * f;
     }
 }
@@ -164,7 +164,7 @@ static void ik_solve(const Chain *ch, const double *q_init, const double *tp, co
                      const double *tcp, const double *lo, const double *hi, int iters,
                      double damping, double step_clip, double rot_weight, double *q) {
     const double w[6] = {1.0, 1.0, 1.0, rot_weight, rot_weight, rot_weight};
-    for (int j = 0; j < 2 * N_ARM; j++) q[j] = fmin(fmax(q_init[j], lo[j]), hi[j]);
+    for (int j = 0; j < 2 * N_ARM; j++) q[j] = min_of(max_of(q_init[j], lo[j]), hi[j]);
     for (int it = 0; it < iters; it++) {
         double S[2 * N_FRAMES * 16], J[6 * N_ARM], err[6], dq[2 * N_ARM];
         for (int arm = 0; arm < 2; arm++) {
@@ -179,11 +179,11 @@ static void ik_solve(const Chain *ch, const double *q_init, const double *tp, co
             double *d = dq + arm * N_ARM;
             damped_pinv_apply(J, damping, err, d);
             double largest = 0.0; /* |dq|_inf <= step_clip */
-            for (int k = 0; k < N_ARM; k++) largest = fmax(largest, fabs(d[k]));
+            for (int k = 0; k < N_ARM; k++) largest = max_of(largest, fabs(d[k]));
             if (largest > step_clip)
                 for (int k = 0; k < N_ARM; k++) d[k] *= step_clip / largest;
         }
-        for (int j = 0; j < 2 * N_ARM; j++) q[j] = fmin(fmax(q[j] + dq[j], lo[j]), hi[j]);
+        for (int j = 0; j < 2 * N_ARM; j++) q[j] = min_of(max_of(q[j] + dq[j], lo[j]), hi[j]);
     }
 }
 

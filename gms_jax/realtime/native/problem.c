@@ -30,17 +30,17 @@ static int problem_core(const double *q, const double *q_de, double *dq_task, co
     int finite = 1;
     for (int j = 0; j < N; j++) {
         finite &= isfinite(dq_task[j]) && isfinite(q_de[j]);
-        dq_task[j] = fmin(fmax(dq_task[j], -clip[j]), clip[j]);
+        dq_task[j] = min_of(max_of(dq_task[j], -clip[j]), clip[j]);
         g[j] = -alpha * dq_task[j] + beta * (q[j] - q_de[j]);
-        const double l = fmax(q_min[j] - q[j], dq_min[j]), h = fmin(q_max[j] - q[j], dq_max[j]);
-        lo[j] = fmin(l, dq_max[j]);
-        hi[j] = fmax(h, dq_min[j]);
+        const double l = max_of(q_min[j] - q[j], dq_min[j]), h = min_of(q_max[j] - q[j], dq_max[j]);
+        lo[j] = min_of(l, dq_max[j]);
+        hi[j] = max_of(h, dq_min[j]);
     }
     for (Py_ssize_t r = 0; r < R; r++) {
         const double dr = d[r];
         finite &= !isnan(dr);
         on[r] = isfinite(dr) && dr < activation[r];
-        const double d_safe = fmax(isfinite(dr) ? dr : 1.0, d_floor);
+        const double d_safe = max_of(isfinite(dr) ? dr : 1.0, d_floor);
         for (int j = 0; j < N; j++) {
             finite &= isfinite(grad[N * r + j]);
             /* as numpy's grad / d_safe: a division, not the reciprocal's product */
