@@ -140,6 +140,27 @@ def test_filter_points_direct_distances_and_degenerate_segments():
     assert 20 < k < near.any(axis=1).sum() - 5  # some removed by the capsules
 
 
+def test_filter_points_non_finite_segments(ref, robot):
+    """A NaN in a vicinity segment or a capsule (no float32 pre-tests then): the same kept
+    points and distances as the float64 pre-tests; the other segments keep points, a NaN
+    capsule none (no point is clear of it: numpy's minimum)."""
+    rng = np.random.default_rng(12)
+    S = ref.chain.frames(C.Q_HOME)
+    pts = _cloud(ref, S, rng)[0]
+    for which in ("segment", "capsule"):
+        seg_a, seg_b, a, b = (x.copy() for x in _inputs(ref, S))
+        (seg_b if which == "segment" else b)[3, 1] = np.nan
+        out = []
+        for float32 in (True, False):
+            kept, d = np.empty(len(pts), np.int64), np.empty((len(pts), 24))
+            k = native.filter.filter_points(pts, seg_a, seg_b, a, b, ref.cap_r_flat, ref.r_cap,
+                                            ref.margin, kept, d, float32)  # fmt: skip
+            out.append((kept[:k], d[:k]))
+        np.testing.assert_array_equal(out[0][0], out[1][0])
+        np.testing.assert_array_equal(out[0][1], out[1][1])
+        assert (len(out[0][0]) > 10) == (which == "segment"), (which, len(out[0][0]))
+
+
 @pytest.mark.parametrize("float32", [True, False])
 @pytest.mark.parametrize("delta", [1e-12, 1e-6, 1e-3])
 def test_filter_points_boundaries(delta, float32):

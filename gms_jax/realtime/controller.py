@@ -872,7 +872,8 @@ class Controller:
         widths = [W.shape[1] for W in net.kernels[:-1]]
         if kernel is None or not (net.kinematic and net.activation == "silu"
                                   and net.dtype == np.float32 and net.n_joints == 7
-                                  and len(net.kernels) <= 16 and max(widths) <= 2048):  # fmt: skip
+                                  and 2 <= len(net.kernels) <= 16
+                                  and max(widths, default=0) <= 2048):  # fmt: skip
             return None
         c = np.ascontiguousarray
         heads = net._link_heads or (np.arange(9), np.arange(9))

@@ -61,7 +61,8 @@ static void link_frames(const double *S, const double *fij, int arm, double R[N_
         const double *A = S + 16 * (arm * N_FRAMES + i), *B = fij + 16 * (arm * N_FRAMES + i);
         for (int r = 0; r < 3; r++) {
             for (int c = 0; c < 3; c++)
-                R[i][3 * r + c] = A[4 * r] * B[c] + A[4 * r + 1] * B[4 + c] + A[4 * r + 2] * B[8 + c];
+                R[i][3 * r + c] =
+                    A[4 * r] * B[c] + A[4 * r + 1] * B[4 + c] + A[4 * r + 2] * B[8 + c];
             o[i][r] = A[4 * r] * B[3] + A[4 * r + 1] * B[7] + A[4 * r + 2] * B[11] + A[4 * r + 3];
         }
     }
@@ -438,7 +439,8 @@ static void env_rows(const EnvNet *net, const double *q, const double *S, const 
         if (at[s] >= 0) slot[m] = s, row_of[m] = at[s], head_of[m] = head[s], m++;
     if (m == 0) return;
     const size_t m_rows = round_to((size_t)m, ROWS), H = net->n[L - 2];
-    for (size_t r = (size_t)m; r < m_rows; r++) row_of[r] = row_of[m - 1], head_of[r] = head_of[m - 1];
+    for (size_t r = (size_t)m; r < m_rows; r++)
+        row_of[r] = row_of[m - 1], head_of[r] = head_of[m - 1];
     for (size_t r = 0; r < m_rows; r++) /* d out / d h: the head's column of the output layer */
         for (size_t a = 0; a < H; a++) g[r * H + a] = net->W[L - 1][a * n_out + head_of[r]];
     for (int l = L - 2; l >= 0; l--) {

@@ -327,9 +327,9 @@ static double extent_of(const Segments *s, const double c[3], double R) {
     for (int i = 0; i < s->n; i++) {
         const double a[3] = {s->ax[i], s->ay[i], s->az[i]}, d[3] = {s->dx[i], s->dy[i], s->dz[i]};
         for (int k = 0; k < 3; k++) {
-            const double e = max_of(fabs(a[k] - c[k]), fabs(a[k] + d[k] - c[k]));
-            if (!isfinite(e) || !isfinite(s->inv_dd[i])) return -1.0;
-            R = max_of(R, e);
+            const double e0 = fabs(a[k] - c[k]), e1 = fabs(a[k] + d[k] - c[k]);
+            if (!isfinite(e0) || !isfinite(e1) || !isfinite(s->inv_dd[i])) return -1.0;
+            R = max_of(R, max_of(e0, e1));
         }
     }
     return R;
@@ -358,7 +358,8 @@ static int float32_tests_of(const Segments *seg, const Capsules *caps, const Box
         t->c[k] = 0.5 * (all->lo[k] + all->hi[k]);
         R = max_of(R, 0.5 * (all->hi[k] - all->lo[k]));
     }
-    R = extent_of(&caps->seg, t->c, extent_of(seg, t->c, R));
+    R = extent_of(seg, t->c, R);
+    if (R >= 0.0) R = extent_of(&caps->seg, t->c, R);
     if (!(R >= 0.0) || !isfinite(R) || !isfinite(r_cap) || !isfinite(margin)) return 0;
     const double slack = F32_SLACK * 0x1p-24 * R;
     lanes_of(seg, t->c, &t->seg);

@@ -93,7 +93,8 @@ static int code_of(struct dl_phdr_info *info, size_t size, void *unused) {
 /* The entries of `stats` (float64): the cloud's points (also where the buffers are too small),
  * the points kept, the env network's points per arm, the QP's status, iterations, KKT residual
  * and largest violation, and the seconds of the IK, the filter, the candidates and rows (the
- * env rows' too; the caller's: from step's return to finish) and the QP. Only STAT_POINTS after STAGE_GROW. */
+ * env rows' too; the caller's: from step's return to finish) and the QP. Only STAT_POINTS
+ * after STAGE_GROW. */
 enum { STAT_POINTS, STAT_KEPT, STAT_LEFT, STAT_RIGHT, STAT_STATUS, STAT_ITERATIONS, STAT_KKT,
        STAT_VIOLATION, STAT_IK_S, STAT_FILTER_S, STAT_ROWS_S, STAT_QP_S, STATS };
 
@@ -225,9 +226,9 @@ static PyObject *plan_new(PyTypeObject *type, PyObject *a, PyObject *kw) {
                           &b_out, &p->self_margin, &p->self_gate, &p->self_rows, &s[7],
                           &p->pinv_damping, &p->task_gain, &pr[0], &pr[1], &pr[2], &pr[3],
                           &pr[4], &p->alpha, &p->beta, &pr[5], &pr[6], &p->d_floor, &p->kind,
-                          &p->cbf_k, &h, &p->max_iter, &p->tol, &p->penalty, &p->env_rows, &env, &u[0],
-                          &u[1], &u[2], &u[3], &u[4], &u[5], &u[6], &u[7], &u[8], &u[9], &u[10],
-                          &u[11], &u[12]))
+                          &p->cbf_k, &h, &p->max_iter, &p->tol, &p->penalty, &p->env_rows, &env,
+                          &u[0], &u[1], &u[2], &u[3], &u[4], &u[5], &u[6], &u[7], &u[8], &u[9],
+                          &u[10], &u[11], &u[12]))
         goto fail;
     p->R = 2 * p->env_rows + p->self_rows;
     if (p->env_rows < 1 || p->self_rows < 1 || p->R > QP_MAX_M || p->candidates < 0 ||
