@@ -414,12 +414,15 @@ AVX2 static Py_ssize_t near_points_avx2(const double *P, int64_t *kept, Py_ssize
             sure = _mm256_or_ps(sure, _mm256_cmp_ps(d2, lo, _CMP_LT_OQ));
             maybe = _mm256_or_ps(maybe, _mm256_cmp_ps(d2, hi, _CMP_LE_OQ));
         }
-        const int off = _mm256_movemask_ps(robot) == 0;
-        int near = _mm256_movemask_ps(sure) != 0;
-        if (off & !near & (_mm256_movemask_ps(maybe) != 0)) /* (rare: one branch) */
-            near = near_any(seg, p[0], p[1], p[2], r2);
+        /* (integer masks, so that the only branch is the rare one: GCC turns a test of
+         * `off & !near` into branches, which a new cloud's points do not let it predict) */
+        const unsigned on = (unsigned)_mm256_movemask_ps(robot),
+                       in = (unsigned)_mm256_movemask_ps(sure);
+        const unsigned shell = (unsigned)_mm256_movemask_ps(maybe) & -(unsigned)((on | in) == 0);
+        unsigned near = in != 0;
+        if (__builtin_expect(shell != 0, 0)) near = (unsigned)near_any(seg, p[0], p[1], p[2], r2);
         kept[n] = i;
-        n += off & near;
+        n += (on == 0) & near;
     }
     return n;
 }
