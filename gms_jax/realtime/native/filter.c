@@ -267,8 +267,10 @@ static Py_ssize_t clear_pass(const double *P, int64_t *kept, Py_ssize_t n,
     Py_ssize_t k = 0;
     for (Py_ssize_t j = 0; j < n; j++) {
         const double *p = P + 3 * kept[j];
-        /* row k is scratch until the point is kept */
-        if (clear_of(caps, p[0], p[1], p[2], margin, d_out + N_CAPS * k)) kept[k++] = kept[j];
+        /* row k is scratch until the point is kept (no branch on the outcome) */
+        const int clear = clear_of(caps, p[0], p[1], p[2], margin, d_out + N_CAPS * k);
+        kept[k] = kept[j];
+        k += clear;
     }
     return k;
 }
