@@ -52,6 +52,25 @@ static inline void *arg_array(PyObject *obj, Arg *arg, char kind, Py_ssize_t cou
     return arg->view.buf;
 }
 
+/* AVX2 + FMA code paths (`AVX2` functions), taken where `cpu_avx2` says the CPU and OS have
+ * both (after __builtin_cpu_init, which each module's init calls). */
+#if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))
+#include <immintrin.h>
+#define HAVE_AVX2 1
+#define AVX2 __attribute__((target("avx2,fma")))
+#endif
+
+static inline int cpu_avx2(void) {
+#ifdef HAVE_AVX2
+    return __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma");
+#else
+    return 0;
+#endif
+}
+
+/* n rounded up to a multiple of m. */
+static inline size_t round_to(size_t n, size_t m) { return (n + m - 1) / m * m; }
+
 /* fmin / fmax (where one operand is NaN, the other) as inline comparisons: GCC calls libm's
  * for them unless it may assume no NaN (-ffinite-math-only). */
 static inline double min_of(double a, double b) { return isnan(a) ? b : b < a ? b : a; }

@@ -12,6 +12,8 @@
 
 #include <stddef.h>
 
+#include "common.h"
+
 #define ROWS 4  /* rows per block of the AVX2 loops */
 #define LANES 8 /* partial sums of a portable dot product */
 
@@ -44,11 +46,7 @@ static void dense_back_c(const float *g, size_t rows, size_t n, const float *W, 
         }
 }
 
-#if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))
-#include <immintrin.h>
-#define HAVE_AVX2 1
-#define AVX2 __attribute__((target("avx2,fma")))
-
+#ifdef HAVE_AVX2
 /* `dense_c` on a ROWS x 8 nv block (nv = 1, 2 or 3 registers of columns, a constant at each
  * call): the sums stay in registers over the n_in inputs (12 independent FMA chains for nv = 3,
  * which with the weights and a broadcast take the 16 registers: ~10 % faster than 2 at 256
@@ -136,14 +134,7 @@ AVX2 static void dense_back_avx2(const float *g, size_t rows, size_t n, const fl
 
 /* Whether the AVX2 loops run for width H: the CPU (and OS) have AVX2 and FMA, and H is a
  * multiple of their 8 lanes. */
-static int avx2_for(size_t H) {
-#ifdef HAVE_AVX2
-    return H % 8 == 0 && __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma");
-#else
-    (void)H;
-    return 0;
-#endif
-}
+static int avx2_for(size_t H) { return H % 8 == 0 && cpu_avx2(); }
 
 /* out (rows, n) += x @ W by the AVX2 loop where avx2 (rows a multiple of ROWS, n of 8), else
  * the portable one; the next_bytes at next (NULL: none) fetched into the caches meanwhile. */

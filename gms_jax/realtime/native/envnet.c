@@ -266,9 +266,6 @@ static int env_net_of(PyObject *spec, Arg *args, int *n_args, EnvNet *net) {
     return 1;
 }
 
-/* n rounded up to a multiple of m. */
-static size_t round_to(size_t n, size_t m) { return (n + m - 1) / m * m; }
-
 /* The floats of `env_rows`' scratch for P points (each part 64-byte aligned, as the whole). */
 static size_t env_scratch_floats(const EnvNet *net, Py_ssize_t P) {
     const size_t rows = round_to((size_t)P, ROWS);

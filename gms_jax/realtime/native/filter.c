@@ -34,18 +34,6 @@
 
 #include "common.h"
 
-#if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))
-#include <immintrin.h>
-#define FILTER_AVX2 1
-#ifndef AVX2
-#define AVX2 __attribute__((target("avx2,fma")))
-#endif
-/* Whether the CPU (and OS) have AVX2 and FMA. */
-static int avx2_filter(void) {
-    return __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma");
-}
-#endif
-
 #define N_CAPS 24       /* capsules: left arm 12, then right 12 */
 #define N_LINKS 18      /* links: left arm 9, then right 9 */
 #define ARM_LINKS 9
@@ -218,7 +206,7 @@ static inline void warm_step(Warm *w) {
     }
 }
 
-#ifdef FILTER_AVX2
+#ifdef HAVE_AVX2
 /* The first pass on points [0, n4) (n4 a multiple of 4) of a bounded box: four points' 12
  * coordinates in three vectors against the bounds in the same order (x0 y0 z0 x1 | y1 z1 x2
  * y2 | z2 x3 y3 z3), a point in the box where its three bits are set (ordered comparisons: a
@@ -376,7 +364,7 @@ static int float32_tests_of(const Segments *seg, const Capsules *caps, const Box
     return 1;
 }
 
-#ifdef FILTER_AVX2
+#ifdef HAVE_AVX2
 /* Squared distances of p to the 8 segments of L at `at`: the clamped projection (max then min
  * return their second operand, 0 or 1, for a NaN t: inf * 0 of an overflowed inv_dd). */
 AVX2 static inline __m256 sq8(const Lanes *L, int at, __m256 px, __m256 py, __m256 pz) {
@@ -458,10 +446,10 @@ static Py_ssize_t filter_core(const double *P, Py_ssize_t n, const double *sa, c
      * near the arms); then the exact capsule test. */
     Py_ssize_t n_box = 0, n_near = 0, start = 0;
     Warm w = {warm, n_warm, 0, n_warm ? warm[0].lo : NULL};
-#ifdef FILTER_AVX2
+#ifdef HAVE_AVX2
     int bounded = 1;
     for (int k = 0; k < 3; k++) bounded &= isfinite(all.lo[k]) && isfinite(all.hi[k]);
-    if (bounded && avx2_filter()) n_box = box_pass_avx2(P, start = n / 4 * 4, &all, kept, &w);
+    if (bounded && cpu_avx2()) n_box = box_pass_avx2(P, start = n / 4 * 4, &all, kept, &w);
 #endif
     for (Py_ssize_t i = start; i < n; i++) {
         const double x = P[3 * i], y = P[3 * i + 1], z = P[3 * i + 2];
@@ -473,9 +461,9 @@ static Py_ssize_t filter_core(const double *P, Py_ssize_t n, const double *sa, c
     }
     for (; w.at < n_warm; w.line = ++w.at < n_warm ? warm[w.at].lo : NULL)
         for (; w.line < warm[w.at].hi; w.line += 64) __builtin_prefetch(w.line, 0, 2);
-#ifdef FILTER_AVX2
+#ifdef HAVE_AVX2
     Float32Tests f32;
-    if (float32 && avx2_filter() && float32_tests_of(&seg, &caps, &all, r_cap, margin, &f32))
+    if (float32 && cpu_avx2() && float32_tests_of(&seg, &caps, &all, r_cap, margin, &f32))
         n_near = near_points_avx2(P, kept, n_box, &f32, &seg, r2);
     else
 #else
@@ -674,7 +662,7 @@ static struct PyModuleDef module = {PyModuleDef_HEAD_INIT, "gms_jax.realtime.nat
                                     methods, NULL, NULL, NULL, NULL};
 
 PyMODINIT_FUNC PyInit__filter(void) {
-#ifdef FILTER_AVX2
+#ifdef HAVE_AVX2
     __builtin_cpu_init(); /* for __builtin_cpu_supports (idempotent) */
 #endif
     return PyModule_Create(&module);

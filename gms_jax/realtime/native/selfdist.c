@@ -419,8 +419,6 @@ static int scratch_alloc(Scratch *s, size_t rows, size_t back_rows, size_t H, si
     return 1;
 }
 
-static size_t round_up(size_t n) { return (n + ROWS - 1) / ROWS * ROWS; }
-
 /* The rows: d (k,), grad (k, 14); returns the number of pairs evaluated, or -1 with an
  * exception set (out of memory). */
 static int rows_of(const double *cap_a, const double *cap_b, const double *hinge_z,
@@ -440,7 +438,8 @@ static int rows_of(const double *cap_a, const double *cap_b, const double *hinge
     memset(grad, 0, (size_t)k * 2 * N_ARM * sizeof(double));
     if (m == 0) return 0;
     Scratch s;
-    if (!scratch_alloc(&s, round_up((size_t)m), round_up((size_t)k), net->H, net->hidden + 1))
+    if (!scratch_alloc(&s, round_to((size_t)m, ROWS), round_to((size_t)k, ROWS), net->H,
+                       net->hidden + 1))
         return -1;
     /* The network on blocks of ROWS candidates, nearest first, until no candidate left can
      * be among the k smallest outputs below the gate: with every output within the margin of
@@ -480,7 +479,7 @@ static int rows_of(const double *cap_a, const double *cap_b, const double *hinge
         else d[t] = INFINITY;
     }
     if (kept) {
-        const size_t back_rows = round_up((size_t)kept);
+        const size_t back_rows = round_to((size_t)kept, ROWS);
         for (size_t t = (size_t)kept; t < back_rows; t++) which[t] = which[kept - 1];
         backward(net, which, back_rows, s.dact, s.g0, s.g1, s.gx);
         for (int t = 0; t < kept; t++)
