@@ -12,6 +12,7 @@
 #include <Python.h>
 #include <math.h>
 #include <stdint.h>
+#include <stdlib.h>
 #include <string.h>
 
 /* One array argument: the buffer view (released by `arrays_release`) and its data. */
@@ -52,17 +53,44 @@ static inline void *arg_array(PyObject *obj, Arg *arg, char kind, Py_ssize_t cou
     return arg->view.buf;
 }
 
-/* AVX2 + FMA code paths (`AVX2` functions), taken where `cpu_avx2` says the CPU and OS have
- * both (after __builtin_cpu_init, which each module's init calls). */
+/* SIMD code paths: AVX2 + FMA (`AVX2` functions) and AVX-512 (`AVX512` functions: F, VL, DQ,
+ * BW, with AVX2, FMA and BMI2), taken where `cpu_avx2` / `cpu_avx512` say the CPU and OS have them
+ * (after __builtin_cpu_init, which each module's init calls). The environment variable
+ * GMS_NATIVE_ISA caps them, read once per module: "portable" (neither), "avx2" (no AVX-512),
+ * anything else (both where present); the tests compare the paths. Each AVX-512 loop computes
+ * what its AVX2 loop does, bit for bit (the same operations on each element, in the same
+ * order; only more elements a vector). */
 #if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))
 #include <immintrin.h>
 #define HAVE_AVX2 1
 #define AVX2 __attribute__((target("avx2,fma")))
+#define AVX512 __attribute__((target("avx2,fma,bmi2,avx512f,avx512vl,avx512dq,avx512bw")))
 #endif
+
+/* The highest path allowed: 0 portable, 2 AVX2, 3 AVX-512 (GMS_NATIVE_ISA, once). */
+static inline int isa_cap(void) {
+    static int cap = -1;
+    if (cap < 0) {
+        const char *v = getenv("GMS_NATIVE_ISA");
+        cap = !v ? 3 : !strcmp(v, "portable") ? 0 : !strcmp(v, "avx2") ? 2 : 3;
+    }
+    return cap;
+}
 
 static inline int cpu_avx2(void) {
 #ifdef HAVE_AVX2
-    return __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma");
+    return isa_cap() >= 2 && __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma");
+#else
+    return 0;
+#endif
+}
+
+static inline int cpu_avx512(void) {
+#ifdef HAVE_AVX2
+    return isa_cap() >= 3 && cpu_avx2() && __builtin_cpu_supports("bmi2") &&
+           __builtin_cpu_supports("avx512f") &&
+           __builtin_cpu_supports("avx512vl") && __builtin_cpu_supports("avx512dq") &&
+           __builtin_cpu_supports("avx512bw");
 #else
     return 0;
 #endif

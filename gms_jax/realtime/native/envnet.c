@@ -47,7 +47,7 @@
 #define MAX_HIDDEN_WIDTH 2048 /* the widest hidden layer */
 
 #if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__)
-#define MULTIVERSION __attribute__((target_clones("arch=x86-64-v3", "default")))
+#define MULTIVERSION __attribute__((target_clones("arch=x86-64-v4", "arch=x86-64-v3", "default")))
 #else
 #define MULTIVERSION
 #endif
@@ -141,12 +141,12 @@ static PyObject *layer(PyObject *a, int back) {
     if (!out || layer_shape(&args[0], &args[1], &args[2], back, &rows, &n_in, &n) < 0) goto done;
     const float *next = o[3] ? arg_array(o[3], &args[3], 'f', -1, 0, "next") : NULL;
     if (o[3] && !next) goto done;
-    const int avx2 = avx2_for((size_t)n);
+    const int simd = simd_for((size_t)n);
     if (back) {
-        dense_back_rows(x, (size_t)rows, (size_t)n, W, (size_t)n_in, out, avx2);
+        dense_back_rows(x, (size_t)rows, (size_t)n, W, (size_t)n_in, out, simd);
     } else {
         memset(out, 0, (size_t)(rows * n) * sizeof(float));
-        dense_rows(x, (size_t)rows, (size_t)n_in, W, (size_t)n, out, avx2, next,
+        dense_rows(x, (size_t)rows, (size_t)n_in, W, (size_t)n, out, simd, next,
                    next ? (size_t)args[3].view.len : 0);
     }
     result = Py_NewRef(Py_None);
@@ -411,7 +411,7 @@ static void env_rows(const EnvNet *net, const double *q, const double *S, const 
         }
         memcpy(row, joint[arm], H0 * sizeof(float));
     }
-    dense_rows(feats, rows, N_X, net->W[0] + N_Q * H0, H0, pre[0], avx2_for(H0), net->W[1],
+    dense_rows(feats, rows, N_X, net->W[0] + N_Q * H0, H0, pre[0], simd_for(H0), net->W[1],
                net->n[0] * net->n[1] * sizeof(float));
     /* the hidden layers' activations, each followed by the next product */
     for (int l = 1; l < L; l++) {
@@ -421,7 +421,7 @@ static void env_rows(const EnvNet *net, const double *q, const double *S, const 
                      h + p * n_in, (Py_ssize_t)n_in);
         float *y = l < L - 1 ? pre[l] : out;
         memset(y, 0, rows * n * sizeof(float));
-        dense_rows(h, rows, n_in, net->W[l], n, y, avx2_for(n), l + 1 < L ? net->W[l + 1] : NULL,
+        dense_rows(h, rows, n_in, net->W[l], n, y, simd_for(n), l + 1 < L ? net->W[l + 1] : NULL,
                    l + 1 < L ? n * net->n[l + 1] * sizeof(float) : 0);
     }
     const size_t n_out = net->n[L - 1];
@@ -445,7 +445,7 @@ static void env_rows(const EnvNet *net, const double *q, const double *S, const 
         for (size_t r = 0; r < m_rows; r++)
             silu_grad_row(g + r * n, pre[l] + row_of[r] * n, sig[l] + row_of[r] * n, g + r * n,
                           (Py_ssize_t)n);
-        dense_back_rows(g, m_rows, n, net->W[l], n_in, g_in, avx2_for(n));
+        dense_back_rows(g, m_rows, n, net->W[l], n_in, g_in, simd_for(n));
         float *t = g;
         g = g_in, g_in = t;
     }

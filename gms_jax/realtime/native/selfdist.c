@@ -20,8 +20,9 @@
  *     distances, and the chain rule through the joints' hinges to the 14 joint angles (float64,
  *     `KinematicFeatures.self_grad`).
  *
- * The network's loops exist twice (`Net.avx2`): AVX2 + FMA intrinsics, taken where the CPU has
- * both and H is a multiple of 8 (a register's 8 lanes), and portable C for the rest. gcc's
+ * The network's loops exist three times (`Net.simd`): AVX-512 and AVX2 + FMA intrinsics (the
+ * same numbers, common.h), taken where the CPU has them and H is a multiple of 8 (an AVX2
+ * register's 8 lanes), and portable C for the rest. gcc's
  * own vectorisation of such loops proved fragile (register-blocked sums kept in memory, the
  * dot products' partial sums too, the silu not vectorised where its clamps and exp share a
  * loop); with the intrinsics the whole call is ~3.3x faster than with the portable loops on
@@ -270,13 +271,48 @@ AVX2 static void silu_avx2(float *x, float *dact, size_t n) {
         _mm256_storeu_ps(x + i, _mm256_mul_ps(xi, s));
     }
 }
+
+/* `exp_avx2` on 16 lanes (the same operations). */
+AVX512 static inline __m512 exp_avx512(__m512 t) {
+    const __m512 n = _mm512_roundscale_ps(_mm512_mul_ps(t, _mm512_set1_ps(1.44269504f)),
+                                          _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+    __m512 f = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693359375f), t);
+    f = _mm512_fmadd_ps(n, _mm512_set1_ps(2.12194440e-4f), f);
+    __m512 p = _mm512_set1_ps(1.9875691500e-4f);
+    p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(1.3981999507e-3f));
+    p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(8.3334519073e-3f));
+    p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(4.1665795894e-2f));
+    p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(1.6666665459e-1f));
+    p = _mm512_fmadd_ps(p, f, _mm512_set1_ps(5.0000001201e-1f));
+    const __m512 e =
+        _mm512_add_ps(_mm512_fmadd_ps(_mm512_mul_ps(p, f), f, f), _mm512_set1_ps(1.0f));
+    const __m512i bits = _mm512_slli_epi32(
+        _mm512_add_epi32(_mm512_cvtps_epi32(n), _mm512_set1_epi32(127)), 23);
+    return _mm512_mul_ps(e, _mm512_castsi512_ps(bits));
+}
+
+/* `silu_avx2` on 16 lanes (n a multiple of 8: a last 8 by `silu_avx2`). */
+AVX512 static void silu_avx512(float *x, float *dact, size_t n) {
+    const __m512 one = _mm512_set1_ps(1.0f);
+    size_t i = 0;
+    for (; i + 16 <= n; i += 16) {
+        const __m512 xi = _mm512_loadu_ps(x + i);
+        __m512 t = _mm512_min_ps(_mm512_sub_ps(_mm512_setzero_ps(), xi), _mm512_set1_ps(80.0f));
+        t = _mm512_max_ps(t, _mm512_set1_ps(-87.0f));
+        const __m512 s = _mm512_div_ps(one, _mm512_add_ps(one, exp_avx512(t)));
+        const __m512 d = _mm512_mul_ps(s, _mm512_fmadd_ps(xi, _mm512_sub_ps(one, s), one));
+        _mm512_storeu_ps(dact + i, d);
+        _mm512_storeu_ps(x + i, _mm512_mul_ps(xi, s));
+    }
+    if (i < n) silu_avx2(x + i, dact + i, n - i);
+}
 #endif
 
 /* The network's float32 arrays (views into the caller's buffers): H wide, `hidden` middle
- * layers; avx2: the AVX2 loops run (`avx2_for`), else the portable ones. */
+ * layers; simd: which loops run (`simd_for`: 3 AVX-512, 2 AVX2, 0 the portable ones). */
 typedef struct {
     size_t H, hidden;
-    int avx2;
+    int simd;
     const float *W0;            /* (4, H) first layer */
     const float *pair_bias;     /* (144, H) first bias + pair embedding */
     const float *W[MAX_HIDDEN]; /* (H, H) middle layers */
@@ -285,20 +321,24 @@ typedef struct {
     float b_out;
 } Net;
 
-/* The layers' loops, AVX2 or portable (`Net.avx2`); rows a multiple of ROWS. */
+/* The layers' loops, AVX-512, AVX2 or portable (`Net.simd`); rows a multiple of ROWS. */
 static void dense(const Net *net, const float *x, size_t rows, size_t n_in, const float *W,
                   size_t n, float *out) {
-    dense_rows(x, rows, n_in, W, n, out, net->avx2, NULL, 0);
+    dense_rows(x, rows, n_in, W, n, out, net->simd, NULL, 0);
 }
 
 static void dense_back(const Net *net, const float *g, size_t rows, size_t n, const float *W,
                        size_t n_in, float *out) {
-    dense_back_rows(g, rows, n, W, n_in, out, net->avx2);
+    dense_back_rows(g, rows, n, W, n_in, out, net->simd);
 }
 
 static void silu(const Net *net, float *x, float *dact, size_t n) {
 #ifdef HAVE_AVX2
-    if (net->avx2) {
+    if (net->simd == 3) {
+        silu_avx512(x, dact, n);
+        return;
+    }
+    if (net->simd == 2) {
         silu_avx2(x, dact, n);
         return;
     }
@@ -542,7 +582,7 @@ static int parse_net(PyObject *pair_keypoints, PyObject *W0, PyObject *pair_bias
     *net = (Net){.H = (size_t)(arg_count(bias_arg) / N_PAIRS),
                  .hidden = (size_t)PyTuple_GET_SIZE(hidden_W), .pair_bias = bias,
                  .b_out = (float)b_out};
-    net->avx2 = avx2_for(net->H);
+    net->simd = simd_for(net->H);
     const Py_ssize_t H = (Py_ssize_t)net->H;
     if (H < 1 || H > MAX_WIDTH || arg_count(bias_arg) != N_PAIRS * H) {
         PyErr_Format(PyExc_ValueError, "pair_bias: expected (144, H) with 1 <= H <= %d",
