@@ -3,8 +3,8 @@ the AVX-512 loops compute what the AVX2 loops do, bit for bit, and the portable 
 to float32 rounding. Each path runs in its own process (the cap is read once per module) on
 the same inputs: the layer products at widths that take every block (64, 48, 32, 16 and 8
 columns), their backward pass (with a last 8 columns and an odd input count), the silu, the
-filter (the box pass's 8 points a vector and its remainder, the float32 pre-tests four points
-at a time and the rest) and whole control steps, near and far from the cloud."""
+filter (the box pass's 8 points a vector and its remainder; clouds not a multiple of 8) and
+whole control steps, near and far from the cloud."""
 
 import os
 import subprocess

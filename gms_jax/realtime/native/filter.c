@@ -23,9 +23,9 @@
  * segment; the exact capsule test of those (all 24 distances, in 4 lanes of float64 where the
  * CPU has AVX2: the same operations, so the same numbers). The second pass, where the CPU has
  * AVX2 and FMA, by float32 pre-tests of all segments and capsules at once that decide only
- * where they are sure (below: the float64 tests in the shell between; with AVX-512 the
- * capsules and segments in one row of 16-lane vectors, four points at a time: the same
- * decisions); without AVX2, by float64 tests bounded by
+ * where they are sure (below: the float64 tests in the shell between; the same with AVX-512,
+ * whose 16 lanes a vector, 48 for the 40 tests, were no faster here); without AVX2, by float64
+ * tests bounded by
  * boxes: per block of BLOCK segments or capsules the box of their endpoints padded by the
  * reach of the test (a point in the global box lies in ~1.4 of the 4 vicinity blocks' boxes
  * and ~0.8 of the 6 capsule blocks', the paper scenario's clouds), the points on the arms
@@ -295,25 +295,11 @@ typedef struct {
     int groups;
 } Lanes;
 
-#define LANES16 16
-#define F32_ALL ((N_CAPS + MAX_SEGMENTS + LANES16 - 1) / LANES16 * LANES16)
-
-/* The AVX-512 pass's lanes: the 24 capsules, then the segments, padded to 16 (`Lanes`' far
- * points), each lane with its three thresholds (a capsule's robot_sq; a segment's near_lo and
- * near_hi; -1, never, for the others). */
-typedef struct {
-    float ax[F32_ALL], ay[F32_ALL], az[F32_ALL], dx[F32_ALL], dy[F32_ALL], dz[F32_ALL],
-        inv_dd[F32_ALL];
-    float robot[F32_ALL], sure[F32_ALL], maybe[F32_ALL];
-    int groups;
-} Lanes16;
-
 typedef struct {
     Lanes seg, caps;
     float robot_sq[N_CAPS]; /* (r + margin - slack)^2 rounded down; -1 (never) where <= 0 */
     float near_lo, near_hi; /* (r_cap - slack)^2 rounded down, (r_cap + slack)^2 up */
     double c[3];
-    Lanes16 all; /* (filled by `lanes16_of`, for the AVX-512 pass) */
 } Float32Tests;
 
 /* x rounded to float32 toward zero (below), or away from it (above): a threshold on the safe
@@ -380,27 +366,6 @@ static int float32_tests_of(const Segments *seg, const Capsules *caps, const Box
     return 1;
 }
 
-/* t->all from t's capsule and segment lanes (n_seg segments). */
-static void lanes16_of(Float32Tests *t, int n_seg) {
-    Lanes16 *A = &t->all;
-    const int n = N_CAPS + n_seg;
-    A->groups = (n + LANES16 - 1) / LANES16;
-    for (int i = 0; i < A->groups * LANES16; i++) {
-        const Lanes *L = i < N_CAPS ? &t->caps : &t->seg;
-        const int k = i < N_CAPS ? i : i - N_CAPS, in = i < n;
-        A->ax[i] = in ? L->ax[k] : 1e30f;
-        A->ay[i] = in ? L->ay[k] : 1e30f;
-        A->az[i] = in ? L->az[k] : 1e30f;
-        A->dx[i] = in ? L->dx[k] : 0.0f;
-        A->dy[i] = in ? L->dy[k] : 0.0f;
-        A->dz[i] = in ? L->dz[k] : 0.0f;
-        A->inv_dd[i] = in ? L->inv_dd[k] : 0.0f;
-        A->robot[i] = i < N_CAPS ? t->robot_sq[i] : -1.0f;
-        A->sure[i] = i >= N_CAPS && in ? t->near_lo : -1.0f;
-        A->maybe[i] = i >= N_CAPS && in ? t->near_hi : -1.0f;
-    }
-}
-
 #ifdef HAVE_AVX2
 /* Squared distances of p to the 8 segments of L at `at`: the clamped projection (max then min
  * return their second operand, 0 or 1, for a NaN t: inf * 0 of an overflowed inv_dd). */
@@ -450,79 +415,6 @@ AVX2 static Py_ssize_t near_points_avx2(const double *P, int64_t *kept, Py_ssize
         if (__builtin_expect(shell != 0, 0)) near = (unsigned)near_any(seg, p[0], p[1], p[2], r2);
         kept[n] = i;
         n += (on == 0) & near;
-    }
-    return n;
-}
-
-/* The float32 outcomes of GROUP points (their coordinates at p[k]) against t->all's lanes:
- * bit 0 on the robot, bit 1 surely near, bit 2 maybe near (within the shell's outer bound).
- * The points inside the loop over the lanes: each lane's rows loaded once for the group, and
- * the group's chains independent beside one another, for the CPU to overlap (one point's
- * alone are a chain of ~60 cycles that its schedulers do not see past). */
-#define GROUP 4
-AVX512 static inline __attribute__((always_inline)) void outcomes16(const Float32Tests *t,
-                                                                   const double *const *p,
-                                                                   unsigned *out) {
-    const Lanes16 *A = &t->all;
-    __m512 px[GROUP], py[GROUP], pz[GROUP];
-    __mmask16 robot[GROUP], sure[GROUP], maybe[GROUP];
-    for (int k = 0; k < GROUP; k++) {
-        px[k] = _mm512_set1_ps((float)(p[k][0] - t->c[0]));
-        py[k] = _mm512_set1_ps((float)(p[k][1] - t->c[1]));
-        pz[k] = _mm512_set1_ps((float)(p[k][2] - t->c[2]));
-        robot[k] = sure[k] = maybe[k] = 0;
-    }
-    for (int v = 0; v < A->groups * LANES16; v += LANES16) {
-        const __m512 dx = _mm512_loadu_ps(A->dx + v), dy = _mm512_loadu_ps(A->dy + v),
-                     dz = _mm512_loadu_ps(A->dz + v), ax = _mm512_loadu_ps(A->ax + v),
-                     ay = _mm512_loadu_ps(A->ay + v), az = _mm512_loadu_ps(A->az + v),
-                     inv_dd = _mm512_loadu_ps(A->inv_dd + v);
-        const __m512 r_lo = _mm512_loadu_ps(A->robot + v), s_lo = _mm512_loadu_ps(A->sure + v),
-                     m_hi = _mm512_loadu_ps(A->maybe + v);
-#pragma GCC unroll 4
-        for (int k = 0; k < GROUP; k++) {
-            /* `sq8`'s operations */
-            const __m512 ex = _mm512_sub_ps(px[k], ax), ey = _mm512_sub_ps(py[k], ay),
-                         ez = _mm512_sub_ps(pz[k], az);
-            __m512 u = _mm512_fmadd_ps(ez, dz, _mm512_fmadd_ps(ey, dy, _mm512_mul_ps(ex, dx)));
-            u = _mm512_mul_ps(u, inv_dd);
-            u = _mm512_min_ps(_mm512_max_ps(u, _mm512_setzero_ps()), _mm512_set1_ps(1.0f));
-            const __m512 fx = _mm512_fnmadd_ps(u, dx, ex), fy = _mm512_fnmadd_ps(u, dy, ey),
-                         fz = _mm512_fnmadd_ps(u, dz, ez);
-            const __m512 d2 =
-                _mm512_fmadd_ps(fz, fz, _mm512_fmadd_ps(fy, fy, _mm512_mul_ps(fx, fx)));
-            robot[k] |= _mm512_cmp_ps_mask(d2, r_lo, _CMP_LT_OQ);
-            sure[k] |= _mm512_cmp_ps_mask(d2, s_lo, _CMP_LT_OQ);
-            maybe[k] |= _mm512_cmp_ps_mask(d2, m_hi, _CMP_LE_OQ);
-        }
-    }
-    for (int k = 0; k < GROUP; k++)
-        out[k] = (robot[k] != 0) | (sure[k] != 0) << 1 | (maybe[k] != 0) << 2;
-}
-
-/* `near_points_avx2` in AVX-512: the capsules and segments together, 16 lanes a vector (3
- * vectors for 24 + 16, not 5), each lane against its own thresholds, GROUP points at a time. */
-AVX512 static Py_ssize_t near_points_avx512(const double *P, int64_t *kept, Py_ssize_t n_box,
-                                            const Float32Tests *t, const Segments *seg,
-                                            double r2) {
-    Py_ssize_t n = 0;
-    for (Py_ssize_t j = 0; j < n_box; j += GROUP) {
-        const int g = n_box - j < GROUP ? (int)(n_box - j) : GROUP;
-        int64_t idx[GROUP];
-        const double *p[GROUP];
-        unsigned out[GROUP];
-        for (int k = 0; k < GROUP; k++) {
-            idx[k] = kept[j + (k < g ? k : 0)];
-            p[k] = P + 3 * idx[k];
-        }
-        outcomes16(t, p, out);
-        for (int k = 0; k < g; k++) {
-            unsigned near = out[k] >> 1 & 1;
-            if (__builtin_expect(out[k] == 4, 0)) /* in the shell only */
-                near = (unsigned)near_any(seg, p[k][0], p[k][1], p[k][2], r2);
-            kept[n] = idx[k];
-            n += ((out[k] & 1) == 0) & near;
-        }
     }
     return n;
 }
@@ -611,12 +503,9 @@ static Py_ssize_t filter_core(const double *P, Py_ssize_t n, const double *sa, c
         for (; w.line < warm[w.at].hi; w.line += 64) __builtin_prefetch(w.line, 0, 2);
 #ifdef HAVE_AVX2
     Float32Tests f32;
-    const int avx512 = cpu_avx512();
-    if (float32 && cpu_avx2() && float32_tests_of(&seg, &caps, &all, r_cap, margin, &f32)) {
-        if (avx512) lanes16_of(&f32, n_seg);
-        n_near = avx512 ? near_points_avx512(P, kept, n_box, &f32, &seg, r2)
-                        : near_points_avx2(P, kept, n_box, &f32, &seg, r2);
-    } else
+    if (float32 && cpu_avx2() && float32_tests_of(&seg, &caps, &all, r_cap, margin, &f32))
+        n_near = near_points_avx2(P, kept, n_box, &f32, &seg, r2);
+    else
 #else
     (void)float32;
 #endif
