@@ -341,7 +341,7 @@ def main():
         "ours": {"candidates": ours.candidates, "env_gate": ours.env_gate,
                  "self_gate": ours.self_gate, "self_margin": ours.self_margin,
                  "net_dtype": str(ours.env_net.dtype), "filter_dtype": str(ours.filter_dtype)},
-        "kernels": native.available(),
+        "kernels": native.available(), "simd": native.simd(),
         "states": len(pick), "rounds": args.rounds,
         "cloud": "1/4 obstacle surfaces, 1/4 robot surface, 1/2 room",
         "points": {},

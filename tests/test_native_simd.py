@@ -63,6 +63,7 @@ for i in range(int(x["n_steps"])):
                                         a.reshape(-1, 3), b.reshape(-1, 3), rt.cap_r_flat,
                                         rt.r_cap, rt.margin, kept, d, f32)
         out[f"kept_{i}_{f32}"], out[f"dcaps_{i}_{f32}"] = kept[:k], d[:k]
+out["simd"] = np.array(native.simd())
 np.savez(sys.argv[2], **out)
 """
 
@@ -116,8 +117,10 @@ def test_avx512_equals_avx2_bit_for_bit(paths):
     """Every output of the default path (AVX-512 where the CPU has it) equals the AVX2 path's,
     bit for bit (where the CPU has neither, both are the portable path: trivially)."""
     default, avx2 = paths["default"], paths["avx2"]
+    assert str(default["simd"]) in ("avx512", "avx2", "portable")
+    assert str(avx2["simd"]) == ("portable" if str(default["simd"]) == "portable" else "avx2")
     assert default.keys() == avx2.keys()
-    for name in default:
+    for name in default.keys() - {"simd"}:
         np.testing.assert_array_equal(default[name], avx2[name], err_msg=name)
 
 
@@ -125,7 +128,10 @@ def test_portable_path_agrees(paths):
     """The portable loops (no FMA contraction; other sums' order) give the same kept points
     and capsule distances, and the networks' numbers to float32 rounding."""
     default, portable = paths["default"], paths["portable"]
+    assert str(portable["simd"]) == "portable"
     for name in default:
+        if name == "simd":
+            continue
         if name.startswith(("kept_", "dcaps_")):
             np.testing.assert_array_equal(default[name], portable[name], err_msg=name)
         elif name.startswith(("dense", "silu")):

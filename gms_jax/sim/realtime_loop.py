@@ -193,7 +193,7 @@ def run_rates(bundle: Path, rates, duration_s: float, candidates, points_per_obs
     scenario = paper_scenario(robot, duration_s=duration_s)
     summary = {"bundle": str(bundle), "git_revision": git_revision(), "cpu": cpu_name(),
                "duration_s": duration_s, "candidates": candidates,
-               "kernels": native.available(),
+               "kernels": native.available(), "simd": native.simd(),
                **({} if process is None else {"process": process}), "rates": {}}  # fmt: skip
     out_dir.mkdir(parents=True, exist_ok=True)
     fig, ax = plt.subplots(figsize=(6, 3.5))

@@ -35,3 +35,10 @@ KERNELS = {"qp": qp, "kin": kin, "filter": filter, "selfdist": selfdist, "envnet
 def available() -> dict[str, bool]:
     """Which kernels were built."""
     return {name: module is not None for name, module in KERNELS.items()}
+
+
+def simd() -> str | None:
+    """The SIMD loops the kernels take on this CPU: "avx512", "avx2" or "portable" (what the
+    CPU has, capped by the environment variable GMS_NATIVE_ISA: "avx2" or "portable"; the
+    paths give the same numbers, AVX-512 and AVX2 bit for bit), None without the kernels."""
+    return None if step is None else step.simd()

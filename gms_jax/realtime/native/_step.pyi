@@ -63,3 +63,7 @@ class Plan:
         not finite (a hold)."""
     def finish(self) -> int:
         """The rest of the step after stage 1, the env rows in d and grad: as `step`."""
+
+def simd() -> str:
+    """'avx512', 'avx2' or 'portable': the SIMD loops the kernels take on this CPU (capped by
+    the environment variable GMS_NATIVE_ISA)."""

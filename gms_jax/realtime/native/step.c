@@ -531,9 +531,22 @@ static PyTypeObject PlanType = {
     .tp_methods = plan_methods,
 };
 
+/* simd() -> the SIMD loops the kernels take on this CPU (common.h): "avx512", "avx2" or
+ * "portable". */
+static PyObject *py_simd(PyObject *self, PyObject *unused) {
+    (void)self, (void)unused;
+    return PyUnicode_FromString(cpu_avx512() ? "avx512" : cpu_avx2() ? "avx2" : "portable");
+}
+
+static PyMethodDef step_methods[] = {
+    {"simd", py_simd, METH_NOARGS,
+     "simd() -> 'avx512', 'avx2' or 'portable': the SIMD loops the kernels take here."},
+    {NULL, NULL, 0, NULL},
+};
+
 static struct PyModuleDef step_module = {PyModuleDef_HEAD_INIT, "gms_jax.realtime.native._step",
-                                         "The control step in one call (step.c).", -1, NULL,
-                                         NULL, NULL, NULL, NULL};
+                                         "The control step in one call (step.c).", -1,
+                                         step_methods, NULL, NULL, NULL, NULL};
 
 PyMODINIT_FUNC PyInit__step(void) {
 #ifdef HAVE_AVX2
