@@ -3,8 +3,8 @@ the AVX-512 loops compute what the AVX2 loops do, bit for bit, and the portable 
 to float32 rounding. Each path runs in its own process (the cap is read once per module) on
 the same inputs: the layer products at widths that take every block (64, 48, 32, 16 and 8
 columns), their backward pass (with a last 8 columns and an odd input count), the silu, the
-filter (the box pass's 8 points a vector and its remainder; clouds not a multiple of 8) and
-whole control steps, near and far from the cloud."""
+filter (the box pass's 8 points a vector and its remainder; clouds not a multiple of 8), the
+env candidates (with ties) and whole control steps, near and far from the cloud."""
 
 import os
 import subprocess
@@ -63,6 +63,13 @@ for i in range(int(x["n_steps"])):
                                         a.reshape(-1, 3), b.reshape(-1, 3), rt.cap_r_flat,
                                         rt.r_cap, rt.margin, kept, d, f32)
         out[f"kept_{i}_{f32}"], out[f"dcaps_{i}_{f32}"] = kept[:k], d[:k]
+    for c in (0, 1, 8):  # the env candidates of the kept points, and of rounded distances (ties)
+        for tag, dc in (("", d[:k]), ("r", np.round(d[:k], 2))):
+            links, left, right = np.empty(18, bool), np.empty(k, np.int64), np.empty(k, np.int64)
+            n = native.filter.link_points(np.ascontiguousarray(dc), rt.link_first,
+                                          rt.link_second, 0.2, c, links, left, right)
+            out[f"links_{i}_{c}{tag}"] = links
+            out[f"left_{i}_{c}{tag}"], out[f"right_{i}_{c}{tag}"] = left[: n[0]], right[: n[1]]
 out["simd"] = np.array(native.simd())
 np.savez(sys.argv[2], **out)
 """
@@ -132,7 +139,7 @@ def test_portable_path_agrees(paths):
     for name in default:
         if name == "simd":
             continue
-        if name.startswith(("kept_", "dcaps_")):
+        if name.startswith(("kept_", "dcaps_", "links_", "left_", "right_")):
             np.testing.assert_array_equal(default[name], portable[name], err_msg=name)
         elif name.startswith(("dense", "silu")):
             scale = np.abs(default[name]).max() + 1e-6

@@ -594,12 +594,157 @@ static Py_ssize_t compact(int64_t *mark, Py_ssize_t K) {
     return n;
 }
 
+/* Every point (0 .. K - 1 in out[arm]) for an arm with a gated-in link (count[arm] = K), none
+ * for the other (the candidates' c = 0 or K <= c). */
+static void every_point(const uint8_t *links, Py_ssize_t K, int64_t *const *out,
+                        Py_ssize_t *count) {
+    for (int arm = 0; arm < 2; arm++) {
+        int any = 0;
+        for (int l = 0; l < ARM_LINKS; l++) any |= links[ARM_LINKS * arm + l];
+        count[arm] = any ? K : 0;
+        for (Py_ssize_t j = 0; j < count[arm]; j++) out[arm][j] = j;
+    }
+}
+
+#ifdef HAVE_AVX2
+/* The permutes that gather the 18 links' two capsule distances (first, second) from a point's
+ * 24 in three 8-lane vectors (links 0-7, 8-15, 16-17 and padding): capsules 0-15 from the
+ * row's first two registers (permutex2var: an index's low 4 bits), 16-23 from its third
+ * (permutexvar: the low 3 bits), chosen by `upper`. */
+typedef struct {
+    __m512i index[2][3];
+    __mmask8 upper[2][3];
+} LinkPermutes;
+
+AVX512 static void link_permutes_of(const int64_t *first, const int64_t *second,
+                                    LinkPermutes *P) {
+    for (int v = 0; v < 3; v++)
+        for (int s = 0; s < 2; s++) {
+            int64_t ix[8];
+            for (int k = 0; k < 8; k++)
+                ix[k] = 8 * v + k < N_LINKS ? (s ? second : first)[8 * v + k] : 0;
+            P->index[s][v] = _mm512_loadu_si512(ix);
+            P->upper[s][v] = _mm512_cmpge_epi64_mask(P->index[s][v], _mm512_set1_epi64(16));
+        }
+}
+
+/* `nan_min` in lanes: a where a < b or a is NaN, else b. */
+AVX512 static inline __m512d nan_min8(__m512d a, __m512d b) {
+    return _mm512_mask_blend_pd(
+        _mm512_cmp_pd_mask(a, b, _CMP_LT_OQ) | _mm512_cmp_pd_mask(a, a, _CMP_UNORD_Q), b, a);
+}
+
+/* The 18 link distances nan_min(row[first], row[second]) of a point's row (24,) in lv[3]. */
+AVX512 static inline __attribute__((always_inline)) void link_values8(const LinkPermutes *P,
+                                                                     const double *row,
+                                                                     __m512d *lv) {
+    const __m512d r0 = _mm512_loadu_pd(row), r1 = _mm512_loadu_pd(row + 8),
+                  r2 = _mm512_loadu_pd(row + 16);
+    for (int v = 0; v < 3; v++) {
+        __m512d x[2];
+        for (int s = 0; s < 2; s++)
+            x[s] = _mm512_mask_blend_pd(P->upper[s][v],
+                                        _mm512_permutex2var_pd(r0, P->index[s][v], r1),
+                                        _mm512_permutexvar_pd(P->index[s][v], r2));
+        lv[v] = nan_min8(x[0], x[1]);
+    }
+}
+
+/* `link_core` in AVX-512: each point's 18 link distances at once (`link_values8`), the
+ * nearest per link by vector minima, and the c nearest points of every gated-in link in one
+ * pass over the points, a point going to the scalar insertion of a link only where it enters
+ * its c best (a vector test against each link's worst held): the same marks as
+ * `mark_nearest`'s, link by link in index order (val, idx: N_LINKS c entries each). */
+AVX512 static void link_core_avx512(const double *d, Py_ssize_t K, const int64_t *first,
+                                    const int64_t *second, double gate, Py_ssize_t c,
+                                    uint8_t *links, int64_t *const *out, double *val,
+                                    Py_ssize_t *idx, Py_ssize_t *count) {
+    LinkPermutes P;
+    link_permutes_of(first, second, &P);
+    __m512d nearest[3];
+    for (int v = 0; v < 3; v++) nearest[v] = _mm512_set1_pd(INFINITY);
+    for (Py_ssize_t j = 0; j < K; j++) {
+        __m512d lv[3];
+        link_values8(&P, d + N_CAPS * j, lv);
+        for (int v = 0; v < 3; v++) nearest[v] = nan_min8(nearest[v], lv[v]);
+    }
+    double near_l[24];
+    for (int v = 0; v < 3; v++) _mm512_storeu_pd(near_l + 8 * v, nearest[v]);
+    const int every_link = isinf(gate) && gate > 0;
+    for (int l = 0; l < N_LINKS; l++) links[l] = every_link || near_l[l] < gate;
+
+    if (c == 0 || K <= c) {
+        every_point(links, K, out, count);
+        return;
+    }
+    /* per link: held entries, the c best (val, idx: l's at l c), its worst held (+inf until
+     * c are held: then every point enters) */
+    Py_ssize_t held[24] = {0};
+    double worst[24];
+    __mmask8 gated[3], always[3];
+    for (int v = 0; v < 3; v++) {
+        gated[v] = 0;
+        for (int k = 0; k < 8; k++)
+            if (8 * v + k < N_LINKS && links[8 * v + k]) gated[v] |= (__mmask8)(1u << k);
+        always[v] = gated[v];
+    }
+    for (int l = 0; l < 24; l++) worst[l] = INFINITY;
+    for (Py_ssize_t j = 0; j < K; j++) {
+        __m512d lv[3];
+        link_values8(&P, d + N_CAPS * j, lv);
+        for (int v = 0; v < 3; v++) {
+            if (!gated[v]) continue;
+            const __m512d w = _mm512_loadu_pd(worst + 8 * v);
+            /* before(x, w): x NaN and w not, or x < w */
+            const __mmask8 ahead =
+                _mm512_cmp_pd_mask(lv[v], w, _CMP_LT_OQ) |
+                (_mm512_cmp_pd_mask(lv[v], lv[v], _CMP_UNORD_Q) &
+                 _mm512_cmp_pd_mask(w, w, _CMP_ORD_Q));
+            unsigned enter = (unsigned)(always[v] | (gated[v] & ahead));
+            if (!enter) continue;
+            double x[8];
+            _mm512_storeu_pd(x, lv[v]);
+            for (; enter; enter &= enter - 1) {
+                const int k = __builtin_ctz(enter), l = 8 * v + k;
+                double *vl = val + (size_t)l * (size_t)c;
+                Py_ssize_t *il = idx + (size_t)l * (size_t)c;
+                Py_ssize_t pos = held[l] < c ? held[l]++ : c - 1;
+                for (; pos > 0 && before(x[k], vl[pos - 1]); pos--) {
+                    vl[pos] = vl[pos - 1];
+                    il[pos] = il[pos - 1];
+                }
+                vl[pos] = x[k];
+                il[pos] = j;
+                if (held[l] == c) {
+                    worst[l] = vl[c - 1];
+                    always[v] &= (__mmask8)~(1u << k);
+                }
+            }
+        }
+    }
+    for (int arm = 0; arm < 2; arm++) {
+        memset(out[arm], 0, (size_t)K * sizeof(int64_t));
+        for (int l = ARM_LINKS * arm; l < ARM_LINKS * (arm + 1); l++)
+            if (links[l])
+                for (Py_ssize_t m = 0; m < c; m++) out[arm][idx[(size_t)l * (size_t)c + m]] = 1;
+        count[arm] = compact(out[arm], K);
+    }
+}
+#endif
+
 /* `link_points` on plain arrays: the links (18,) within `gate` of the K points' capsule
  * distances d (K, 24) and per arm the indices of the env points in out[arm][:count[arm]];
- * val, idx: scratch of c entries (unused for c = 0 or K <= c). */
+ * val, idx: scratch of N_LINKS c entries each (unused for c = 0 or K <= c). With AVX-512,
+ * `link_core_avx512` (the same numbers). */
 static void link_core(const double *d, Py_ssize_t K, const int64_t *first, const int64_t *second,
                       double gate, Py_ssize_t c, uint8_t *links, int64_t *const *out,
                       double *val, Py_ssize_t *idx, Py_ssize_t *count) {
+#ifdef HAVE_AVX2
+    if (cpu_avx512()) {
+        link_core_avx512(d, K, first, second, gate, c, links, out, val, idx, count);
+        return;
+    }
+#endif
     /* A link's distance to the cloud: the minimum over the points of its capsules' minimum
      * (NaN propagating, as numpy's; a NaN is not below the gate). */
     double nearest[N_LINKS];
@@ -611,13 +756,8 @@ static void link_core(const double *d, Py_ssize_t K, const int64_t *first, const
     const int every_link = isinf(gate) && gate > 0;
     for (int l = 0; l < N_LINKS; l++) links[l] = every_link || nearest[l] < gate;
 
-    if (c == 0 || K <= c) { /* every point for an arm with a gated-in link */
-        for (int arm = 0; arm < 2; arm++) {
-            int any = 0;
-            for (int l = 0; l < ARM_LINKS; l++) any |= links[ARM_LINKS * arm + l];
-            count[arm] = any ? K : 0;
-            for (Py_ssize_t j = 0; j < count[arm]; j++) out[arm][j] = j;
-        }
+    if (c == 0 || K <= c) {
+        every_point(links, K, out, count);
     } else { /* the union of the c nearest points of each gated-in link */
         for (int arm = 0; arm < 2; arm++) {
             memset(out[arm], 0, (size_t)K * sizeof(int64_t));
@@ -671,14 +811,14 @@ static PyObject *py_link_points(PyObject *self, PyObject *a) {
 
     Py_ssize_t count[2];
     if (c > 0 && K > c) {
-        val = PyMem_Malloc((size_t)c * (sizeof(double) + sizeof(Py_ssize_t)));
+        val = PyMem_Malloc((size_t)(N_LINKS * c) * (sizeof(double) + sizeof(Py_ssize_t)));
         if (!val) {
             PyErr_NoMemory();
             goto done;
         }
     }
     link_core(d, K, first, second, gate, c, links, out, val,
-              val ? (Py_ssize_t *)(val + c) : NULL, count);
+              val ? (Py_ssize_t *)(val + N_LINKS * c) : NULL, count);
     result = Py_BuildValue("nn", count[0], count[1]);
 done:
     PyMem_Free(val);

@@ -74,6 +74,7 @@ static int code_of(struct dl_phdr_info *info, size_t size, void *unused) {
 #define STEP_N 14        /* joints */
 #define STEP_CAPS 24     /* capsules, both arms */
 #define STEP_SEGMENTS 16 /* vicinity segments, both arms */
+#define STEP_LINKS 18    /* links, both arms (filter.c's N_LINKS) */
 #define STEP_ARRAYS 39   /* array arguments of Plan, but the networks' layers' */
 #define ENV_POINTS 64    /* env network points the plan's scratch holds at first without
                           * candidates (with c candidates: the most there can be, 18 c, up
@@ -112,7 +113,7 @@ typedef struct {
     const int64_t *link_first, *link_second;
     double env_gate;
     Py_ssize_t candidates;
-    double *val; /* link_core's scratch: candidates values, then as many indices */
+    double *val; /* link_core's scratch: 18 x candidates values, then as many indices */
     Net net;
     /* the env network, where the plan runs it (has_env), and its scratch: the world points
      * (env_world) and `env_rows`' (env_scratch) for up to env_points points */
@@ -256,7 +257,8 @@ static PyObject *plan_new(PyTypeObject *type, PyObject *a, PyObject *kw) {
     if (!frames_valid(p->cap_frame, 12) || !links_valid(p->link_first, p->link_second))
         goto fail;
     if (p->candidates > 0) {
-        p->val = PyMem_Malloc((size_t)p->candidates * (sizeof(double) + sizeof(Py_ssize_t)));
+        p->val = PyMem_Malloc((size_t)(STEP_LINKS * p->candidates) *
+                              (sizeof(double) + sizeof(Py_ssize_t)));
         if (!p->val) {
             PyErr_NoMemory();
             goto fail;
@@ -448,7 +450,8 @@ static PyObject *plan_step(Plan *p, PyObject *const *o, Py_ssize_t n_args) {
              p->ik_damping, p->ik_step_clip, p->ik_rot_weight, p->q_de);
     const double t2 = now();
     link_core(p->d_caps, K, p->link_first, p->link_second, p->env_gate, p->candidates, p->links,
-              out, p->val, p->val ? (Py_ssize_t *)(p->val + p->candidates) : NULL, p->count);
+              out, p->val, p->val ? (Py_ssize_t *)(p->val + STEP_LINKS * p->candidates) : NULL,
+              p->count);
     memcpy(p->d, p->no_rows, (size_t)p->R * sizeof(double));
     memset(p->grad, 0, (size_t)p->R * STEP_N * sizeof(double));
     p->times[0] = t2 - t1, p->times[1] = t1 - t0, p->times[2] = now() - t2;
