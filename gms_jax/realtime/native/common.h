@@ -59,7 +59,9 @@ static inline void *arg_array(PyObject *obj, Arg *arg, char kind, Py_ssize_t cou
  * GMS_NATIVE_ISA caps them, read once per module: "portable" (neither), "avx2" (no AVX-512),
  * anything else (both where present); the tests compare the paths. Each AVX-512 loop computes
  * what its AVX2 loop does, bit for bit (the same operations on each element, in the same
- * order; only more elements a vector). */
+ * order; only more elements a vector). (envnet.c's elementwise loops, which GCC vectorises
+ * itself, are target_clones that the loader picks from the CPU alone: the same IEEE
+ * operations whichever runs.) */
 #if defined(__x86_64__) && (defined(__GNUC__) || defined(__clang__))
 #include <immintrin.h>
 #define HAVE_AVX2 1

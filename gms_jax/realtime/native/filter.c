@@ -246,14 +246,12 @@ AVX2 static Py_ssize_t box_pass_avx2(const double *P, Py_ssize_t n4, const Box *
 #endif
 
 /* The third pass: in place in kept[:n], the points `clear_of` the capsules, their distances in
- * d_out; returns how many. Compiled for x86-64-v3 too (the loop over the capsules in 4 lanes
- * of float64, not 2: the same IEEE operations in the same order, so the same numbers, as
- * -std=c11 contracts none to FMA), the loader picking one. */
-#if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__)
-__attribute__((target_clones("arch=x86-64-v3", "default")))
-#endif
-static Py_ssize_t clear_pass(const double *P, int64_t *kept, Py_ssize_t n,
-                             const Capsules *restrict caps, double margin, double *d_out) {
+ * d_out; returns how many. Compiled for x86-64-v4 and -v3 too (the loop over the capsules in
+ * 8 or 4 lanes of float64, not 2: the same IEEE operations in the same order, so the same
+ * numbers, as -std=c11 contracts none to FMA), `clear_pass` taking the one common.h allows. */
+static inline __attribute__((always_inline)) Py_ssize_t clear_points(
+    const double *P, int64_t *kept, Py_ssize_t n, const Capsules *restrict caps, double margin,
+    double *d_out) {
     Py_ssize_t k = 0;
     for (Py_ssize_t j = 0; j < n; j++) {
         const double *p = P + 3 * kept[j];
@@ -263,6 +261,29 @@ static Py_ssize_t clear_pass(const double *P, int64_t *kept, Py_ssize_t n,
         k += clear;
     }
     return k;
+}
+
+#if defined(HAVE_AVX2) && defined(__GNUC__) && !defined(__clang__)
+__attribute__((target("arch=x86-64-v4"))) static Py_ssize_t clear_points_v4(
+    const double *P, int64_t *kept, Py_ssize_t n, const Capsules *restrict caps, double margin,
+    double *d_out) {
+    return clear_points(P, kept, n, caps, margin, d_out);
+}
+
+__attribute__((target("arch=x86-64-v3"))) static Py_ssize_t clear_points_v3(
+    const double *P, int64_t *kept, Py_ssize_t n, const Capsules *restrict caps, double margin,
+    double *d_out) {
+    return clear_points(P, kept, n, caps, margin, d_out);
+}
+#endif
+
+static Py_ssize_t clear_pass(const double *P, int64_t *kept, Py_ssize_t n,
+                             const Capsules *restrict caps, double margin, double *d_out) {
+#if defined(HAVE_AVX2) && defined(__GNUC__) && !defined(__clang__)
+    if (cpu_avx512()) return clear_points_v4(P, kept, n, caps, margin, d_out);
+    if (cpu_avx2()) return clear_points_v3(P, kept, n, caps, margin, d_out);
+#endif
+    return clear_points(P, kept, n, caps, margin, d_out);
 }
 
 /* ---- the float32 pre-tests (AVX2) -------------------------------------------------------
