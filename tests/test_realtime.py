@@ -830,34 +830,6 @@ def test_keep_memory_stops_the_page_faults_of_repeated_temporaries():
     assert faults["keep"] < 1, faults
 
 
-def test_huge_page_buffer_is_aligned_zeroed_and_backs_the_weights(pairwise_bundle):
-    """`huge_page_buffer`: zeroed, writable, 2 MiB aligned where the advice was taken (Linux
-    with transparent huge pages in `madvise` or `always` mode); the controller's network
-    weights live in such buffers, with the same values."""
-    from gms_jax.realtime.process import HUGE_PAGE, huge_page_buffer
-
-    buf, huge = huge_page_buffer(3 * HUGE_PAGE // 2 + 5)
-    a = np.frombuffer(buf, np.uint8)
-    assert a.size == 3 * HUGE_PAGE // 2 + 5 and not a.any()
-    a[-1] = 7
-    assert buf[-1] == 7
-    thp = Path("/sys/kernel/mm/transparent_hugepage/enabled")
-    if thp.exists() and "[never]" not in thp.read_text():
-        assert huge and a.ctypes.data % HUGE_PAGE == 0
-    assert huge_page_buffer(0)[0].nbytes == 0
-    rt = Controller.from_bundle(pairwise_bundle, net_dtype="float32")
-    from gms_jax.realtime import native
-
-    if all(native.available().values()):
-        weights, env = rt._self_kernel[2], rt._env_kernel[1]
-        assert not huge or weights.ctypes.data % HUGE_PAGE == 0
-        assert not huge or env[5][0].ctypes.data % HUGE_PAGE == 0
-        np.testing.assert_array_equal(rt._self_kernel[1][1], rt.self_net.kernels[0])
-        np.testing.assert_array_equal(rt._self_kernel[1][2], rt.self_net._pair_bias)
-        for W, W_net in zip(env[5][:-1], rt.env_net.kernels[:-1], strict=True):
-            np.testing.assert_array_equal(W, W_net)
-
-
 def test_configure_process_checks_the_core():
     from gms_jax.realtime.process import configure_process
 

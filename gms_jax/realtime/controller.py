@@ -57,7 +57,6 @@ from gms_jax.realtime.geometry import (
     point_features,
 )
 from gms_jax.realtime.kinematics import HAND, ArmChain, damped_pinv_apply, ik_dls, pose_error
-from gms_jax.realtime.process import huge_page_buffer
 
 SOLVED, INFEASIBLE, MAX_ITER, INVALID_INPUT = (
     qp.SOLVED,
@@ -194,10 +193,9 @@ def _targets(targets) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _one_buffer(arrays: list) -> tuple[np.ndarray, list[np.ndarray]]:
-    """Copies of the float32 arrays: one buffer (on huge pages where the platform allows:
-    `process.huge_page_buffer`), and C-contiguous views into it in order."""
+    """Copies of the float32 arrays: one buffer, and C-contiguous views into it in order."""
     sizes = [np.size(a) for a in arrays]
-    buffer = np.frombuffer(huge_page_buffer(4 * sum(sizes))[0], np.float32)
+    buffer = np.empty(sum(sizes), np.float32)
     views, at = [], 0
     for a, size in zip(arrays, sizes, strict=True):
         view = buffer[at : at + size].reshape(np.shape(a))
@@ -883,8 +881,6 @@ class Controller:
         pad = -n_out % 8
         kernels = (*map(c, net.kernels[:-1]), c(np.pad(net.kernels[-1], ((0, 0), (0, pad)))))
         biases = (*map(c, net.biases[:-1]), c(np.pad(net.biases[-1], (0, pad))))
-        _, views = _one_buffer([*kernels, *biases])
-        kernels, biases = tuple(views[: len(kernels)]), tuple(views[len(kernels) :])
         env = (c(heads[0], np.int64), c(heads[1], np.int64), c(net.q_lo, np.float64),
                c(net.q_hi, np.float64), c(self.chain.frame_in_joint), kernels, biases)  # fmt: skip
         return kernel, env
@@ -911,13 +907,11 @@ class Controller:
         # the step's kernel has it fetched into the caches while its filter runs.
         hidden_W, hidden_b = net.kernels[1:-1], net.biases[1:-1]
         weights, views = _one_buffer([*hidden_W, *hidden_b, net.kernels[0],
-                                      net.kernels[-1][:, 0], net._pair_bias])  # fmt: skip
-        pair_bias = views.pop()
-        weights = weights[: weights.size - pair_bias.size]
+                                      net.kernels[-1][:, 0]])  # fmt: skip
         W, b = tuple(views[: len(hidden_W)]), tuple(views[len(hidden_W) : -2])
         W0, w_out = views[-2:]
         arrays = (np.ascontiguousarray(PAIR_KEYPOINTS, np.int64), W0,
-                  pair_bias, W, b, w_out,
+                  np.ascontiguousarray(net._pair_bias), W, b, w_out,
                   float(net.biases[-1][0]))  # fmt: skip
         return kernel, arrays, weights
 

@@ -18,19 +18,12 @@ The usual recipe for a real-time process on Linux:
 
 `configure_process` applies what the platform allows and says what it did; `minor_faults`
 reads the process's minor page-fault count (getrusage), to measure the effect.
-
-`huge_page_buffer` gives the controller the memory of its networks' weights on 2 MiB pages
-where Linux's transparent huge pages allow it (the `madvise` mode, or `always`): one TLB entry
-instead of a few hundred for the env network's ~1 MB, so that a step after other work walks
-no page tables for them (A/B on the bench's replay with its other variants stepped between:
-p90 of the step -7 to -9 %, p50 of the far steps -3 to -4 %).
 """
 
 from __future__ import annotations
 
 import ctypes
 import ctypes.util
-import mmap
 import os
 import resource
 from dataclasses import asdict, dataclass
@@ -116,24 +109,3 @@ def configure_process(core: int | str | None = "first", keep_memory: bool = True
 def minor_faults() -> int:
     """The process's minor page faults so far (pages faulted in without I/O)."""
     return resource.getrusage(resource.RUSAGE_SELF).ru_minflt
-
-
-HUGE_PAGE = 1 << 21  # [bytes], x86-64's and arm64's (4 KiB granule) transparent huge page
-
-
-def huge_page_buffer(nbytes: int) -> tuple[memoryview, bool]:
-    """nbytes of zeroed memory, 2 MiB aligned and advised MADV_HUGEPAGE where the platform
-    has it (anonymous mmap; the kernel backs it with huge pages when its first write faults
-    it in, if it has them free: else with small pages, silently). Returns the buffer and
-    whether the advice was taken; elsewhere (no MADV_HUGEPAGE, or refused) a plain one."""
-    if nbytes <= 0 or not hasattr(mmap, "MADV_HUGEPAGE"):
-        return memoryview(bytearray(max(nbytes, 0))), False
-    size = -(-nbytes // HUGE_PAGE) * HUGE_PAGE
-    region = mmap.mmap(-1, size + HUGE_PAGE, flags=mmap.MAP_PRIVATE | mmap.MAP_ANONYMOUS)
-    view = memoryview(region)
-    at = -ctypes.addressof(ctypes.c_char.from_buffer(region)) % HUGE_PAGE
-    try:
-        region.madvise(mmap.MADV_HUGEPAGE, at, size)
-    except OSError:  # (THP off, or not built into the kernel)
-        return view[at : at + nbytes], False
-    return view[at : at + nbytes], True
