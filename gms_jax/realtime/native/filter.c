@@ -21,15 +21,15 @@
  * Three passes over the points: the segments' box +- r_cap (as numpy's; four points a vector
  * where the CPU has AVX2, eight with AVX-512); the points not surely on the robot and near a
  * segment; the exact capsule test of those (all 24 distances, in 4 lanes of float64 where the
- * CPU has AVX2: the same operations, so the same numbers). The second pass, where the CPU has
- * AVX2 and FMA, by float32 pre-tests of all segments and capsules at once that decide only
- * where they are sure (below: the float64 tests in the shell between; the same with AVX-512,
- * whose 16 lanes a vector, 48 for the 40 tests, were no faster here); without AVX2, by float64
- * tests bounded by
- * boxes: per block of BLOCK segments or capsules the box of their endpoints padded by the
- * reach of the test (a point in the global box lies in ~1.4 of the 4 vicinity blocks' boxes
- * and ~0.8 of the 6 capsule blocks', the paper scenario's clouds), the points on the arms
- * first by a squared pre-test without square roots. (GCC vectorises the loops over segments
+ * CPU has AVX2, 8 with AVX-512: the same operations, so the same numbers). The second pass,
+ * where the CPU has AVX2 and FMA, by float32 pre-tests of all segments and capsules at once
+ * that decide only where they are sure (below: the float64 tests in the shell between; the
+ * same with AVX-512, whose 16 lanes a vector, 48 for the 40 tests, were no faster here);
+ * without AVX2, by float64 tests bounded by boxes: per block of BLOCK segments or capsules the
+ * box of their endpoints padded by the reach of the test (a point in the global box lies in
+ * ~1.4 of the 4 vicinity blocks' boxes and ~0.8 of the 6 capsule blocks', the paper
+ * scenario's clouds), the points on the arms first by a squared pre-test without square
+ * roots. (GCC vectorises the loops over segments
  * only where it judges them hot: check with -fopt-info-vec after changing the code around
  * them.) */
 #include <float.h>
