@@ -69,34 +69,31 @@ static inline void *arg_array(PyObject *obj, Arg *arg, char kind, Py_ssize_t cou
 #define AVX512 __attribute__((target("avx2,fma,bmi2,avx512f,avx512vl,avx512dq,avx512bw")))
 #endif
 
-/* The highest path allowed: 0 portable, 2 AVX2, 3 AVX-512 (GMS_NATIVE_ISA, once). */
-static inline int isa_cap(void) {
-    static int cap = -1;
-    if (cap < 0) {
+/* The path the kernels take: 0 portable, 2 AVX2 + FMA, 3 AVX-512, what the CPU and OS have
+ * capped by GMS_NATIVE_ISA; worked out once per module (after __builtin_cpu_init). */
+static inline int isa_level(void) {
+    static int level = -1;
+    if (level < 0) {
         const char *v = getenv("GMS_NATIVE_ISA");
-        cap = !v ? 3 : !strcmp(v, "portable") ? 0 : !strcmp(v, "avx2") ? 2 : 3;
+        const int cap = !v ? 3 : !strcmp(v, "portable") ? 0 : !strcmp(v, "avx2") ? 2 : 3;
+        int have = 0;
+#ifdef HAVE_AVX2
+        if (__builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma")) {
+            have = 2;
+            if (__builtin_cpu_supports("bmi2") && __builtin_cpu_supports("avx512f") &&
+                __builtin_cpu_supports("avx512vl") && __builtin_cpu_supports("avx512dq") &&
+                __builtin_cpu_supports("avx512bw"))
+                have = 3;
+        }
+#endif
+        level = have < cap ? have : cap;
     }
-    return cap;
+    return level;
 }
 
-static inline int cpu_avx2(void) {
-#ifdef HAVE_AVX2
-    return isa_cap() >= 2 && __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma");
-#else
-    return 0;
-#endif
-}
+static inline int cpu_avx2(void) { return isa_level() >= 2; }
 
-static inline int cpu_avx512(void) {
-#ifdef HAVE_AVX2
-    return isa_cap() >= 3 && cpu_avx2() && __builtin_cpu_supports("bmi2") &&
-           __builtin_cpu_supports("avx512f") &&
-           __builtin_cpu_supports("avx512vl") && __builtin_cpu_supports("avx512dq") &&
-           __builtin_cpu_supports("avx512bw");
-#else
-    return 0;
-#endif
-}
+static inline int cpu_avx512(void) { return isa_level() >= 3; }
 
 /* n rounded up to a multiple of m. */
 static inline size_t round_to(size_t n, size_t m) { return (n + m - 1) / m * m; }
