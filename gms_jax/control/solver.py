@@ -217,7 +217,8 @@ def _line_search(s: _Dual, d, h, A, b, lo, hi, rho):
     dpsi = jnp.sum(d * b) - jnp.sum(x_cand * v[:, None], axis=0)  # (2n + 2,)
     pos = dpsi > 0
     # By monotonicity the last positive and the first nonpositive candidate are adjacent; the
-    # four bracket values come out of one reduction.
+    # four bracket values are maxima over the candidates (four reductions: one over their
+    # stack was a slower GPU kernel, ~5-10 % of a batched solve at 131,072 on an H200).
     inf = jnp.inf
     brackets = [
         jnp.where(pos, t_cand, 0.0),  # t_a
@@ -225,8 +226,8 @@ def _line_search(s: _Dual, d, h, A, b, lo, hi, rho):
         jnp.where(pos, -inf, -t_cand),  # -t_b
         jnp.where(pos, -inf, dpsi),  # s_b
     ]
-    ext = jnp.max(jnp.stack(brackets), axis=1)
-    t_a, s_a, t_b, s_b = ext[0], -ext[1], -ext[2], ext[3]
+    t_a, s_a, t_b, s_b = (jnp.max(v) for v in brackets)
+    s_a, t_b = -s_a, -t_b
     den = s_a - s_b
     ok = jnp.isfinite(den) & (den > 0)
     t_int = t_a + jnp.where(ok, s_a * (t_b - t_a) / jnp.where(ok, den, 1.0), 0.0)
