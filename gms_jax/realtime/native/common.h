@@ -69,21 +69,28 @@ static inline void *arg_array(PyObject *obj, Arg *arg, char kind, Py_ssize_t cou
 #define AVX512 __attribute__((target("avx2,fma,bmi2,avx512f,avx512vl,avx512dq,avx512bw")))
 #endif
 
-/* The path the kernels take: 0 portable, 2 AVX2 + FMA, 3 AVX-512, what the CPU and OS have
- * capped by GMS_NATIVE_ISA; worked out once per module (after __builtin_cpu_init). */
+/* The SIMD levels, in order. */
+enum { ISA_PORTABLE = 0, ISA_AVX2 = 2, ISA_AVX512 = 3 };
+
+/* The path the kernels take (an ISA_* level): what the CPU and OS have capped by
+ * GMS_NATIVE_ISA; worked out once per module (after __builtin_cpu_init). */
 static inline int isa_level(void) {
     static int level = -1;
     if (level < 0) {
         const char *v = getenv("GMS_NATIVE_ISA");
-        const int cap = !v ? 3 : !strcmp(v, "portable") ? 0 : !strcmp(v, "avx2") ? 2 : 3;
-        int have = 0;
+        int cap = ISA_AVX512;
+        if (v && !strcmp(v, "portable"))
+            cap = ISA_PORTABLE;
+        else if (v && !strcmp(v, "avx2"))
+            cap = ISA_AVX2;
+        int have = ISA_PORTABLE;
 #ifdef HAVE_AVX2
         if (__builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma")) {
-            have = 2;
+            have = ISA_AVX2;
             if (__builtin_cpu_supports("bmi2") && __builtin_cpu_supports("avx512f") &&
                 __builtin_cpu_supports("avx512vl") && __builtin_cpu_supports("avx512dq") &&
                 __builtin_cpu_supports("avx512bw"))
-                have = 3;
+                have = ISA_AVX512;
         }
 #endif
         level = have < cap ? have : cap;
@@ -91,9 +98,9 @@ static inline int isa_level(void) {
     return level;
 }
 
-static inline int cpu_avx2(void) { return isa_level() >= 2; }
+static inline int cpu_avx2(void) { return isa_level() >= ISA_AVX2; }
 
-static inline int cpu_avx512(void) { return isa_level() >= 3; }
+static inline int cpu_avx512(void) { return isa_level() >= ISA_AVX512; }
 
 /* n rounded up to a multiple of m. */
 static inline size_t round_to(size_t n, size_t m) { return (n + m - 1) / m * m; }

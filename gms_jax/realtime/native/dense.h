@@ -220,10 +220,11 @@ AVX512 static void dense_back_avx512(const float *g, size_t rows, size_t n, cons
 }
 #endif
 
-/* Which loops run for width H: 3 the AVX-512 ones, 2 the AVX2 ones (the CPU and OS have them,
- * and H is a multiple of 8), 0 the portable ones. */
+/* Which loops run for width H (an ISA_* level of common.h): the AVX-512 or AVX2 ones where the
+ * CPU and OS have them and H is a multiple of 8, else the portable ones. */
 static int simd_for(size_t H) {
-    return H % 8 != 0 ? 0 : cpu_avx512() ? 3 : cpu_avx2() ? 2 : 0;
+    if (H % 8 != 0) return ISA_PORTABLE;
+    return cpu_avx512() ? ISA_AVX512 : cpu_avx2() ? ISA_AVX2 : ISA_PORTABLE;
 }
 
 /* out (rows, n) += x @ W by the loops of `simd` (`simd_for`; rows a multiple of ROWS and n of
@@ -232,11 +233,11 @@ static int simd_for(size_t H) {
 static void dense_rows(const float *x, size_t rows, size_t n_in, const float *W, size_t n,
                        float *out, int simd, const void *next, size_t next_bytes) {
 #ifdef HAVE_AVX2
-    if (simd == 3) {
+    if (simd == ISA_AVX512) {
         dense_avx512(x, rows, n_in, W, n, out, next, next_bytes);
         return;
     }
-    if (simd == 2) {
+    if (simd == ISA_AVX2) {
         dense_avx2(x, rows, n_in, W, n, out, next, next_bytes);
         return;
     }
@@ -250,11 +251,11 @@ static void dense_rows(const float *x, size_t rows, size_t n_in, const float *W,
 static void dense_back_rows(const float *g, size_t rows, size_t n, const float *W, size_t n_in,
                             float *out, int simd) {
 #ifdef HAVE_AVX2
-    if (simd == 3) {
+    if (simd == ISA_AVX512) {
         dense_back_avx512(g, rows, n, W, n_in, out);
         return;
     }
-    if (simd == 2) {
+    if (simd == ISA_AVX2) {
         dense_back_avx2(g, rows, n, W, n_in, out);
         return;
     }

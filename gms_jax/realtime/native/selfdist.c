@@ -309,7 +309,7 @@ AVX512 static void silu_avx512(float *x, float *dact, size_t n) {
 #endif
 
 /* The network's float32 arrays (views into the caller's buffers): H wide, `hidden` middle
- * layers; simd: which loops run (`simd_for`: 3 AVX-512, 2 AVX2, 0 the portable ones). */
+ * layers; simd: which loops run (`simd_for`: an ISA_* level). */
 typedef struct {
     size_t H, hidden;
     int simd;
@@ -334,11 +334,11 @@ static void dense_back(const Net *net, const float *g, size_t rows, size_t n, co
 
 static void silu(const Net *net, float *x, float *dact, size_t n) {
 #ifdef HAVE_AVX2
-    if (net->simd == 3) {
+    if (net->simd == ISA_AVX512) {
         silu_avx512(x, dact, n);
         return;
     }
-    if (net->simd == 2) {
+    if (net->simd == ISA_AVX2) {
         silu_avx2(x, dact, n);
         return;
     }
