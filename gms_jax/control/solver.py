@@ -108,15 +108,26 @@ def _rowmax(v):
 def _small_solve(M, r, act, eps, tau):
     """Solves (M + eps diag(M) + tau I) d = r on the `act` rows, d_i = 0 elsewhere.
 
+    M: (m, m); r, act: (m,). `_gauss_jordan` on their entries, stacked."""
+    m = r.shape[0]
+    a = [[M[i, j] for j in range(m)] for i in range(m)]
+    return jnp.stack(_gauss_jordan(a, [r[i] for i in range(m)], [act[i] for i in range(m)],
+                                   eps, tau))  # fmt: skip
+
+
+def _gauss_jordan(M, r, act, eps, tau):
+    """`_small_solve` on the entries: M a list of m rows of m scalars (or arrays of one shape:
+    a batch, as in the Pallas kernel), r and act lists of m; returns the m entries of d.
+
     Gauss-Jordan on scalars (no LAPACK call, no scatter; under vmap it is vector code). The
     matrix is SPD, so no pivoting; every pivot is floored at its regularisation, which it can
     only undercut by rounding (rank-deficient M). Linear in r, so differentiable/transposable
-    in r. M: (m, m); r, act: (m,)."""
-    m = r.shape[0]
-    a = [[jnp.where(act[i] & act[j], M[i, j], 0.0) for j in range(m)] for i in range(m)]
-    floor = [eps * M[i, i] + tau for i in range(m)]
+    in r."""
+    m = len(r)
+    a = [[jnp.where(act[i] & act[j], M[i][j], 0.0) for j in range(m)] for i in range(m)]
+    floor = [eps * M[i][i] + tau for i in range(m)]
     for i in range(m):
-        a[i][i] = jnp.where(act[i], M[i, i] + floor[i], 1.0)
+        a[i][i] = jnp.where(act[i], M[i][i] + floor[i], 1.0)
     z = [jnp.where(act[i], r[i], 0.0) for i in range(m)]
     for k in range(m):
         inv = 1.0 / jnp.maximum(a[k][k], jnp.where(act[k], floor[k], 1.0))
@@ -128,7 +139,7 @@ def _small_solve(M, r, act, eps, tau):
                 a[i] = [a[i][j] - f * row[j] if j > k else a[i][j] for j in range(m)]
                 z[i] = z[i] - f * zk
         a[k], z[k] = row, zk
-    return jnp.stack(z)
+    return z
 
 
 # --- the dual Newton method ----------------------------------------------------------------
@@ -396,6 +407,17 @@ def solve_box_qp(
     input it is that of the hold command.
     """
     _check_static(max_iter, tol)
+    data, valid, x_hold, rho, y0, tol = _prepare(h, g, A, b, lo, hi, row_mask, y_init, tol,
+                                                 penalty)  # fmt: skip
+    h, g, A, b, lo, hi, rho_, y0 = (jax.lax.stop_gradient(v) for v in (*data, rho, y0))
+    k, s = _dual_newton(h, g, A, b, lo, hi, rho_, y0, max_iter, tol)
+    return _finish(k, s, data, valid, x_hold, rho, tol)
+
+
+def _prepare(h, g, A, b, lo, hi, row_mask, y_init, tol, penalty):
+    """One instance's data as the Newton method takes it: (h, g, A, b, lo, hi) in a common
+    dtype with masked rows neutralised, the validity flag, the hold command, the multiplier
+    cap rho, the warm start y0 (clipped to [0, rho], 0 on masked rows) and the tolerance."""
     (h, g, A, b, lo, hi), mask, valid, x_hold = _validate(h, g, A, b, lo, hi, row_mask)
     tol = _default_tol(h.dtype, tol)
     rho = jnp.asarray(_default_penalty(h.dtype, penalty), h.dtype)
@@ -406,12 +428,17 @@ def solve_box_qp(
         y0 = jnp.where(jnp.isfinite(y0), jnp.clip(y0, 0.0, rho), 0.0)
     if row_mask is not None:
         y0 = jnp.where(mask, y0, 0.0)
-    stop = jax.lax.stop_gradient
-    k, s = _dual_newton(
-        stop(h), stop(g), stop(A), stop(b), stop(lo), stop(hi), stop(rho), stop(y0), max_iter, tol
-    )
+    return (h, g, A, b, lo, hi), valid, x_hold, rho, y0, tol
+
+
+def _finish(k, s: _Dual, data, valid, x_hold, rho, tol) -> QPSolution:
+    """The solution from the Newton method's last iterate: k iterations ending at dual point
+    s of `data` (`_prepare`'s), x and y with their implicit derivative, the diagnostics and
+    the status."""
+    h, g, A, b, lo, hi = data
     x, y = _with_implicit_grad(s.u, s.y, s.free, valid, h, g, A, b, lo, hi, rho)
     # Diagnostics from the final dual point.
+    stop = jax.lax.stop_gradient
     xs = stop(x)
     stat = jnp.where(s.free, jnp.abs(h * xs + g - _rmatvec(A, s.y)), 0.0)
     # Rows of the penalised problem: r <= 0 at y = 0, r = 0 inside, r >= 0 at the cap.
