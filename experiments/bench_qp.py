@@ -15,7 +15,9 @@ another inside one jitted `lax.map`, as a fused controller step pays it);
 same problems to convergence (`slsqp_maxiter2_p50_us`: maxiter 2, as the paper ran it);
 `jaxopt_single_p50_us`, jaxopt BoxOSQP (maxiter 200) jitted; `ratio_vs_slsqp` =
 slsqp p50 / ours p50. GPU (float32): `gpu_qps_per_s` at batch 1,024 / 16,384 / 131,072 and
-`gpu_ratio_vs_jaxopt_boxosqp` at 16,384 (BoxOSQP time / ours).
+`gpu_ratio_vs_jaxopt_boxosqp` at 16,384 (BoxOSQP time / ours), for `solve_box_qp` vmapped and
+(`_pallas`) for `pallas_qp.solve_box_qp_batch`, the same method with its Newton loop in one
+Pallas kernel, with its agreement with the vmapped solve (x, status, iterations).
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ import numpy as np
 from gms_jax import robot as R
 from gms_jax.bench import merge_results, platform_info, time_fn
 from gms_jax.control import solver
+from gms_jax.control.pallas_qp import solve_box_qp_batch
 from gms_jax.control.params import QPParams
 from gms_jax.control.problem import (
     QPProblem,
@@ -161,19 +164,35 @@ def cpu_section(n_problems: int, n_calls: int) -> dict:
     }
 
 
+def _solve_pallas(p: QPProblem) -> solver.QPSolution:
+    return solve_box_qp_batch(p.h, p.g, p.A, p.b, p.lo, p.hi, p.row_mask)
+
+
 def gpu_section(batches: list[int], reps: int) -> dict:
     robot = R.load_dual_arm(dtype=jnp.float32)
     pool = make_problems(robot, 16384)
     ours = jax.jit(jax.vmap(_solve))
+    pallas = jax.jit(_solve_pallas)
     out = {**platform_info(), "dtype": "float32"}
-    qps = {}
+    qps, qps_pallas = {}, {}
     for b in batches:
         problems = jax.tree.map(lambda x, b=b: jnp.resize(x, (b, *x.shape[1:])), pool)
         t = time_fn(ours, problems, reps=reps)
         qps[str(b)] = b / t["median_s"]
         out[f"batch_{b}_s"] = t["median_s"]
+        t = time_fn(pallas, problems, reps=reps)
+        qps_pallas[str(b)] = b / t["median_s"]
+        out[f"pallas_batch_{b}_s"] = t["median_s"]
+        out[f"pallas_compile_{b}_s"] = t["compile_s"]
     out["gpu_qps_per_s"] = qps
+    out["gpu_qps_per_s_pallas"] = qps_pallas
     sols = ours(pool)
+    sols_p = pallas(pool)
+    out |= {
+        "pallas_max_abs_dx_vs_vmap": float(np.abs(np.asarray(sols_p.x - sols.x)).max()),
+        "pallas_same_status": float(np.mean(np.asarray(sols_p.status == sols.status))),
+        "pallas_same_iterations": float(np.mean(np.asarray(sols_p.iterations == sols.iterations))),
+    }
     boxosqp = jax.jit(jax.vmap(_boxosqp_solver()))
     t_ours = time_fn(ours, pool, reps=reps)["median_s"]
     t_osqp = time_fn(boxosqp, pool, reps=max(3, reps // 3))["median_s"]
@@ -182,6 +201,7 @@ def gpu_section(batches: list[int], reps: int) -> dict:
         "boxosqp_16384_s": t_osqp,
         "ours_16384_s": t_ours,
         "gpu_ratio_vs_jaxopt_boxosqp": t_osqp / t_ours,
+        "gpu_ratio_vs_jaxopt_boxosqp_pallas": t_osqp / out["pallas_batch_16384_s"],
         "boxosqp_max_iterations": int(np.asarray(iters).max()),
         "max_newton_iterations": int(np.asarray(sols.iterations).max()),
         "status_counts_ok_infeasible_maxiter_invalid": np.bincount(
