@@ -10,6 +10,7 @@ from gms_jax.control.controllers import (
     make_controller,
 )
 from gms_jax.control.dense import solve_dense_qp
+from gms_jax.control.pallas_qp import solve_box_qp_batch
 from gms_jax.control.params import QPParams
 from gms_jax.control.problem import (
     BARRIERS,
@@ -64,6 +65,7 @@ __all__ = [
     "objective_terms",
     "rotation_error",
     "solve_box_qp",
+    "solve_box_qp_batch",
     "solve_dense_qp",
     "task_increment",
 ]

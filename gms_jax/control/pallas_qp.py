@@ -19,8 +19,11 @@ diagnostics and the status are `solver`'s functions on them (vmapped XLA), so th
 semantics are `solve_box_qp`'s: same statuses, same L1 least-violation rule, same hold on
 invalid input, same derivatives.
 
-On a CPU the kernel runs in Pallas' interpreter (`interpret`, for tests); it is meant for GPUs,
-where Pallas lowers it through Triton.
+The function takes the batch explicitly, against the rule of writing for one problem and
+vmapping outside: the kernel must see the batch (under vmap a `pallas_call` would get a program
+of one problem). On a CPU it is the vmapped `solve_box_qp`, and its kernel runs in Pallas'
+interpreter where asked (`interpret=True`, the tests); it is meant for GPUs, where Pallas lowers
+it through Triton (~55 s of compile for each batch shape).
 """
 
 from __future__ import annotations
