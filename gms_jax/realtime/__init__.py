@@ -2,12 +2,14 @@
 JAX import anywhere below.
 
 `Controller.from_bundle(path)` loads a bundle written by `gms_jax.export`; `step(q, points,
-targets) -> (dq, StepInfo)` runs one control step (see `controller.py`); `configure_process`
-sets up the process that runs the loop (`process.py`).
+targets) -> (dq, StepInfo)` runs one control step (see `controller.py`; what it returns:
+`step_info.py`); `configure_process` sets up the process that runs the loop (`process.py`).
 """
 
 from gms_jax.realtime.bundle import Bundle, BundleError, read_bundle
-from gms_jax.realtime.controller import (
+from gms_jax.realtime.controller import Controller
+from gms_jax.realtime.process import configure_process, minor_faults
+from gms_jax.realtime.step_info import (
     DEADLINE_MISSED,
     HOLDS,
     INFEASIBLE,
@@ -17,10 +19,8 @@ from gms_jax.realtime.controller import (
     SOLVED,
     STALE_INPUT,
     STATUS_NAMES,
-    Controller,
     StepInfo,
 )
-from gms_jax.realtime.process import configure_process, minor_faults
 
 __all__ = ["DEADLINE_MISSED", "HOLDS", "INFEASIBLE", "INTERNAL_ERROR", "INVALID_INPUT",
            "MAX_ITER", "SOLVED", "STALE_INPUT", "STATUS_NAMES", "Bundle", "BundleError",

@@ -57,105 +57,30 @@ from gms_jax.realtime.geometry import (
     point_features,
 )
 from gms_jax.realtime.kinematics import HAND, ArmChain, damped_pinv_apply, ik_dls, pose_error
-
-SOLVED, INFEASIBLE, MAX_ITER, INVALID_INPUT = (
-    qp.SOLVED,
-    qp.INFEASIBLE,
-    qp.MAX_ITER,
-    qp.INVALID_INPUT,
+from gms_jax.realtime.step_info import (
+    DEADLINE_MISSED,
+    INTERNAL_ERROR,
+    INVALID_INPUT,
+    MAX_ITER,
+    SOLVED,
+    STAGE_CONVERT,
+    STAGE_ENV,
+    STAGE_GROW,
+    STAGE_INVALID,
+    STAGE_NONFINITE,
+    STALE_INPUT,
+    STAT_KEPT,
+    STAT_LEFT,
+    STAT_POINTS,
+    STAT_RIGHT,
+    FastStep,
+    Hold,
+    StepInfo,
 )
-DEADLINE_MISSED, STALE_INPUT, INTERNAL_ERROR = 4, 5, 6
+
 SELF_GATE_GRAD_BOUND = 28.0  # [m] bound on |grad d_self|_1 for `Controller._self_gate`
 PAIR_SLACK = 1e-9  # [m] on the exact pair distances of `Controller._self_pairs`
 SELF_PAIR_BLOCK = 4  # pairs per block of `Controller._self_evaluated` (native/selfdist.c ROWS)
-STATUS_NAMES = ("solved", "infeasible", "max_iter", "invalid_input", "deadline_missed",
-                "stale_input", "internal_error")  # fmt: skip
-HOLDS = (INVALID_INPUT, DEADLINE_MISSED, STALE_INPUT, INTERNAL_ERROR)
-
-
-_INFO_FIELDS = ("status", "latency_s", "iterations", "kkt_residual", "max_violation", "d",
-                "active", "rows", "n_points", "n_kept", "q_de", "stages_s", "message")  # fmt: skip
-
-
-class StepInfo:
-    """Diagnostics of one step.
-
-    Attributes:
-        status: one of the codes in STATUS_NAMES (0-2 as the QP solver; 3-6 are holds).
-        latency_s: wall time of the step [s].
-        iterations: QP Newton iterations (summed over SQP passes).
-        kkt_residual, max_violation: of the last QP (inf on a hold before the QP).
-        d: (R,) row distances [m] (env left, env right, self).
-        active: (R,) rows switched on.
-        slack: (R,) row values at dq (+inf if off; computed when read, from `rows`).
-        rows: the QP's (A (R, 14), b (R,), dq (14,)) (None on a hold before the QP).
-        n_points, n_kept: input points, and points left after the filter.
-        q_de: (14,) the IK solution [rad].
-        stages_s: wall time of each stage [s].
-        message: why a hold was returned ('' otherwise).
-
-    The step's kernel (`Controller._step_fast`) leaves its outcome in one copy of its buffers
-    (`_FastStep.out`) and each field is read from that copy when first asked for: a step
-    makes one array and this object, not a dozen arrays and objects, each of which costs a
-    step after other work (as at 40 Hz beside other processes) trips to memory.
-    """
-
-    __slots__ = (*_INFO_FIELDS, "_fast", "_snap")
-    _fast: _FastStep  # (where the kernel's step made it: `_FastStep.info`)
-    _snap: np.ndarray
-
-    def __init__(self, status: int = SOLVED, latency_s: float = 0.0, iterations: int = 0,
-                 kkt_residual: float = np.inf, max_violation: float = np.inf,
-                 d: np.ndarray | None = None, active: np.ndarray | None = None,
-                 rows: tuple | None = None, n_points: int = 0, n_kept: int = 0,
-                 q_de: np.ndarray | None = None, stages_s: dict[str, float] | None = None,
-                 message: str = ""):  # fmt: skip
-        self.status, self.latency_s, self.iterations = status, latency_s, iterations
-        self.kkt_residual, self.max_violation = kkt_residual, max_violation
-        self.d, self.active, self.rows = d, active, rows  # rows: (A, b, dq) of the QP
-        self.n_points, self.n_kept, self.q_de = n_points, n_kept, q_de
-        self.stages_s = {} if stages_s is None else stages_s
-        self.message = message
-
-    def __getattr__(self, name: str):
-        """A field the kernel's step left in its snapshot (`_FastStep.info`), read (once) when
-        first asked for (only called for attributes not set)."""
-        if name not in _INFO_FIELDS:
-            raise AttributeError(f"'StepInfo' object has no attribute '{name}'")
-        try:
-            fast, snap = self._fast, self._snap
-        except AttributeError:
-            raise AttributeError(name) from None
-        value = fast.field(snap, name)
-        setattr(self, name, value)
-        return value
-
-    def __repr__(self) -> str:
-        return "StepInfo(" + ", ".join(f"{k}={getattr(self, k)!r}" for k in _INFO_FIELDS) + ")"
-
-    def __reduce__(self):
-        return StepInfo, tuple(getattr(self, k) for k in _INFO_FIELDS)
-
-    @property
-    def slack(self) -> np.ndarray | None:
-        if self.rows is None or self.active is None:
-            return None
-        A, b, x = self.rows
-        return np.where(self.active, A @ x - b, np.inf)
-
-    @property
-    def status_name(self) -> str:
-        return STATUS_NAMES[self.status]
-
-    @property
-    def hold(self) -> bool:
-        return self.status in HOLDS
-
-
-class _Hold(Exception):
-    def __init__(self, status: int, message: str, info: StepInfo | None = None):
-        super().__init__(message)
-        self.status, self.info = status, info  # info: the step's so far, if any
 
 
 def _finite(x: np.ndarray) -> bool:
@@ -169,7 +94,7 @@ def _array(x, name: str) -> np.ndarray:
     try:
         return np.ascontiguousarray(x, np.float64)
     except (TypeError, ValueError) as e:
-        raise _Hold(INVALID_INPUT, f"{name} is not a float array ({e})") from None
+        raise Hold(INVALID_INPUT, f"{name} is not a float array ({e})") from None
 
 
 def _targets(targets) -> tuple[np.ndarray, np.ndarray]:
@@ -181,14 +106,14 @@ def _targets(targets) -> tuple[np.ndarray, np.ndarray]:
     else:
         T = _array(targets, "targets")
         if T.shape != (2, 4, 4):
-            raise _Hold(INVALID_INPUT, f"targets must be (2, 4, 4) poses, got {T.shape}")
+            raise Hold(INVALID_INPUT, f"targets must be (2, 4, 4) poses, got {T.shape}")
         pos, rot = np.ascontiguousarray(T[:, :3, 3]), np.ascontiguousarray(T[:, :3, :3])
         finite = _finite(T)  # (the last row too: a NaN there is no pose either)
     if pos.shape != (2, 3) or rot.shape != (2, 3, 3):
-        raise _Hold(INVALID_INPUT, f"targets must be (2, 3) and (2, 3, 3), got {pos.shape} "
+        raise Hold(INVALID_INPUT, f"targets must be (2, 3) and (2, 3, 3), got {pos.shape} "
                                    f"and {rot.shape}")  # fmt: skip
     if not finite:
-        raise _Hold(INVALID_INPUT, "targets are not finite")
+        raise Hold(INVALID_INPUT, "targets are not finite")
     return pos, rot
 
 
@@ -203,89 +128,6 @@ def _one_buffer(arrays: list) -> tuple[np.ndarray, list[np.ndarray]]:
         views.append(view)
         at += size
     return buffer, views
-
-
-# step.c's stages (0: done) and its STAT_* entries of `stats`
-_STAGE_ENV, _STAGE_INVALID, _STAGE_GROW, _STAGE_CONVERT, _STAGE_NONFINITE = range(1, 6)
-(_STAT_POINTS, _STAT_KEPT, _STAT_LEFT, _STAT_RIGHT, _STAT_STATUS, _STAT_ITERATIONS, _STAT_KKT,
- _STAT_VIOLATION, _STAT_IK_S, _STAT_FILTER_S, _STAT_ROWS_S, _STAT_QP_S,
- _STATS) = range(13)  # fmt: skip
-
-
-# the scalar StepInfo fields in `stats`: (type, entry)
-_STAT_FIELDS = {"status": (int, _STAT_STATUS), "iterations": (int, _STAT_ITERATIONS),
-                "n_points": (int, _STAT_POINTS), "n_kept": (int, _STAT_KEPT),
-                "kkt_residual": (float, _STAT_KKT),
-                "max_violation": (float, _STAT_VIOLATION)}  # fmt: skip
-_new_info = object.__new__  # (StepInfo's fields from the kernel's step: `_FastStep.info`)
-
-
-class _FastStep:
-    """The step's kernel (`plan`: a `native.step.Plan` of `Plan` on `arrays`, the controller's
-    fixed arrays and parameters) and the buffers it writes in place, bound to it: the fixed
-    ones (with y (R,), the QP's warm start, and no_rows (R,): step.c's `Plan`) and the
-    per-point ones for up to `capacity` points (`reserve`). What a step leaves for its caller
-    (x, q_next, q_de, d, b, A, on and the counts and outcome `stats`) lies in one float64
-    array `out`, copied once per step: `StepInfo` reads its fields from the copy (`field`)."""
-
-    CAPACITY = 4096  # points, at first
-    __slots__ = ("A", "S", "at", "b", "capacity", "d", "d_caps", "grad", "kept", "left", "links",
-                 "on", "out", "plan", "q_de", "q_next", "right", "stats", "x", "x_at")  # fmt: skip
-
-    def __init__(self, Plan, arrays: tuple, y: np.ndarray, no_rows: np.ndarray):
-        R = y.shape[0]
-        sizes = {"x": 14, "q_next": 14, "q_de": 14, "d": R, "b": R, "A": 14 * R,
-                 "on": -(-R // 8), "stats": _STATS}  # fmt: skip
-        ends = np.cumsum(list(sizes.values())).tolist()
-        self.at = {k: slice(end - n, end) for (k, n), end in zip(sizes.items(), ends, strict=True)}
-        self.x_at = self.at["x"]
-        self.out = np.zeros(ends[-1])
-        self.x, self.q_next, self.q_de, self.d, self.b, self.stats = (
-            self.out[self.at[k]] for k in ("x", "q_next", "q_de", "d", "b", "stats")
-        )
-        self.A = self.out[self.at["A"]].reshape(R, 14)
-        self.on = self._on(self.out)
-        self.S, self.links = np.empty((2, 9, 4, 4)), np.zeros(18, np.uint8)
-        self.grad = np.zeros((R, 14))
-        self.plan = Plan(*arrays, (self.S, self.links, self.grad, y, self.q_next, self.q_de,
-                                   self.x, self.d, self.A, self.b, self.on, no_rows,
-                                   self.stats))  # fmt: skip
-        self.reserve(self.CAPACITY)
-
-    def _on(self, out: np.ndarray) -> np.ndarray:
-        """The rows switched on (R,) bool in `out` (or a copy of it): bytes of its `on` part."""
-        start = 8 * self.at["on"].start
-        return out.view(np.uint8)[start : start + self.d.shape[0]].view(bool)
-
-    def reserve(self, n: int) -> None:
-        """Binds per-point buffers for clouds of up to n points."""
-        self.kept, self.d_caps = np.empty(n, np.int64), np.empty((n, 24))
-        self.left, self.right = np.empty(n, np.int64), np.empty(n, np.int64)
-        self.plan.reserve(self.kept, self.d_caps, self.left, self.right)
-        self.capacity = n
-
-    def info(self, snap: np.ndarray) -> StepInfo:
-        """The info of the step whose `out` snap is a copy of (its fields read from snap)."""
-        info = _new_info(StepInfo)
-        info._fast, info._snap = self, snap
-        return info
-
-    def field(self, snap: np.ndarray, name: str):
-        """The `StepInfo` field `name` of the step whose `out` snap is a copy of."""
-        s = snap[self.at["stats"]]
-        if name in ("d", "q_de"):
-            return snap[self.at[name]]
-        if name == "active":
-            return self._on(snap)
-        if name == "rows":
-            return snap[self.at["A"]].reshape(-1, 14), snap[self.at["b"]], snap[self.at["x"]]
-        if name == "message":
-            return ""
-        if name == "stages_s":
-            return {"ik": float(s[_STAT_IK_S]), "filter": float(s[_STAT_FILTER_S]),
-                    "distance": float(s[_STAT_ROWS_S]), "qp": float(s[_STAT_QP_S])}  # fmt: skip
-        kind, at = _STAT_FIELDS[name]
-        return kind(s[at])
 
 
 class Controller:
@@ -459,7 +301,7 @@ class Controller:
             else:
                 info = StepInfo()
                 dq = self._step(q, points, targets, stamp, info)
-        except _Hold as h:
+        except Hold as h:
             return self._hold(t0, q, info if h.info is None else h.info, h.status, str(h))
         except Exception as e:  # never raise inside the control loop
             return self._hold(t0, q, info, INTERNAL_ERROR, f"{type(e).__name__}: {e}")
@@ -497,15 +339,15 @@ class Controller:
         targets, the points)."""
         q = _array(q, "q")
         if q.shape != (14,) or not _finite(q):
-            raise _Hold(INVALID_INPUT, f"q must be 14 finite joint angles, got shape {q.shape}")
+            raise Hold(INVALID_INPUT, f"q must be 14 finite joint angles, got shape {q.shape}")
         if stamp is not None and self.max_age_s is not None:
             age = time.monotonic() - stamp
             if not age <= self.max_age_s:
-                raise _Hold(STALE_INPUT, f"observation is {age:.3f} s old (> {self.max_age_s} s)")
+                raise Hold(STALE_INPUT, f"observation is {age:.3f} s old (> {self.max_age_s} s)")
         target_pos, target_rot = _targets(targets)
         pts = _array(points, "points")
         if pts.ndim != 2 or pts.shape[1] != 3:
-            raise _Hold(INVALID_INPUT, f"points must be (N, 3), got {pts.shape}")
+            raise Hold(INVALID_INPUT, f"points must be (N, 3), got {pts.shape}")
         return q, pts, target_pos, target_rot
 
     def _step(self, q, points, targets, stamp, info: StepInfo) -> np.ndarray:
@@ -552,7 +394,7 @@ class Controller:
                 iterations += sol.iterations
         stages["qp"] = clock() - t
         if not finite:
-            raise _Hold(INVALID_INPUT, "non-finite distance gradient or task term")
+            raise Hold(INVALID_INPUT, "non-finite distance gradient or task term")
         info.status, info.iterations = sol.status, iterations
         info.kkt_residual, info.max_violation = sol.kkt_residual, sol.max_violation
         info.d, info.active = d, on
@@ -563,7 +405,7 @@ class Controller:
 
     @functools.cached_property
     def _plan(self):
-        """The step's C kernel and its buffers (`_FastStep`: the controller's arrays bound
+        """The step's C kernel and its buffers (`FastStep`: the controller's arrays bound
         once) for `_step_fast`, where every stage has its kernel (the bundle's controller as
         exported) and the step is one QP (not the SQP mode, not SLSQP); else None (the
         stage-by-stage `_step`)."""
@@ -595,9 +437,9 @@ class Controller:
             self.env_rows,
             None if self._env_kernel is None else self._env_kernel[1],
         )  # fmt: skip
-        return _FastStep(k["step"].Plan, arrays, self._y, self._no_rows)
+        return FastStep(k["step"].Plan, arrays, self._y, self._no_rows)
 
-    def _step_fast(self, fast: _FastStep, q, points, targets, stamp):
+    def _step_fast(self, fast: FastStep, q, points, targets, stamp):
         """`_step` in the step's kernel (`_plan`): its input checks, the stages and the QP in
         one call (the env network's rows too, where `_env_kernel` applies; else two, the numpy
         env rows between them). The same C code on the same arrays as the stage-by-stage
@@ -612,37 +454,37 @@ class Controller:
             stage = self._step_fast_rest(fast, stage, q, points, targets, stamp)
         snap = fast.out.copy()  # (the buffers are the next step's)
         info = fast.info(snap)
-        if stage == _STAGE_NONFINITE:
+        if stage == STAGE_NONFINITE:
             info.d = info.active = info.rows = None
-            raise _Hold(INVALID_INPUT, "non-finite distance gradient or task term", info)
+            raise Hold(INVALID_INPUT, "non-finite distance gradient or task term", info)
         # q + dq, the next IK's warm start: the buffer itself (the next step reads it before
         # it writes it; a hold sets another)
         self._q_next = fast.q_next
         return snap[fast.x_at], info
 
-    def _step_fast_rest(self, fast: _FastStep, stage: int, q, points, targets, stamp) -> int:
+    def _step_fast_rest(self, fast: FastStep, stage: int, q, points, targets, stamp) -> int:
         """The kernel's step after a first call that did not finish it (`stage`): the inputs
         converted (not C-contiguous float64 arrays, e.g. lists), the buffers grown, the failed
         check named (a hold), and the env rows computed before the step finishes. Returns the
         last call's stage (done, or done with a non-finite term)."""
         plan, stats = fast.plan, fast.stats
-        if stage == _STAGE_CONVERT:
+        if stage == STAGE_CONVERT:
             q, points = _array(q, "q"), _array(points, "points")
             if isinstance(targets, tuple) and len(targets) == 2:
                 targets = (_array(targets[0], "targets"), _array(targets[1], "targets"))
             else:
                 targets = _array(targets, "targets")
         q_init = q if self._q_cmd is None else self._q_cmd
-        if stage == _STAGE_CONVERT:
+        if stage == STAGE_CONVERT:
             stage = plan.step(q, q_init, points, targets)
-        if stage == _STAGE_GROW:
-            fast.reserve(max(int(stats[_STAT_POINTS]), 2 * fast.capacity))
+        if stage == STAGE_GROW:
+            fast.reserve(max(int(stats[STAT_POINTS]), 2 * fast.capacity))
             stage = plan.step(q, q_init, points, targets)
-        if stage in (_STAGE_INVALID, _STAGE_CONVERT):
+        if stage in (STAGE_INVALID, STAGE_CONVERT):
             self._validate(q, points, targets, stamp)  # raises the hold naming the check
-            raise _Hold(INVALID_INPUT, "invalid input")  # (the kernel's checks are its own)
-        if stage == _STAGE_ENV:
-            K, n_left, n_right = (int(stats[i]) for i in (_STAT_KEPT, _STAT_LEFT, _STAT_RIGHT))
+            raise Hold(INVALID_INPUT, "invalid input")  # (the kernel's checks are its own)
+        if stage == STAGE_ENV:
+            K, n_left, n_right = (int(stats[i]) for i in (STAT_KEPT, STAT_LEFT, STAT_RIGHT))
             self._env_rows(np.asarray(q), fast.S, np.asarray(points)[fast.kept[:K]],
                            [fast.left[:n_left], fast.right[:n_right]], fast.links.view(bool),
                            fast.d, fast.grad)  # fmt: skip
