@@ -15,6 +15,13 @@ from gms_jax.control.pallas_qp import solve_box_qp_batch
 from tests.test_solver import random_infeasible, well_scaled
 
 BLOCK = 32  # small blocks: several kernel programs and a padded last one per batch
+# The kernel sums over n in index order, XLA in its own: the same iterates to rounding. Measured
+# in float64: x within 5e-14 on feasible and 2.2e-9 on infeasible instances (the L1 rule's
+# multipliers at the penalty cap amplify rounding); in float32 3e-6 on well-scaled ones.
+ATOL_F64, ATOL_F32 = 1e-8, 1e-4
+SAME_ITERATIONS = 0.97  # share with the vmapped solve's count (99 % measured: a rounding-level
+# difference can move the tolerance test by one iteration)
+RTOL_GRAD = 1e-7  # the same implicit derivative, at final iterates equal to rounding
 
 
 def kernel(*args, **kw):
@@ -41,11 +48,10 @@ def test_float64_same_solutions(mixed_solved):
     assert out.x.dtype == np.float64 and out.x.shape == ref.x.shape
     np.testing.assert_array_equal(out.status, ref.status)
     assert set(np.unique(out.status)) == {S.SOLVED, S.INFEASIBLE}
-    # sums over n in index order (XLA: its own order): the same iterates to rounding
-    np.testing.assert_allclose(out.x, ref.x, rtol=0, atol=1e-8)
-    np.testing.assert_allclose(out.y, ref.y, rtol=1e-8, atol=1e-8)
-    assert np.mean(out.iterations == ref.iterations) >= 0.97
-    np.testing.assert_allclose(out.kkt_residual, ref.kkt_residual, atol=1e-8)
+    np.testing.assert_allclose(out.x, ref.x, rtol=0, atol=ATOL_F64)
+    np.testing.assert_allclose(out.y, ref.y, rtol=ATOL_F64, atol=ATOL_F64)
+    assert np.mean(out.iterations == ref.iterations) >= SAME_ITERATIONS
+    np.testing.assert_allclose(out.kkt_residual, ref.kkt_residual, atol=ATOL_F64)
 
 
 def test_float32_masked_warm_started_and_invalid():
@@ -60,7 +66,7 @@ def test_float32_masked_warm_started_and_invalid():
     out = jax.jit(lambda *a: kernel(*a[:6], a[6], y_init=a[7]))(*P, mask, y_init)
     np.testing.assert_array_equal(out.status, ref.status)
     assert out.status[5] == S.INVALID_INPUT and out.status[9] != S.INVALID_INPUT
-    np.testing.assert_allclose(out.x, ref.x, atol=1e-4)
+    np.testing.assert_allclose(out.x, ref.x, atol=ATOL_F32)
     assert np.all(np.isfinite(np.asarray(out.x)))
 
 
@@ -75,7 +81,7 @@ def test_implicit_derivative_matches():
     ref = jax.grad(lambda g: total(jax.vmap(S.solve_box_qp), g))(P[1])
     out = jax.grad(lambda g: total(kernel, g))(P[1])
     assert np.abs(np.asarray(ref)).max() > 0
-    np.testing.assert_allclose(out, ref, rtol=1e-7, atol=1e-10)
+    np.testing.assert_allclose(out, ref, rtol=RTOL_GRAD, atol=1e-10)
 
 
 def test_bad_arguments_named():

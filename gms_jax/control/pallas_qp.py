@@ -112,8 +112,8 @@ def _newton(h, g, A, b, lo, hi, rho, y0, *, max_iter, tol, block, interpret):
     dtype = h.dtype
     eps, tiny = S._regularisation(h)
     tau = eps * (jnp.sum(A * A / h[:, None, :], axis=(1, 2)) + tiny)  # solver._dual_newton's
-    # one array (G, rows, block): block `block` problems, a problem's entries a column of
-    # `_ROWS(m, n)` rows, in `_unpack`'s order
+    # one array (G, rows, block): G blocks of `block` problems, a problem's entries a column of
+    # 4n + mn + 2m + 2 rows in the order `_kernel` takes them
     cols = [h, g, lo, hi, A.reshape(N, m * n), b, rho[:, None], tau[:, None], y0]
     packed = jnp.concatenate([c.astype(dtype) for c in cols], axis=1)
     pad = -N % block
@@ -159,6 +159,9 @@ def _compiler_params(block: int, interpret: bool) -> dict:
 
 
 def _kernel(p_ref, y_ref, k_ref, t_ref, *, m, n, max_iter, tol, eps):
+    """One block: p_ref (rows, block) the packed problems (`_newton`); writes the last
+    multipliers y_ref (m, block) and the iterations k_ref (1, block); t_ref (2n, block) is the
+    line search's scratch."""
     rows = iter(range(4 * n + m * n + 2 * m + 2))
 
     def take(count):
