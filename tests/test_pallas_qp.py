@@ -99,3 +99,15 @@ def test_cpu_default_is_the_vmapped_solve():
     out = solve_box_qp_batch(*P)  # (no GPU here: the vmapped solve_box_qp)
     ref = jax.vmap(S.solve_box_qp)(*P)
     np.testing.assert_array_equal(np.asarray(out.x), np.asarray(ref.x))
+
+
+def test_iteration_cap_as_the_vmapped_solve(mixed):
+    """max_iter = 1: each problem stops after at most one step, with the vmapped solve's
+    statuses (MAX_ITER where one step does not converge) and iterates."""
+    ref = jax.vmap(lambda *a: S.solve_box_qp(*a, max_iter=1))(*mixed)
+    out = kernel(*mixed, max_iter=1)
+    assert int(np.max(out.iterations)) == 1
+    assert {S.MAX_ITER, S.SOLVED} <= set(np.unique(np.asarray(out.status)).tolist())
+    np.testing.assert_array_equal(out.status, ref.status)
+    np.testing.assert_array_equal(out.iterations, ref.iterations)
+    np.testing.assert_allclose(out.x, ref.x, rtol=0, atol=ATOL_F64)
