@@ -110,8 +110,8 @@ def _newton(h, g, A, b, lo, hi, rho, y0, *, max_iter, tol, block, interpret):
     """The kernel on a batch: final multipliers (N, m) and iterations (N,) int32."""
     N, m, n = A.shape
     dtype = h.dtype
-    eps, tiny = S._regularisation(h)
-    tau = eps * (jnp.sum(A * A / h[:, None, :], axis=(1, 2)) + tiny)  # solver._dual_newton's
+    eps, _ = S._regularisation(h)
+    tau = jax.vmap(S._tau)(h, A)
     # one array (G, rows, block): G blocks of `block` problems, a problem's entries a column of
     # 4n + mn + 2m + 2 rows in the order `_kernel` takes them
     cols = [h, g, lo, hi, A.reshape(N, m * n), b, rho[:, None], tau[:, None], y0]
@@ -209,8 +209,8 @@ def _sum(terms):
 
 
 def _dual_point(y, h, g, A, b, lo, hi, rho, box_abs):
-    """`solver._dual_point` on lists: (y, u, free, r, M, binding, pg) (no viol: the loop does not
-    read it)."""
+    """`solver._dual_point` on lists: (y, u, r, M, binding, pg) (not the free set nor viol: the
+    loop reads neither)."""
     m, n = len(y), len(h)
     u = [(_sum([A[i][j] * y[i] for i in range(m)]) - g[j]) / h[j] for j in range(n)]
     x = [jnp.clip(u[j], lo[j], hi[j]) for j in range(n)]
@@ -230,12 +230,12 @@ def _dual_point(y, h, g, A, b, lo, hi, rho, box_abs):
     binding = [((y[i] <= 0) & (r[i] <= 0)) | ((y[i] >= rho) & (r[i] >= 0)) for i in range(m)]
     pg = functools.reduce(jnp.maximum, [jnp.abs(jnp.where(binding[i], 0.0, r[i])) / scale[i]
                                         for i in range(m)])  # fmt: skip
-    return y, u, free, r, M, binding, pg
+    return y, u, r, M, binding, pg
 
 
 def _direction(s, rho, eps, tau):
     """`solver._newton_direction` on lists."""
-    y, _, _, r, M, binding, _ = s
+    y, _, r, M, binding, _ = s
     m = len(y)
 
     def blocked(d):

@@ -252,12 +252,18 @@ def _regularisation(h):
     return 10 * jnp.finfo(h.dtype).eps, jnp.finfo(h.dtype).tiny
 
 
+def _tau(h, A):
+    """The Newton matrix's absolute floor (rows with no free support): eps (|A|^2 / h + tiny)."""
+    eps, tiny = _regularisation(h)
+    return eps * (jnp.sum(A * A / h) + tiny)
+
+
 def _dual_newton(h, g, A, b, lo, hi, rho, y0, max_iter, tol):
     """Projected Newton with exact line search on max phi(y), 0 <= y <= rho."""
-    eps, tiny = _regularisation(h)
+    eps, _ = _regularisation(h)
     box_abs = jnp.maximum(jnp.abs(lo), jnp.abs(hi))
     s0 = _dual_point(y0, h, g, A, b, lo, hi, rho, box_abs)
-    tau = eps * (jnp.sum(A * A / h) + tiny)  # absolute floor for rows with no free support
+    tau = _tau(h, A)
 
     def cond(c):
         return (c[0] < max_iter) & (c[1].pg > tol)  # NaN data: pg is NaN and the loop exits
@@ -285,8 +291,8 @@ def _refined(y_s, free, h, g, A, b, lo, hi, rho):
     y_b = jnp.where(at_cap, rho, y_s)
     x_b, _, _ = _box_primal(y_b, h, g, A, lo, hi)
     ax, M, _ = _row_sums(A, x_b, free, h)
-    eps, tiny = _regularisation(h)
-    tau = jax.lax.stop_gradient(eps * (jnp.sum(A * A / h) + tiny))
+    eps, _ = _regularisation(h)
+    tau = jax.lax.stop_gradient(_tau(h, A))
     y = y_b + _small_solve(M, b - ax, active, eps, tau)
     x, _, _ = _box_primal(y, h, g, A, lo, hi)
     return x, y
