@@ -26,6 +26,7 @@ rerun: true
 chunk: null              # randomised rollouts per compiled call, each saved when done; null: all at once
                          # on a GPU, 64 on a CPU
 randomized: {}            # randomized_scenario options: +randomized.obstacles=targets, +randomized.orbit_speed_range=[0.3,1.0]
+params: {}                # QPParams overrides for every method: +params.alpha=1.0 +params.task_clip=0.0125
 settle_s: 2.0             # the paper table's second error column: the steps at t >= settle_s (after the approach)
 
 hydra:

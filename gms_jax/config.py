@@ -267,6 +267,10 @@ class CompareConfig:
             0.3 m from their ellipses, and the approach weighs heavily in the whole run's
             mean; None for a run no longer than settle_s). Only the table reads it: a stopped
             run resumes with another value.
+        params: `QPParams` overrides for every method (e.g. {alpha: 1.0, beta: 5.0}, or a
+            sweep's best set); {} is the paper's text setting with the reference code's
+            clamps (`QPParams.create`). Per-period fields (task_clip, dq_min, dq_max) are in
+            rad per control period.
     """
 
     methods: list[str] = field(
@@ -299,9 +303,10 @@ class CompareConfig:
     chunk: int | None = None
     randomized: dict[str, Any] = field(default_factory=dict)
     settle_s: float = 2.0
+    params: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self):
-        from gms_jax.control import BARRIERS, METHODS
+        from gms_jax.control import BARRIERS, METHODS, QPParams
         from gms_jax.sim.scenario import RANDOMIZED_OPTIONS
 
         unknown = [m for m in self.methods if m not in METHODS]
@@ -330,7 +335,16 @@ class CompareConfig:
         if unknown:
             raise ValueError(f"compare.randomized: unknown option(s) {unknown}; options are "
                              f"{sorted(RANDOMIZED_OPTIONS)}")  # fmt: skip
+        try:
+            QPParams.values(**self.params_kwargs())
+        except ValueError as e:
+            raise ValueError(f"compare.params: {e}") from None
         self.sim_config()
+
+    def params_kwargs(self) -> dict[str, Any]:
+        """`params` as keyword arguments of `QPParams.create` (lists become arrays)."""
+        return {k: np.asarray(v, np.float64) if isinstance(v, list | tuple) else v
+                for k, v in dict(self.params).items()}  # fmt: skip
 
     def randomized_kwargs(self) -> dict[str, Any]:
         """`randomized` as keyword arguments (lists become the (min, max) tuples)."""

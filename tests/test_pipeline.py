@@ -113,6 +113,12 @@ def test_config_validation_names_the_field():
         CompareConfig(distance="fcl")
     with pytest.raises(ValueError, match=r"compare\.settle_s"):
         CompareConfig(settle_s=-1.0)
+    with pytest.raises(ValueError, match=r"compare\.params: QPParams\.alpha must be > 0"):
+        CompareConfig(params={"alpha": 0.0})
+    with pytest.raises(ValueError, match=r"compare\.params: unknown QPParams .*\['alhpa'\]"):
+        CompareConfig(params={"alhpa": 1.0})
+    with pytest.raises(ValueError, match=r"compare\.params: QPParams\.dq_max must have shape"):
+        CompareConfig(params={"dq_max": [0.01, 0.01]})
     with pytest.raises(ValueError, match=r"sweep\.axes\.alpha"):
         SweepStageConfig(spec={"axes": [{"name": "alpha", "values": [0.0]}]})
     with pytest.raises(ValueError, match=r"robot\.right_base"):

@@ -1,6 +1,7 @@
 """MJX scene, rollouts and metrics: every controller runs, scan == step loop, bad configs."""
 
 import dataclasses
+import json
 
 import jax
 import jax.numpy as jnp
@@ -222,6 +223,22 @@ def test_chunked_table_equals_one_batch_and_resumes_after_a_stop(table_batch, tm
     cache.save("unfiltered", {"paper": {}, "d_env": np.zeros(1), "d_self": np.zeros(1),
                               "tcp": np.zeros(1), "random": res})  # fmt: skip
     assert cache.load_partial("unfiltered") is None  # the finished method replaces its chunks
+
+
+def test_table_params_reach_the_setup_and_its_cache(table_batch, tmp_path):
+    """`compare.params` overrides the QP parameters of every method (per-joint fields from a
+    scalar or a list); a results directory of other parameters is refused, and one of the
+    defaults resumes as before the option (no `params` in its digest)."""
+    from gms_jax.sim.compare import _MethodCache, setup
+
+    cfg = dataclasses.replace(table_batch[0], params={"alpha": 2.0, "dq_max": [0.02] * 14})
+    params = setup(cfg).params
+    assert float(params.alpha) == 2.0 and float(params.beta) == 1.0
+    np.testing.assert_array_equal(np.asarray(params.dq_max), np.full(14, 0.02))
+    _MethodCache(tmp_path / "methods", table_batch[0])
+    assert "params" not in json.loads((tmp_path / "methods" / "config.json").read_text())["config"]
+    with pytest.raises(ValueError, match=r"differs in \['params'\]"):
+        _MethodCache(tmp_path / "methods", cfg)
 
 
 def test_replay_reproduces_a_table_rollout_and_names_the_perception_gap(table_batch):

@@ -169,8 +169,9 @@ class _MethodCache:
         self.root = root
         conf = {k: v for k, v in dataclasses.asdict(cfg).items()
                 if k not in ("methods", "rerun", "chunk", "settle_s")}  # fmt: skip
-        if not conf.get("opposed_rows"):
-            conf.pop("opposed_rows", None)  # off: directories written before the option resume
+        for option in ("opposed_rows", "params"):  # off / {}: directories written before the
+            if not conf.get(option):  # option resume
+                conf.pop(option, None)
         digest = hashlib.sha256(json.dumps(conf, sort_keys=True, default=str).encode()).hexdigest()
         root.mkdir(parents=True, exist_ok=True)
         stamp = root / "config.json"
@@ -292,7 +293,7 @@ def setup(cfg: CompareConfig) -> Setup:
         jax.vmap(lambda k: randomized_scenario(k, robot, duration_s=cfg.duration_s, **kw))
     )(keys)
     return Setup(
-        scene=scene, params=QPParams.create(dtype=robot.dtype),
+        scene=scene, params=QPParams.create(dtype=robot.dtype, **cfg.params_kwargs()),
         rollout=RolloutConfig(points_per_obstacle=cfg.points_per_obstacle,
                               ik_iters=cfg.ik_iters),
         n_steps=round(cfg.duration_s / cfg.control_dt),
@@ -466,6 +467,9 @@ def run_compare(cfg: CompareConfig, out_dir: Path) -> dict:
         "",
         "Randomised scenarios: `gms_jax.sim.randomized_scenario` (seed "
         f"{cfg.seed}) with {cfg.randomized_kwargs() or 'its defaults'}.",
+        "",
+        "QP parameters: the paper's text setting with the reference code's clamps "
+        f"(`QPParams.create`){', with ' + str(dict(cfg.params)) if cfg.params else ''}.",
         "",
     ]
     lines += [f"![{p.stem}]({p.name})" for p in figures]
