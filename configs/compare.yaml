@@ -27,6 +27,7 @@ chunk: null              # randomised rollouts per compiled call, each saved whe
                          # on a GPU, 64 on a CPU
 randomized: {}            # randomized_scenario options: +randomized.obstacles=targets, +randomized.orbit_speed_range=[0.3,1.0]
 params: {}                # QPParams overrides for every method: +params.alpha=1.0 +params.task_clip=0.0125
+params_file: null         # a JSON of QPParams fields applied before params (a sweep's best_params.json)
 settle_s: 2.0             # the paper table's second error column: the steps at t >= settle_s (after the approach)
 
 hydra:

@@ -267,10 +267,11 @@ class CompareConfig:
             0.3 m from their ellipses, and the approach weighs heavily in the whole run's
             mean; None for a run no longer than settle_s). Only the table reads it: a stopped
             run resumes with another value.
-        params: `QPParams` overrides for every method (e.g. {alpha: 1.0, beta: 5.0}, or a
-            sweep's best set); {} is the paper's text setting with the reference code's
-            clamps (`QPParams.create`). Per-period fields (task_clip, dq_min, dq_max) are in
-            rad per control period.
+        params: `QPParams` overrides for every method (e.g. {alpha: 1.0, beta: 5.0}); {} is
+            the paper's text setting with the reference code's clamps (`QPParams.create`).
+            Per-period fields (task_clip, dq_min, dq_max) are in rad per control period.
+        params_file: a JSON file of `QPParams` fields (a sweep's best_params.json), applied
+            before `params`; None: none.
     """
 
     methods: list[str] = field(
@@ -304,6 +305,7 @@ class CompareConfig:
     randomized: dict[str, Any] = field(default_factory=dict)
     settle_s: float = 2.0
     params: dict[str, Any] = field(default_factory=dict)
+    params_file: str | None = None
 
     def __post_init__(self):
         from gms_jax.control import BARRIERS, METHODS, QPParams
@@ -335,16 +337,34 @@ class CompareConfig:
         if unknown:
             raise ValueError(f"compare.randomized: unknown option(s) {unknown}; options are "
                              f"{sorted(RANDOMIZED_OPTIONS)}")  # fmt: skip
+        if self.params_file is not None and not Path(self.params_file).is_file():
+            raise ValueError(f"compare.params_file: no such file {self.params_file}")
+        values = self.params_kwargs()
         try:
-            QPParams.values(**self.params_kwargs())
+            QPParams.values(**values)
         except ValueError as e:
-            raise ValueError(f"compare.params: {e}") from None
+            where = "params_file / params" if self.params_file else "params"
+            raise ValueError(f"compare.{where}: {e}") from None
         self.sim_config()
 
     def params_kwargs(self) -> dict[str, Any]:
-        """`params` as keyword arguments of `QPParams.create` (lists become arrays)."""
+        """The `QPParams.create` keyword arguments of `params_file` then `params` (lists become
+        arrays)."""
+        values: dict[str, Any] = {}
+        if self.params_file is not None:
+            import json
+
+            try:
+                values = json.loads(Path(self.params_file).read_text())
+            except json.JSONDecodeError as e:
+                raise ValueError(
+                    f"compare.params_file: {self.params_file} is not JSON: {e}"
+                ) from None
+            if not isinstance(values, dict):
+                raise ValueError(f"compare.params_file: {self.params_file} holds no mapping")
+        values = values | dict(self.params)
         return {k: np.asarray(v, np.float64) if isinstance(v, list | tuple) else v
-                for k, v in dict(self.params).items()}  # fmt: skip
+                for k, v in values.items()}  # fmt: skip
 
     def randomized_kwargs(self) -> dict[str, Any]:
         """`randomized` as keyword arguments (lists become the (min, max) tuples)."""

@@ -119,6 +119,8 @@ def test_config_validation_names_the_field():
         CompareConfig(params={"alhpa": 1.0})
     with pytest.raises(ValueError, match=r"compare\.params: QPParams\.dq_max must have shape"):
         CompareConfig(params={"dq_max": [0.01, 0.01]})
+    with pytest.raises(ValueError, match=r"compare\.params_file: no such file"):
+        CompareConfig(params_file="nope/best_params.json")
     with pytest.raises(ValueError, match=r"sweep\.axes\.alpha"):
         SweepStageConfig(spec={"axes": [{"name": "alpha", "values": [0.0]}]})
     with pytest.raises(ValueError, match=r"robot\.right_base"):

@@ -227,8 +227,9 @@ def test_chunked_table_equals_one_batch_and_resumes_after_a_stop(table_batch, tm
 
 def test_table_params_reach_the_setup_and_its_cache(table_batch, tmp_path):
     """`compare.params` overrides the QP parameters of every method (per-joint fields from a
-    scalar or a list); a results directory of other parameters is refused, and one of the
-    defaults resumes as before the option (no `params` in its digest)."""
+    scalar or a list), after those of `params_file`; a results directory of other parameters
+    is refused, and one of the defaults resumes as before the option (no `params` in its
+    digest)."""
     from gms_jax.sim.compare import _MethodCache, setup
 
     cfg = dataclasses.replace(table_batch[0], params={"alpha": 2.0, "dq_max": [0.02] * 14})
@@ -239,6 +240,17 @@ def test_table_params_reach_the_setup_and_its_cache(table_batch, tmp_path):
     assert "params" not in json.loads((tmp_path / "methods" / "config.json").read_text())["config"]
     with pytest.raises(ValueError, match=r"differs in \['params'\]"):
         _MethodCache(tmp_path / "methods", cfg)
+    # a file of parameters (a sweep's best_params.json), `params` on top of it
+    path = tmp_path / "best_params.json"
+    path.write_text(json.dumps({"alpha": 3.0, "beta": 0.5}))
+    from_file = dataclasses.replace(table_batch[0], params_file=str(path), params={"beta": 2.0})
+    assert from_file.params_kwargs() == {"alpha": 3.0, "beta": 2.0}
+    path.write_text("[1, 2]")
+    with pytest.raises(ValueError, match="holds no mapping"):
+        from_file.params_kwargs()
+    path.write_text("{alpha: 1")
+    with pytest.raises(ValueError, match="is not JSON"):
+        from_file.params_kwargs()
 
 
 def test_replay_reproduces_a_table_rollout_and_names_the_perception_gap(table_batch):

@@ -168,7 +168,9 @@ class _MethodCache:
     def __init__(self, root: Path, cfg: CompareConfig):
         self.root = root
         conf = {k: v for k, v in dataclasses.asdict(cfg).items()
-                if k not in ("methods", "rerun", "chunk", "settle_s")}  # fmt: skip
+                if k not in ("methods", "rerun", "chunk", "settle_s", "params_file")}  # fmt: skip
+        # the parameters as they apply (the file's values, not its name)
+        conf["params"] = {k: np.asarray(v).tolist() for k, v in cfg.params_kwargs().items()}
         for option in ("opposed_rows", "params"):  # off / {}: directories written before the
             if not conf.get(option):  # option resume
                 conf.pop(option, None)
@@ -260,6 +262,13 @@ def _contacts(m, keep) -> str:
     order = np.argsort(-counts, kind="stable")
     parts = [f"{contact_name(codes[i])} x{counts[i]}" for i in order]
     return ", ".join(parts) if parts else "none"
+
+
+def _params_note(cfg: CompareConfig) -> str:
+    """The table's words for the QP parameters that differ from `QPParams.create`'s."""
+    parts = [f"those of `{cfg.params_file}`"] if cfg.params_file else []
+    parts += [str(dict(cfg.params))] if cfg.params else []
+    return ", with " + ", then ".join(parts) if parts else ""
 
 
 def _fmt(ci, digits=3, pct=False):
@@ -469,7 +478,7 @@ def run_compare(cfg: CompareConfig, out_dir: Path) -> dict:
         f"{cfg.seed}) with {cfg.randomized_kwargs() or 'its defaults'}.",
         "",
         "QP parameters: the paper's text setting with the reference code's clamps "
-        f"(`QPParams.create`){', with ' + str(dict(cfg.params)) if cfg.params else ''}.",
+        f"(`QPParams.create`){_params_note(cfg)}.",
         "",
     ]
     lines += [f"![{p.stem}]({p.name})" for p in figures]
