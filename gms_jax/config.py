@@ -8,6 +8,7 @@ construction and names the offending field.
 from __future__ import annotations
 
 import dataclasses
+import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -352,8 +353,6 @@ class CompareConfig:
         arrays)."""
         values: dict[str, Any] = {}
         if self.params_file is not None:
-            import json
-
             try:
                 values = json.loads(Path(self.params_file).read_text())
             except json.JSONDecodeError as e:
