@@ -17,7 +17,9 @@ same problems to convergence (`slsqp_maxiter2_p50_us`: maxiter 2, as the paper r
 slsqp p50 / ours p50. GPU (float32): `gpu_qps_per_s` at batch 1,024 / 16,384 / 131,072 and
 `gpu_ratio_vs_jaxopt_boxosqp` at 16,384 (BoxOSQP time / ours), for `solve_box_qp` vmapped and
 (`_pallas`) for `pallas_qp.solve_box_qp_batch`, the same method with its Newton loop in one
-Pallas kernel, with its agreement with the vmapped solve (x, status, iterations).
+Pallas kernel, with its agreement with the vmapped solve (x, status, iterations). Both:
+`max_abs_dx_jaxopt_vs_ours`, BoxOSQP's largest |dx| from ours, and `_solved` over the problems
+ours solves (on the infeasible ones BoxOSQP stops at maxiter, ours gives the least-violating step).
 """
 
 from __future__ import annotations
@@ -110,6 +112,17 @@ def _latencies_us(fn, problems: QPProblem, n_calls: int) -> np.ndarray:
     return out
 
 
+def _dx_vs_boxosqp(x_osqp, sols: solver.QPSolution) -> dict:
+    """BoxOSQP's largest |dx| from ours: over all problems, and over those ours solves (on the
+    infeasible ones BoxOSQP stops at its maxiter and ours returns the least-violating step, so
+    the two need not agree there)."""
+    dx = np.abs(np.asarray(x_osqp - sols.x)).max(axis=-1)
+    solved = np.asarray(sols.status) == solver.SOLVED
+    at_solved = float(dx[solved].max()) if solved.any() else None
+    return {"max_abs_dx_jaxopt_vs_ours": float(dx.max()),
+            "max_abs_dx_jaxopt_vs_ours_solved": at_solved}  # fmt: skip
+
+
 def cpu_section(n_problems: int, n_calls: int) -> dict:
     jax.config.update("jax_enable_x64", True)
     robot = R.load_dual_arm(dtype=jnp.float64)
@@ -159,7 +172,7 @@ def cpu_section(n_problems: int, n_calls: int) -> dict:
         "ratio_vs_slsqp_compute": float(np.percentile(slsqp, 50)) / compute_us,
         "ratio_vs_jaxopt_single": float(np.percentile(lat_osqp, 50)) / p50,
         "max_abs_dx_vs_slsqp_solved": float(np.max(err)) if err else None,
-        "max_abs_dx_jaxopt_vs_ours": float(np.abs(np.asarray(osqp_x - sols.x)).max()),
+        **_dx_vs_boxosqp(osqp_x, sols),
         "goals": {"ratio_vs_slsqp": 100, "cpu_single_p99_us": 50},
     }
 
@@ -207,7 +220,7 @@ def gpu_section(batches: list[int], reps: int) -> dict:
         "status_counts_ok_infeasible_maxiter_invalid": np.bincount(
             np.asarray(sols.status), minlength=4
         ).tolist(),
-        "max_abs_dx_jaxopt_vs_ours": float(np.abs(np.asarray(x_osqp - sols.x)).max()),
+        **_dx_vs_boxosqp(x_osqp, sols),
         "goals": {"gpu_qps_per_s_131072": 1e8, "gpu_ratio_vs_jaxopt_boxosqp": 50},
     }
     return out
