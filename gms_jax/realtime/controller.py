@@ -28,7 +28,7 @@ which `kernels="numpy"` runs instead): the same numbers to rounding (float32 rou
 networks; the filter's distances in float64). Where every stage has its kernel (the bundle's
 controller as exported), `step` runs them, its input checks included, in one call of
 `native.step` (native/step.c, which includes the other kernels' code) on buffers bound to it
-once (`_step_fast`: the same numbers, bit for bit; a step far from obstacles in about half the
+once (`_fast_step`: the same numbers, bit for bit; a step far from obstacles in about half the
 time of the stages called one by one).
 
 `step` never raises: invalid input (NaN, wrong shape), stale input, a missed deadline or an
@@ -293,14 +293,13 @@ class Controller:
                 4 x 4 poses), or a tuple (pos (2, 3), rot (2, 3, 3)).
             stamp: `time.monotonic()` when the observation was taken (staleness check).
         """
+        if (fast := self._fast_step) is not None:
+            return fast(q, points, targets, stamp)
         t0 = time.perf_counter()
         info = None
         try:
-            if (fast := self._plan) is not None:
-                dq, info = self._step_fast(fast, q, points, targets, stamp)
-            else:
-                info = StepInfo()
-                dq = self._step(q, points, targets, stamp, info)
+            info = StepInfo()
+            dq = self._step(q, points, targets, stamp, info)
         except Hold as h:
             return self._hold(t0, q, info if h.info is None else h.info, h.status, str(h))
         except Exception as e:  # never raise inside the control loop
@@ -309,6 +308,10 @@ class Controller:
         if latency <= self.deadline_s:
             self._q_cmd = self._q_next  # q + dq (q was checked)
             return dq, info
+        return self._late(t0, q, info, latency)
+
+    def _late(self, t0: float, q, info: StepInfo, latency: float) -> tuple[np.ndarray, StepInfo]:
+        """The hold of a step that missed its deadline."""
         message = f"step took {1e3 * latency:.2f} ms > {1e3 * self.deadline_s:.2f} ms"
         return self._hold(t0, q, info, DEADLINE_MISSED, message, latency)
 
@@ -351,7 +354,7 @@ class Controller:
         return q, pts, target_pos, target_rot
 
     def _step(self, q, points, targets, stamp, info: StepInfo) -> np.ndarray:
-        """The step stage by stage (`_step_fast` where `_plan` is not None)."""
+        """The step stage by stage (`_fast_step` where `_plan` is not None)."""
         q, pts, target_pos, target_rot = self._validate(q, points, targets, stamp)
         info.n_points = pts.shape[0]
         stages = info.stages_s
@@ -406,7 +409,7 @@ class Controller:
     @functools.cached_property
     def _plan(self):
         """The step's C kernel and its buffers (`FastStep`: the controller's arrays bound
-        once) for `_step_fast`, where every stage has its kernel (the bundle's controller as
+        once) for `_fast_step`, where every stage has its kernel (the bundle's controller as
         exported) and the step is one QP (not the SQP mode, not SLSQP); else None (the
         stage-by-stage `_step`)."""
         k, p = self.kernels, self.p
@@ -439,28 +442,52 @@ class Controller:
         )  # fmt: skip
         return FastStep(k["step"].Plan, arrays, self._y, self._no_rows)
 
-    def _step_fast(self, fast: FastStep, q, points, targets, stamp):
-        """`_step` in the step's kernel (`_plan`): its input checks, the stages and the QP in
-        one call (the env network's rows too, where `_env_kernel` applies; else two, the numpy
-        env rows between them). The same C code on the same arrays as the stage-by-stage
-        step, so the same numbers.
-        Returns (dq, info)."""
-        if stamp is not None and self.max_age_s is not None:
-            if not time.monotonic() - stamp <= self.max_age_s:
-                self._validate(q, points, targets, stamp)  # (raises: q first, then the age)
-        plan, q_init = fast.plan, q if self._q_cmd is None else self._q_cmd
-        stage = plan.step(q, q_init, points, targets)
-        if stage:
-            stage = self._step_fast_rest(fast, stage, q, points, targets, stamp)
-        snap = fast.out.copy()  # (the buffers are the next step's)
-        info = fast.info(snap)
-        if stage == STAGE_NONFINITE:
-            info.d = info.active = info.rows = None
-            raise Hold(INVALID_INPUT, "non-finite distance gradient or task term", info)
-        # q + dq, the next IK's warm start: the buffer itself (the next step reads it before
-        # it writes it; a hold sets another)
-        self._q_next = fast.q_next
-        return snap[fast.x_at], info
+    @functools.cached_property
+    def _fast_step(self):
+        """`step` in the step's kernel (`_plan`; None where it does not apply): its input
+        checks, the stages and the QP in one call (the env network's rows too, where
+        `_env_kernel` applies; else two, the numpy env rows between them). The same C code on
+        the same arrays as the stage-by-stage step, so the same numbers.
+
+        A closure over the kernel and its buffers, not a method: a step after other work (as
+        at 40 Hz beside other processes) finds the Python objects it reads out of the caches,
+        each attribute looked up a few cold cache lines, and the method's lookups and frames
+        cost such a step ~10 us (bench_realtime.py's `ours`, docs/results.md)."""
+        if (fast := self._plan) is None:
+            return None
+        plan_step, out, x_at, q_next = fast.plan.step, fast.out, fast.x_at, fast.q_next
+        clock, monotonic, new_info = time.perf_counter, time.monotonic, object.__new__
+
+        def step(q, points, targets, stamp):
+            t0 = clock()
+            info = None
+            try:
+                if stamp is not None and self.max_age_s is not None:
+                    if not monotonic() - stamp <= self.max_age_s:
+                        self._validate(q, points, targets, stamp)  # (raises: q, then the age)
+                q_cmd = self._q_cmd
+                stage = plan_step(q, q if q_cmd is None else q_cmd, points, targets)
+                if stage:
+                    stage = self._step_fast_rest(fast, stage, q, points, targets, stamp)
+                snap = out.copy()  # (the buffers are the next step's)
+                info = new_info(StepInfo)  # its fields read from snap (`FastStep.field`)
+                info._fast, info._snap = fast, snap
+                if stage == STAGE_NONFINITE:
+                    info.d = info.active = info.rows = None
+                    raise Hold(INVALID_INPUT, "non-finite distance gradient or task term", info)
+            except Hold as h:
+                return self._hold(t0, q, info if h.info is None else h.info, h.status, str(h))
+            except Exception as e:  # never raise inside the control loop
+                return self._hold(t0, q, info, INTERNAL_ERROR, f"{type(e).__name__}: {e}")
+            info.latency_s = latency = clock() - t0
+            if latency <= self.deadline_s:
+                # q + dq, the next IK's warm start: the buffer itself (the next step reads it
+                # before it writes it; a hold sets another)
+                self._q_cmd = q_next
+                return snap[x_at], info
+            return self._late(t0, q, info, latency)
+
+        return step
 
     def _step_fast_rest(self, fast: FastStep, stage: int, q, points, targets, stamp) -> int:
         """The kernel's step after a first call that did not finish it (`stage`): the inputs

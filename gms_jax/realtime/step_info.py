@@ -45,14 +45,14 @@ class StepInfo:
         stages_s: wall time of each stage [s].
         message: why a hold was returned ('' otherwise).
 
-    The step's kernel (`Controller._step_fast`) leaves its outcome in one copy of its buffers
+    The step's kernel (`Controller._fast_step`) leaves its outcome in one copy of its buffers
     (`FastStep.out`) and each field is read from that copy when first asked for: a step
     makes one array and this object, not a dozen arrays and objects, each of which costs a
     step after other work (as at 40 Hz beside other processes) trips to memory.
     """
 
     __slots__ = (*_INFO_FIELDS, "_fast", "_snap")
-    _fast: FastStep  # (where the kernel's step made it: `FastStep.info`)
+    _fast: FastStep  # (where the kernel's step made it: `Controller._fast_step`)
     _snap: np.ndarray
 
     def __init__(self, status: int = SOLVED, latency_s: float = 0.0, iterations: int = 0,
@@ -69,8 +69,8 @@ class StepInfo:
         self.message = message
 
     def __getattr__(self, name: str):
-        """A field the kernel's step left in its snapshot (`FastStep.info`), read (once) when
-        first asked for (only called for attributes not set)."""
+        """A field the kernel's step left in its snapshot (`Controller._fast_step`), read
+        (once) when first asked for (only called for attributes not set)."""
         if name not in _INFO_FIELDS:
             raise AttributeError(f"'StepInfo' object has no attribute '{name}'")
         try:
@@ -124,7 +124,6 @@ _STAT_FIELDS = {"status": (int, STAT_STATUS), "iterations": (int, STAT_ITERATION
                 "n_points": (int, STAT_POINTS), "n_kept": (int, STAT_KEPT),
                 "kkt_residual": (float, STAT_KKT),
                 "max_violation": (float, STAT_VIOLATION)}  # fmt: skip
-_new_info = object.__new__  # (StepInfo's fields from the kernel's step: `FastStep.info`)
 
 
 class FastStep:
@@ -170,12 +169,6 @@ class FastStep:
         self.left, self.right = np.empty(n, np.int64), np.empty(n, np.int64)
         self.plan.reserve(self.kept, self.d_caps, self.left, self.right)
         self.capacity = n
-
-    def info(self, snap: np.ndarray) -> StepInfo:
-        """The info of the step whose `out` snap is a copy of (its fields read from snap)."""
-        info = _new_info(StepInfo)
-        info._fast, info._snap = self, snap
-        return info
 
     def field(self, snap: np.ndarray, name: str):
         """The `StepInfo` field `name` of the step whose `out` snap is a copy of."""
