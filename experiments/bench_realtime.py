@@ -131,7 +131,8 @@ def controller_at(rev: str) -> type:
 def _build_kernels(setup_py: str, native: Path) -> None:
     """Builds the kernels that `setup_py` (a setup.py's text) lists in KERNELS from their
     sources in `native`, with its FLAGS, as extension modules of this Python (as setuptools
-    compiles and links them: -shared -fPIC against Python.h)."""
+    compiles and links them: -shared -fPIC against Python.h and numpy's headers, which the
+    kernels of revisions before step.c took numpy's C API do not read)."""
     import ast
     import subprocess
     import sysconfig
@@ -144,8 +145,8 @@ def _build_kernels(setup_py: str, native: Path) -> None:
     include, suffix = sysconfig.get_paths()["include"], sysconfig.get_config_var("EXT_SUFFIX")
     for kernel in kernels:
         source, module = native / f"{kernel}.c", native / f"_{kernel}{suffix}"
-        subprocess.run([*cc, *flags, "-shared", "-fPIC", f"-I{include}", str(source), "-o",
-                        str(module)], check=True)  # fmt: skip
+        subprocess.run([*cc, *flags, "-shared", "-fPIC", f"-I{include}", f"-I{np.get_include()}",
+                        str(source), "-o", str(module)], check=True)  # fmt: skip
 
 
 _FRESH = """

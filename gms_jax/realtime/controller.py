@@ -455,7 +455,7 @@ class Controller:
         cost such a step ~10 us (bench_realtime.py's `ours`, docs/results.md)."""
         if (fast := self._plan) is None:
             return None
-        plan_step, out, x_at, q_next = fast.plan.step, fast.out, fast.x_at, fast.q_next
+        plan_step, q_next = fast.plan.step, fast.q_next
         clock, monotonic, new_info = time.perf_counter, time.monotonic, object.__new__
 
         def step(q, points, targets, stamp):
@@ -466,15 +466,12 @@ class Controller:
                     if not monotonic() - stamp <= self.max_age_s:
                         self._validate(q, points, targets, stamp)  # (raises: q, then the age)
                 q_cmd = self._q_cmd
-                stage = plan_step(q, q if q_cmd is None else q_cmd, points, targets)
-                if stage:
-                    stage = self._step_fast_rest(fast, stage, q, points, targets, stamp)
-                snap = out.copy()  # (the buffers are the next step's)
-                info = new_info(StepInfo)  # its fields read from snap (`FastStep.field`)
-                info._fast, info._snap = fast, snap
-                if stage == STAGE_NONFINITE:
-                    info.d = info.active = info.rows = None
-                    raise Hold(INVALID_INPUT, "non-finite distance gradient or task term", info)
+                done = plan_step(q, q if q_cmd is None else q_cmd, points, targets)
+                if done.__class__ is not tuple:  # a stage, not (dq, snapshot)
+                    done = self._step_fast_rest(fast, done, q, points, targets, stamp)
+                dq, snapshot = done
+                info = new_info(StepInfo)  # its fields read from the snapshot (`FastStep.field`)
+                info._fast, info._snap = fast, snapshot
             except Hold as h:
                 return self._hold(t0, q, info if h.info is None else h.info, h.status, str(h))
             except Exception as e:  # never raise inside the control loop
@@ -484,39 +481,47 @@ class Controller:
                 # q + dq, the next IK's warm start: the buffer itself (the next step reads it
                 # before it writes it; a hold sets another)
                 self._q_cmd = q_next
-                return snap[x_at], info
+                return dq, info
             return self._late(t0, q, info, latency)
 
         return step
 
-    def _step_fast_rest(self, fast: FastStep, stage: int, q, points, targets, stamp) -> int:
+    def _step_fast_rest(self, fast: FastStep, stage: int, q, points, targets,
+                        stamp) -> tuple[np.ndarray, bytearray]:  # fmt: skip
         """The kernel's step after a first call that did not finish it (`stage`): the inputs
         converted (not C-contiguous float64 arrays, e.g. lists), the buffers grown, the failed
         check named (a hold), and the env rows computed before the step finishes. Returns the
-        last call's stage (done, or done with a non-finite term)."""
+        kernel's (dq, snapshot) of the finished step; raises the hold of a step with a
+        non-finite term (its info from the buffers)."""
         plan, stats = fast.plan, fast.stats
-        if stage == STAGE_CONVERT:
+        done: int | tuple[np.ndarray, bytearray] = stage  # (a finished step's equals no stage)
+        if done == STAGE_CONVERT:
             q, points = _array(q, "q"), _array(points, "points")
             if isinstance(targets, tuple) and len(targets) == 2:
                 targets = (_array(targets[0], "targets"), _array(targets[1], "targets"))
             else:
                 targets = _array(targets, "targets")
-        q_init = q if self._q_cmd is None else self._q_cmd
-        if stage == STAGE_CONVERT:
-            stage = plan.step(q, q_init, points, targets)
-        if stage == STAGE_GROW:
+            done = plan.step(q, q if self._q_cmd is None else self._q_cmd, points, targets)
+        if done == STAGE_GROW:
             fast.reserve(max(int(stats[STAT_POINTS]), 2 * fast.capacity))
-            stage = plan.step(q, q_init, points, targets)
-        if stage in (STAGE_INVALID, STAGE_CONVERT):
+            done = plan.step(q, q if self._q_cmd is None else self._q_cmd, points, targets)
+        if done in (STAGE_INVALID, STAGE_CONVERT):
             self._validate(q, points, targets, stamp)  # raises the hold naming the check
             raise Hold(INVALID_INPUT, "invalid input")  # (the kernel's checks are its own)
-        if stage == STAGE_ENV:
+        if done == STAGE_ENV:
             K, n_left, n_right = (int(stats[i]) for i in (STAT_KEPT, STAT_LEFT, STAT_RIGHT))
             self._env_rows(np.asarray(q), fast.S, np.asarray(points)[fast.kept[:K]],
                            [fast.left[:n_left], fast.right[:n_right]], fast.links.view(bool),
                            fast.d, fast.grad)  # fmt: skip
-            stage = plan.finish()
-        return stage
+            done = plan.finish()
+        if done == STAGE_NONFINITE:
+            info = object.__new__(StepInfo)
+            info._fast, info._snap = fast, bytearray(fast.out)
+            info.d = info.active = info.rows = None
+            raise Hold(INVALID_INPUT, "non-finite distance gradient or task term", info)
+        if not isinstance(done, tuple):
+            raise RuntimeError(f"the step's kernel stopped at stage {done}")
+        return done
 
     # ---- stages ------------------------------------------------------------------------------
 

@@ -47,13 +47,13 @@ class StepInfo:
 
     The step's kernel (`Controller._fast_step`) leaves its outcome in one copy of its buffers
     (`FastStep.out`) and each field is read from that copy when first asked for: a step
-    makes one array and this object, not a dozen arrays and objects, each of which costs a
+    makes dq, the copy and this object, not a dozen arrays and objects, each of which costs a
     step after other work (as at 40 Hz beside other processes) trips to memory.
     """
 
     __slots__ = (*_INFO_FIELDS, "_fast", "_snap")
     _fast: FastStep  # (where the kernel's step made it: `Controller._fast_step`)
-    _snap: np.ndarray
+    _snap: bytearray
 
     def __init__(self, status: int = SOLVED, latency_s: float = 0.0, iterations: int = 0,
                  kkt_residual: float = np.inf, max_violation: float = np.inf,
@@ -132,11 +132,12 @@ class FastStep:
     ones (with y (R,), the QP's warm start, and no_rows (R,): step.c's `Plan`) and the
     per-point ones for up to `capacity` points (`reserve`). What a step leaves for its caller
     (x, q_next, q_de, d, b, A, on and the counts and outcome `stats`) lies in one float64
-    array `out`, copied once per step: `StepInfo` reads its fields from the copy (`field`)."""
+    array `out`, which the kernel copies once per step (the step's snapshot, a bytearray):
+    `StepInfo` reads its fields from the copy (`field`)."""
 
     CAPACITY = 4096  # points, at first
     __slots__ = ("A", "S", "at", "b", "capacity", "d", "d_caps", "grad", "kept", "left", "links",
-                 "on", "out", "plan", "q_de", "q_next", "right", "stats", "x", "x_at")  # fmt: skip
+                 "on", "out", "plan", "q_de", "q_next", "right", "stats", "x")  # fmt: skip
 
     def __init__(self, Plan, arrays: tuple, y: np.ndarray, no_rows: np.ndarray):
         R = y.shape[0]
@@ -144,7 +145,6 @@ class FastStep:
                  "on": -(-R // 8), "stats": STATS}  # fmt: skip
         ends = np.cumsum(list(sizes.values())).tolist()
         self.at = {k: slice(end - n, end) for (k, n), end in zip(sizes.items(), ends, strict=True)}
-        self.x_at = self.at["x"]
         self.out = np.zeros(ends[-1])
         self.x, self.q_next, self.q_de, self.d, self.b, self.stats = (
             self.out[self.at[k]] for k in ("x", "q_next", "q_de", "d", "b", "stats")
@@ -155,7 +155,7 @@ class FastStep:
         self.grad = np.zeros((R, 14))
         self.plan = Plan(*arrays, (self.S, self.links, self.grad, y, self.q_next, self.q_de,
                                    self.x, self.d, self.A, self.b, self.on, no_rows,
-                                   self.stats))  # fmt: skip
+                                   self.stats, self.out))  # fmt: skip
         self.reserve(self.CAPACITY)
 
     def _on(self, out: np.ndarray) -> np.ndarray:
@@ -170,8 +170,10 @@ class FastStep:
         self.plan.reserve(self.kept, self.d_caps, self.left, self.right)
         self.capacity = n
 
-    def field(self, snap: np.ndarray, name: str):
-        """The `StepInfo` field `name` of the step whose `out` snap is a copy of."""
+    def field(self, snapshot: bytearray, name: str):
+        """The `StepInfo` field `name` of the step whose `out` the snapshot is a copy of (the
+        kernel's, or `out.tobytes()`)."""
+        snap = np.frombuffer(snapshot)
         s = snap[self.at["stats"]]
         if name in ("d", "q_de"):
             return snap[self.at[name]]

@@ -1,5 +1,5 @@
 """Typed stub of the C kernel `step.c` (the control step in one call, two around the env
-rows where the plan has no env network: gms_jax.realtime.Controller._step_fast)."""
+rows where the plan has no env network: gms_jax.realtime.Controller._fast_step)."""
 
 import numpy as np
 from numpy.typing import NDArray
@@ -42,10 +42,12 @@ class Plan:
         caches while the filter runs). buffers: the step's, written in place by every step:
         S (2, 9, 4, 4), links (18,) uint8, grad (R, 14), y (R,) (the QP's warm start, updated
         in place), q_next, q_de, x (14,), d (R,), A (R, 14), b (R,), on (R,) bool, no_rows
-        (R,) (read: the rows' values without a network row) and stats (12,) float64: the
+        (R,) (read: the rows' values without a network row), stats (12,) float64: the
         cloud's points, the points kept, the env network's points per arm, the QP's status,
         iterations, KKT residual and largest violation, and the seconds of the IK, the filter,
-        the rows (the env rows' too) and the QP (step.c's STAT_*)."""
+        the rows (the env rows' too) and the QP (step.c's STAT_*), and out, the float64 buffer
+        that x, q_next, q_de, d, b, A, on and stats are views of (a finished step's snapshot
+        copies it)."""
     def reserve(self, kept: I64, d_caps: F64, left: I64, right: I64, /) -> None:
         """Binds the per-point buffers (C,), (C, 24), (C,), (C,) for clouds of up to C points."""
     def step(
@@ -55,13 +57,14 @@ class Plan:
         points: F64,
         targets: F64 | tuple[F64, F64],
         /,
-    ) -> int:
-        """The stage: 0 the whole step (its outcome in the buffers and stats), 1 up to the env
-        rows where the plan has no env network (then `finish`), 2 an input failed its check,
-        3 more points than the buffers hold (stats[0]: how many), 4 an input is no
-        C-contiguous float64 array, 5 the whole step but the task term or a row's gradient is
-        not finite (a hold)."""
-    def finish(self) -> int:
+    ) -> tuple[F64, bytearray] | int:
+        """(dq, snapshot) where the whole step ran: dq a new array (14,), the snapshot a copy
+        of `out` (the outcome, with stats); else the stage: 1 up to the env rows where the
+        plan has no env network (then `finish`), 2 an input failed its check, 3 more points
+        than the buffers hold (stats[0]: how many), 4 an input is no C-contiguous float64
+        array, 5 the whole step but the task term or a row's gradient is not finite (a
+        hold)."""
+    def finish(self) -> tuple[F64, bytearray] | int:
         """The rest of the step after stage 1, the env rows in d and grad: as `step`."""
 
 def simd() -> str:

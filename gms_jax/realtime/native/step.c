@@ -1,4 +1,4 @@
-/* The control step in one call: the C kernel of `Controller._step_fast`
+/* The control step in one call: the C kernel of `Controller._fast_step`
  * (gms_jax/realtime/controller.py), the stages of kin.c, filter.c, envnet.c, selfdist.c,
  * problem.c and qp.c one after the other without Python between them (this file includes
  * theirs: the same functions, so the same numbers as the stage-by-stage step).
@@ -10,9 +10,10 @@
  *       caller's, between `step` and `finish`);
  *   plan.reserve(kept, d_caps, left, right)
  *       binds the per-point buffers, for clouds of up to len(kept) points;
- *   plan.step(q, q_init, points, targets) -> stage
+ *   plan.step(q, q_init, points, targets) -> (dq, snapshot) or stage
  *       takes the inputs as they come where they are C-contiguous float64 arrays (else
- *       STAGE_CONVERT: nothing done), checks them (q (14,) finite, points (N, 3), targets
+ *       STAGE_CONVERT: nothing done; a numpy array's data read in place, others' through
+ *       the buffer protocol), checks them (q (14,) finite, points (N, 3), targets
  *       poses (2, 4, 4) finite or a tuple (pos (2, 3), rot (2, 3, 3)) finite; else
  *       STAGE_INVALID, and `Controller._validate` says which failed), then runs the IK from
  *       q_init (`kinematics.ik_dls`), the joint frames S at q, the point filter (kept[:K],
@@ -23,12 +24,18 @@
  *       the arm-arm rows into d[2 env_rows:], grad[2 env_rows:] (selfdist.c), the task term,
  *       the QP's rows and box (problem.c), the QP (qp.c) into x, y, A, b, on, and
  *       q_next = q + x; without an env network, where there are candidates, it stops before
- *       their rows (STAGE_ENV);
- *   plan.finish() -> stage
+ *       their rows (STAGE_ENV). A whole step returns dq, a new float64 array (14,) (x), and
+ *       its snapshot, a bytearray copy of the buffer `out` (x, q_next, q_de, d, b, A, on and
+ *       stats lie in it: the next step overwrites them); any other stage its number;
+ *   plan.finish() -> (dq, snapshot) or stage
  *       after STAGE_ENV, with the env rows in d[:2 env_rows], grad[:2 env_rows] (the
  *       caller's, between the calls): the rest of the step.
  * The step's counts and outcome go to the buffer `stats` (STAT_*), not into Python objects:
- * the caller copies the buffers once (their snapshot) and reads what it needs from it. */
+ * the caller reads what it needs from the snapshot, when it needs it. The step's inputs and
+ * results are numpy arrays through numpy's C API (the other kernels take the buffer protocol
+ * only): after other work (as at 40 Hz beside other processes) a step finds numpy's code out
+ * of the caches, and its buffer export and the array copies a step made in Python cost ~8 us
+ * of memory trips (docs/results.md). */
 #pragma GCC diagnostic ignored "-Wunused-function" /* the included files' Python wrappers */
 #define GMS_NATIVE_UNITY
 #include "kin.c"
@@ -53,6 +60,9 @@
 #include <link.h> /* dl_iterate_phdr (glibc; Python.h defines _GNU_SOURCE) */
 #include <time.h>
 
+#define NPY_NO_DEPRECATED_API NPY_1_22_API_VERSION
+#include <numpy/arrayobject.h>
+
 /* This module's code (its executable segment): found at import (`code_of`). */
 static Span code;
 
@@ -75,7 +85,7 @@ static int code_of(struct dl_phdr_info *info, size_t size, void *unused) {
 #define STEP_CAPS 24     /* capsules, both arms */
 #define STEP_SEGMENTS 16 /* vicinity segments, both arms */
 #define STEP_LINKS 18    /* links, both arms (filter.c's N_LINKS) */
-#define STEP_ARRAYS 39   /* array arguments of Plan, but the networks' layers' */
+#define STEP_ARRAYS 41   /* array arguments of Plan, but the networks' layers' */
 #define ENV_POINTS 64    /* env network points the plan's scratch holds at first without
                           * candidates (with c candidates: the most there can be, 18 c, up
                           * to ENV_MAX_POINTS) */
@@ -149,6 +159,8 @@ typedef struct {
      * stats (STATS,)) */
     double *S, *grad, *y, *q_next, *q_de, *x, *d, *A, *b, *stats;
     uint8_t *links, *on;
+    const char *out; /* the buffer that x, q_next, q_de, d, b, A, on and stats lie in */
+    Py_ssize_t out_bytes;
     const double *no_rows;
     /* the per-point buffers, bound by `reserve` for up to `capacity` points */
     Arg point_args[4];
@@ -214,12 +226,12 @@ static int env_reserve(Plan *p, Py_ssize_t n) {
 
 static PyObject *plan_new(PyTypeObject *type, PyObject *a, PyObject *kw) {
     (void)kw;
-    PyObject *c[7], *f[6], *s[8], *pr[7], *h, *env, *u[13];
+    PyObject *c[7], *f[6], *s[8], *pr[7], *h, *env, *u[14];
     Plan *p = (Plan *)type->tp_alloc(type, 0);
     if (!p) return NULL;
     double b_out;
     if (!PyArg_ParseTuple(a, "(OOOOOOO)(iddd)(OOOOddOOdn)(OOOOOOOdddiO)(dd)(OOOOOddOOdid)(OLdd)iO"
-                          "(OOOOOOOOOOOOO)",
+                          "(OOOOOOOOOOOOOO)",
                           &c[0], &c[1], &c[2], &c[3], &c[4], &c[5], &c[6], &p->ik_iters,
                           &p->ik_damping, &p->ik_step_clip, &p->ik_rot_weight, &f[0], &f[1],
                           &f[2], &f[3], &p->r_cap, &p->margin, &f[4], &f[5], &p->env_gate,
@@ -229,7 +241,7 @@ static PyObject *plan_new(PyTypeObject *type, PyObject *a, PyObject *kw) {
                           &pr[4], &p->alpha, &p->beta, &pr[5], &pr[6], &p->d_floor, &p->kind,
                           &p->cbf_k, &h, &p->max_iter, &p->tol, &p->penalty, &p->env_rows, &env,
                           &u[0], &u[1], &u[2], &u[3], &u[4], &u[5], &u[6], &u[7], &u[8], &u[9],
-                          &u[10], &u[11], &u[12]))
+                          &u[10], &u[11], &u[12], &u[13]))
         goto fail;
     p->R = 2 * p->env_rows + p->self_rows;
     if (p->env_rows < 1 || p->self_rows < 1 || p->R > QP_MAX_M || p->candidates < 0 ||
@@ -303,8 +315,10 @@ static PyObject *plan_new(PyTypeObject *type, PyObject *a, PyObject *kw) {
         !(p->b = plan_out(p, u[9], 'd', R, "b")) ||
         !(p->on = plan_out(p, u[10], 'B', R, "on")) ||
         !(p->no_rows = plan_array(p, u[11], 'd', R, "no_rows")) ||
-        !(p->stats = plan_out(p, u[12], 'd', STATS, "stats")))
+        !(p->stats = plan_out(p, u[12], 'd', STATS, "stats")) ||
+        !(p->out = plan_out(p, u[13], 'd', -1, "out")))
         goto fail;
+    p->out_bytes = p->args[p->n_args - 1].view.len;
     warm_add(p, &p->args[weights]); /* first: the most of it, read first */
     for (int i = 0; i < p->n_args; i++) /* (not the env network's: not every step reads it) */
         if (i != weights && (i < first_env || i >= after_env) &&
@@ -320,6 +334,20 @@ fail:
 /* obj as a C-contiguous float64 buffer (held in arg), or NULL without an exception: the
  * caller converts it then (STAGE_CONVERT). */
 static const double *float64_buffer(PyObject *obj, Arg *arg) {
+    if (PyArray_CheckExact(obj)) { /* (its fields, not numpy's code: no buffer to export) */
+        PyArrayObject *a = (PyArrayObject *)obj;
+        if (PyArray_TYPE(a) == NPY_DOUBLE && PyArray_IS_C_CONTIGUOUS(a) && PyArray_ISALIGNED(a) &&
+            PyArray_ISNOTSWAPPED(a)) {
+            const int ndim = PyArray_NDIM(a);
+            Py_ssize_t count = 1;
+            for (int i = 0; i < ndim; i++) count *= PyArray_DIMS(a)[i];
+            arg->held = 0;
+            arg->view.buf = PyArray_DATA(a), arg->view.ndim = ndim;
+            arg->view.shape = (Py_ssize_t *)PyArray_DIMS(a);
+            arg->view.itemsize = sizeof(double), arg->view.len = count * (Py_ssize_t)sizeof(double);
+            return arg->view.buf;
+        }
+    }
     const double *x = arg_array(obj, arg, 'd', -1, 0, "");
     if (!x) PyErr_Clear();
     return x;
@@ -357,8 +385,19 @@ static PyObject *result_of(const Plan *p, int stage, Py_ssize_t K, const Outcome
     return PyLong_FromLong(stage); /* (a cached small int) */
 }
 
+/* What a whole step returns: (dq, snapshot) (module comment). */
+static PyObject *step_done(const Plan *p) {
+    npy_intp n = STEP_N;
+    PyObject *dq = PyArray_SimpleNew(1, &n, NPY_DOUBLE);
+    PyObject *snap = dq ? PyByteArray_FromStringAndSize(p->out, p->out_bytes) : NULL;
+    PyObject *result = snap ? PyTuple_Pack(2, dq, snap) : NULL;
+    if (result) memcpy(PyArray_DATA((PyArrayObject *)dq), p->x, STEP_N * sizeof(double));
+    Py_XDECREF(dq), Py_XDECREF(snap);
+    return result;
+}
+
 /* The arm-arm rows, the task term, the QP's rows and box and the QP, on the step held in the
- * plan (its q, q_de, targets, frames and env rows); the result tuple of `step`. */
+ * plan (its q, q_de, targets, frames and env rows); the result of `step`. */
 static PyObject *plan_tail(Plan *p, Py_ssize_t K) {
     const Py_ssize_t R = p->R;
     const int k_env = 2 * p->env_rows;
@@ -382,7 +421,10 @@ static PyObject *plan_tail(Plan *p, Py_ssize_t K) {
     for (int j = 0; j < STEP_N; j++) p->q_next[j] = p->q[j] + p->x[j];
     p->last_end = now();
     p->times[3] = t1 - t0, p->times[4] = p->last_end - t1;
-    return result_of(p, finite ? STAGE_DONE : STAGE_NONFINITE, K, &sol);
+    PyObject *stage = result_of(p, finite ? STAGE_DONE : STAGE_NONFINITE, K, &sol);
+    if (!finite) return stage;
+    Py_DECREF(stage);
+    return step_done(p);
 }
 
 static PyObject *plan_step(Plan *p, PyObject *const *o, Py_ssize_t n_args) {
@@ -514,9 +556,11 @@ static PyObject *plan_reserve(Plan *p, PyObject *a) {
 
 static PyMethodDef plan_methods[] = {
     {"step", (PyCFunction)(void (*)(void))plan_step, METH_FASTCALL,
-     "step(q, q_init, points, targets) -> stage; counts and outcome in stats (step.c)"},
+     "step(q, q_init, points, targets) -> (dq, snapshot) or stage; counts and outcome in "
+     "stats (step.c)"},
     {"finish", (PyCFunction)plan_finish, METH_NOARGS,
-     "finish() -> stage: the rest of the step whose env rows are now in d and grad"},
+     "finish() -> (dq, snapshot) or stage: the rest of the step whose env rows are now in d "
+     "and grad"},
     {"reserve", (PyCFunction)plan_reserve, METH_VARARGS,
      "reserve(kept, d_caps, left, right): the per-point buffers, for clouds of up to "
      "len(kept) points"},
@@ -552,6 +596,7 @@ static struct PyModuleDef step_module = {PyModuleDef_HEAD_INIT, "gms_jax.realtim
                                          step_methods, NULL, NULL, NULL, NULL};
 
 PyMODINIT_FUNC PyInit__step(void) {
+    import_array(); /* (returns NULL with ImportError where numpy cannot be imported) */
 #ifdef HAVE_AVX2
     __builtin_cpu_init();
 #endif
