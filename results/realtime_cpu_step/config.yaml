@@ -7,7 +7,7 @@ candidates: bundle
 points_per_obstacle: 128
 seed: 0
 rerun: true
-progress: true
+progress: false
 process:
   core: null
   keep_memory: true
