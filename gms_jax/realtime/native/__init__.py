@@ -1,5 +1,6 @@
 """The real-time controller's C kernels, built with the package (setup.py; plain C11 against
-Python.h, arrays through the buffer protocol: `common.h`).
+Python.h, arrays through the buffer protocol: `common.h`; step.c's step also through numpy's C
+API).
 
 Each kernel is an optional extension module: `None` here where it was not built (e.g. the
 source tree on a machine that only sets PYTHONPATH), and the controller then takes the numpy

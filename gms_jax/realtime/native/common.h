@@ -1,7 +1,8 @@
 /* Shared helpers of the real-time controller's C kernels (gms_jax/realtime/native).
  *
- * The kernels take numpy arrays through the buffer protocol only (no numpy C API, so they
- * build against Python.h alone): every array argument is a C-contiguous float64 ("d"),
+ * The kernels take numpy arrays through the buffer protocol (no numpy C API, so they build
+ * against Python.h alone; step.c's step reads its inputs and makes its results through
+ * numpy's, step.c says why): every array argument is a C-contiguous float64 ("d"),
  * float32 ("f"), int64 ("q" / "l") or uint8/bool ("B" / "?") buffer whose element count the
  * caller states; outputs are buffers the Python side allocates and the kernel fills.
  * A wrong type or size raises ValueError naming the argument. */
