@@ -172,7 +172,7 @@ class FastStep:
 
     def field(self, snapshot: bytearray, name: str):
         """The `StepInfo` field `name` of the step whose `out` the snapshot is a copy of (the
-        kernel's, or `out.tobytes()`)."""
+        kernel's, or `bytearray(out)` for a step the kernel left non-finite)."""
         snap = np.frombuffer(snapshot)
         s = snap[self.at["stats"]]
         if name in ("d", "q_de"):
