@@ -749,6 +749,8 @@ def test_fast_step_equals_the_stage_by_stage_step(pairwise_bundle, robot):
     T_nan[1, 3, 0] = np.nan  # the last row too
     T_far = T.copy()
     T_far[0, 0, 3] = 1.79e308  # finite, but the task term is not: the non-finite hold
+    T_huge = T_far.copy()
+    T_huge[1, 0, 3] = 1.79e308  # finite entries whose sum overflows: the same hold
     old = time.monotonic() - 1.0
     cases = [((q, big, T), None), ((q, pts, T), None), ((list(q), pts.astype(np.float32),
               [T[0], T[1]]), None), ((q, np.asfortranarray(pts), (tp, tr)), None),
@@ -757,7 +759,8 @@ def test_fast_step_equals_the_stage_by_stage_step(pairwise_bundle, robot):
              ((q, pts[:, :2], T), None), ((q, pts.reshape(-1), T), None),
              ((q, pts, (tp * np.nan, tr)), None), ((q, pts, (tp, tr[:1])), None),
              ((q, pts, T_nan), None), ((q, pts, T[:, :3]), None), ((q, "x", T), None),
-             ((q, pts, T), old), ((q * np.nan, pts, T), old), ((q, pts, T_far), None)]  # fmt: skip
+             ((q, pts, T), old), ((q * np.nan, pts, T), old), ((q, pts, T_far), None),
+             ((q, pts, T_huge), None)]  # fmt: skip
     for rt in (fast, slow):
         rt.max_age_s = 0.1
     for i, (args, stamp) in enumerate(cases):

@@ -84,9 +84,10 @@ SELF_PAIR_BLOCK = 4  # pairs per block of `Controller._self_evaluated` (native/s
 
 
 def _finite(x: np.ndarray) -> bool:
-    """Whether every entry of x is finite, by its sum (NaN and inf propagate; a few us less
-    than np.isfinite(x).all() on a step's small arrays, whose entries are far from overflow)."""
-    return math.isfinite(x.sum())
+    """Whether every entry of x is finite: by its sum first (NaN and inf propagate; a few us
+    less than np.isfinite(x).all() on a step's small arrays), entry by entry only where the
+    sum is not finite (finite entries whose sum overflows are finite)."""
+    return math.isfinite(x.sum()) or bool(np.isfinite(x).all())
 
 
 def _array(x, name: str) -> np.ndarray:
