@@ -319,10 +319,14 @@ class CompareConfig:
             )
         if self.barrier not in BARRIERS:
             raise ValueError(f"compare.barrier must be one of {BARRIERS}, got {self.barrier!r}")
-        if self.n_random < 1 or self.duration_s <= 0:
-            raise ValueError("compare.n_random must be >= 1 and compare.duration_s > 0")
-        if self.env_rows < 1 or self.self_rows < 1:
-            raise ValueError("compare.env_rows and compare.self_rows must be >= 1")
+        for name, value, ok, rule in (
+            ("n_random", self.n_random, self.n_random >= 1, ">= 1"),
+            ("duration_s", self.duration_s, self.duration_s > 0, "> 0 s"),
+            ("env_rows", self.env_rows, self.env_rows >= 1, ">= 1"),
+            ("self_rows", self.self_rows, self.self_rows >= 1, ">= 1"),
+        ):
+            if not ok:
+                raise ValueError(f"compare.{name} must be {rule}, got {value}")
         if self.chunk is not None and self.chunk < 1:
             raise ValueError(f"compare.chunk must be null or >= 1, got {self.chunk}")
         if not self.settle_s >= 0.0:

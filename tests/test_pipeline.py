@@ -111,6 +111,10 @@ def test_config_validation_names_the_field():
         CompareConfig(distance="learned")
     with pytest.raises(ValueError, match=r"compare\.distance"):
         CompareConfig(distance="fcl")
+    with pytest.raises(ValueError, match=r"compare\.n_random must be >= 1, got -1"):
+        CompareConfig(n_random=-1)
+    with pytest.raises(ValueError, match=r"compare\.self_rows must be >= 1, got 0"):
+        CompareConfig(self_rows=0)
     with pytest.raises(ValueError, match=r"compare\.settle_s"):
         CompareConfig(settle_s=-1.0)
     with pytest.raises(ValueError, match=r"compare\.params: QPParams\.alpha must be > 0"):
