@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from gms_jax import constants as C
+from gms_jax.checks import require
 
 _DTYPES = ("float32", "float64")
 
@@ -223,8 +224,8 @@ class ExportStageConfig:
     candidates: int | str = "bundle"
 
     def __post_init__(self):
-        if min(self.duration_s, self.fast_rate_hz, self.fast_duration_s) <= 0:
-            raise ValueError("export: duration_s, fast_rate_hz and fast_duration_s must be > 0")
+        require("export", "> 0", duration_s=self.duration_s, fast_rate_hz=self.fast_rate_hz,
+                fast_duration_s=self.fast_duration_s)  # fmt: skip
         if self.candidates != "bundle" and not (
             isinstance(self.candidates, int) and self.candidates >= 1
         ):
@@ -319,14 +320,9 @@ class CompareConfig:
             )
         if self.barrier not in BARRIERS:
             raise ValueError(f"compare.barrier must be one of {BARRIERS}, got {self.barrier!r}")
-        for name, value, ok, rule in (
-            ("n_random", self.n_random, self.n_random >= 1, ">= 1"),
-            ("duration_s", self.duration_s, self.duration_s > 0, "> 0 s"),
-            ("env_rows", self.env_rows, self.env_rows >= 1, ">= 1"),
-            ("self_rows", self.self_rows, self.self_rows >= 1, ">= 1"),
-        ):
-            if not ok:
-                raise ValueError(f"compare.{name} must be {rule}, got {value}")
+        require("compare", ">= 1", n_random=self.n_random, env_rows=self.env_rows,
+                self_rows=self.self_rows)  # fmt: skip
+        require("compare", "> 0", duration_s=self.duration_s)
         if self.chunk is not None and self.chunk < 1:
             raise ValueError(f"compare.chunk must be null or >= 1, got {self.chunk}")
         if not self.settle_s >= 0.0:

@@ -31,6 +31,7 @@ import numpy as np
 from flax import struct
 
 from gms_jax import constants as C
+from gms_jax.checks import require
 from gms_jax.geometry.oracle import arm_point_distances, per_link_min, self_distance_matrix
 from gms_jax.robot.kinematics import arm_capsules, arm_fk
 from gms_jax.robot.model import ArmModel, DualArm
@@ -56,8 +57,8 @@ class EnvSampling:
         counts = (self.inside, self.surface, self.outside, self.close, self.far)
         if min(counts) < 0 or sum(counts) < 1:
             raise ValueError(f"env point counts must be >= 0 with a positive sum, got {counts}")
-        if self.outside_max <= 0 or self.close_margin < 0 or self.widen < 0:
-            raise ValueError("outside_max must be > 0, close_margin and widen >= 0")
+        require("train.env_sampling", "> 0", outside_max=self.outside_max)
+        require("train.env_sampling", ">= 0", close_margin=self.close_margin, widen=self.widen)
 
     @property
     def per_capsule(self) -> int:
@@ -73,8 +74,9 @@ class SelfSampling:
     widen: float = 0.05
 
     def __post_init__(self):
-        if self.oversample < 1 or self.scale <= 0 or self.widen < 0:
-            raise ValueError("self sampling: oversample >= 1, scale > 0 and widen >= 0")
+        require("train.self_sampling", ">= 1", oversample=self.oversample)
+        require("train.self_sampling", "> 0", scale=self.scale)
+        require("train.self_sampling", ">= 0", widen=self.widen)
 
 
 @struct.dataclass

@@ -33,6 +33,7 @@ import numpy as np
 import optax
 
 from gms_jax import constants as C
+from gms_jax.checks import require
 from gms_jax.distance import data as D
 from gms_jax.distance.checkpoint import load_checkpoint, load_opt_state, save_checkpoint
 from gms_jax.distance.kinematic import KinematicChain
@@ -111,10 +112,10 @@ class TrainConfig:
             raise ValueError(f"train.lr must be >= train.lr_end > 0, got {self.lr}, {self.lr_end}")
         if self.time_budget_s is not None and self.time_budget_s <= 0:
             raise ValueError(f"train.time_budget_s must be > 0, got {self.time_budget_s}")
-        if min(self.warmup, self.band_weight, self.grad_weight, self.nearest_weight,
-               self.nearest_margin) < 0 or self.band <= 0:  # fmt: skip
-            raise ValueError("train.warmup, band_weight, grad_weight, nearest_weight, "
-                             "nearest_margin must be >= 0 and band > 0")  # fmt: skip
+        require("train", ">= 0", warmup=self.warmup, band_weight=self.band_weight,
+                grad_weight=self.grad_weight, nearest_weight=self.nearest_weight,
+                nearest_margin=self.nearest_margin)  # fmt: skip
+        require("train", "> 0", band=self.band)
         n_pairs = C.N_CAPSULES**2
         if self.pairs_nearest or self.pairs_random:
             if not (1 <= self.pairs_nearest and 0 <= self.pairs_random

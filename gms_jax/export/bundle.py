@@ -21,6 +21,7 @@ import numpy as np
 from safetensors.numpy import save as st_save
 
 from gms_jax import constants as C
+from gms_jax.checks import require
 from gms_jax.control import QPParams
 from gms_jax.distance.checkpoint import Checkpoint, load_checkpoint
 from gms_jax.export.onnx import mlp_to_onnx, onnx_parity
@@ -102,8 +103,10 @@ class ExportConfig:
     def __post_init__(self):
         if self.method not in METHODS:
             raise ValueError(f"export.method must be one of {METHODS}, got {self.method!r}")
-        if self.barrier not in ("paper", "log") or self.mode not in ("linearized", "sqp"):
-            raise ValueError("export.barrier must be paper|log and export.mode linearized|sqp")
+        if self.barrier not in ("paper", "log"):
+            raise ValueError(f"export.barrier must be paper or log, got {self.barrier!r}")
+        if self.mode not in ("linearized", "sqp"):
+            raise ValueError(f"export.mode must be linearized or sqp, got {self.mode!r}")
         if not 1 <= self.env_rows <= C.N_FRAMES:
             raise ValueError(f"export.env_rows must be in [1, {C.N_FRAMES}], got {self.env_rows}")
         if not 1 <= self.self_rows <= C.N_CAPSULES**2:
@@ -119,8 +122,8 @@ class ExportConfig:
             raise ValueError(f"export.net_dtype must be float32 or float64, got {self.net_dtype!r}")
         if self.candidates is not None and self.candidates < 1:
             raise ValueError(f"export.candidates must be None or >= 1, got {self.candidates}")
-        if self.control_period_s <= 0 or self.r_cap <= 0 or self.robot_margin < 0:
-            raise ValueError("export: control_period_s and r_cap must be > 0, robot_margin >= 0")
+        require("export", "> 0", control_period_s=self.control_period_s, r_cap=self.r_cap)
+        require("export", ">= 0", robot_margin=self.robot_margin)
 
     def controller(self, self_outputs: int, env_gate: float | None = None,
                    self_margin: float | None = None) -> dict:  # fmt: skip

@@ -20,6 +20,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from gms_jax import constants as C
+from gms_jax.checks import require
 from gms_jax.control.controllers import Controller, ControllerState, Observation, StepInfo
 from gms_jax.control.params import QPParams
 from gms_jax.perception import observe
@@ -53,10 +54,11 @@ class RolloutConfig:
     record: bool = False
 
     def __post_init__(self):
-        if self.points_per_obstacle < 1 or self.ik_iters < 1:
-            raise ValueError("rollout.points_per_obstacle and rollout.ik_iters must be >= 1")
-        if self.noise_std < 0 or not 0 <= self.dropout < 1:
-            raise ValueError("rollout.noise_std must be >= 0 and rollout.dropout in [0, 1)")
+        require("rollout", ">= 1", points_per_obstacle=self.points_per_obstacle,
+                ik_iters=self.ik_iters)  # fmt: skip
+        require("rollout", ">= 0", noise_std=self.noise_std)
+        if not 0 <= self.dropout < 1:
+            raise ValueError(f"rollout.dropout must be in [0, 1), got {self.dropout!r}")
 
 
 DEFAULT_ROLLOUT = RolloutConfig()

@@ -28,6 +28,7 @@ with contextlib.redirect_stdout(io.StringIO()):
     from mujoco import mjx
 
 from gms_jax import constants as C
+from gms_jax.checks import require
 from gms_jax.robot import DualArm, dual_arm_from_mj, load_mj_model
 
 MODES = ("physics", "kinematic")
@@ -68,16 +69,15 @@ class SimConfig:
             raise ValueError(f"sim.gains must be one of {tuple(GAINS)}, got {self.gains!r}")
         if self.tracking not in TRACKING:
             raise ValueError(f"sim.tracking must be one of {TRACKING}, got {self.tracking!r}")
-        if self.control_dt <= 0 or self.physics_dt <= 0:
-            raise ValueError("sim.control_dt and sim.physics_dt must be > 0")
+        require("sim", "> 0", control_dt=self.control_dt, physics_dt=self.physics_dt)
         ratio = self.control_dt / self.physics_dt
         if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
             raise ValueError(
                 f"sim.control_dt ({self.control_dt}) must be a whole multiple of "
                 f"sim.physics_dt ({self.physics_dt})"
             )
-        if self.solver_iterations < 1 or self.ls_iterations < 1:
-            raise ValueError("sim.solver_iterations and sim.ls_iterations must be >= 1")
+        require("sim", ">= 1", solver_iterations=self.solver_iterations,
+                ls_iterations=self.ls_iterations)  # fmt: skip
 
     @property
     def n_substeps(self) -> int:

@@ -21,6 +21,7 @@ import numpy as np
 import optax
 
 from gms_jax import constants as C
+from gms_jax.checks import require
 from gms_jax.control import Controller, QPParams
 from gms_jax.geometry import ExactCapsuleDistance
 from gms_jax.sim.rollout import RolloutConfig, rollout
@@ -55,8 +56,8 @@ class TuneConfig:
         for name in self.leaves:
             if name not in QPParams.__dataclass_fields__:
                 raise ValueError(f"tune.leaves: {name!r} is not a QPParams field")
-        if self.steps < 1 or self.scenarios < 1 or self.lr <= 0:
-            raise ValueError("tune.steps and tune.scenarios must be >= 1, tune.lr > 0")
+        require("tune", ">= 1", steps=self.steps, scenarios=self.scenarios)
+        require("tune", "> 0", lr=self.lr)
 
 
 def make_objective(cfg: TuneConfig):

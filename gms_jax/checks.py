@@ -1,0 +1,22 @@
+"""The checks every config runs on its numbers before anything compiles: one call per rule,
+each refusal naming the field and its value (`compare.n_random must be >= 1, got -1`).
+
+NaN fails every rule. Plain Python, no JAX: the real-time controller may use it too.
+"""
+
+from __future__ import annotations
+
+RULES = {
+    "> 0": lambda v: v > 0,
+    ">= 0": lambda v: v >= 0,
+    ">= 1": lambda v: v >= 1,
+}
+
+
+def require(where: str, rule: str, **values) -> None:
+    """Raises ValueError for the first of `values` (field name = value, in order) that breaks
+    `rule` (a key of RULES), naming it as `{where}.{name}`."""
+    holds = RULES[rule]
+    for name, value in values.items():
+        if not holds(value):
+            raise ValueError(f"{where}.{name} must be {rule}, got {value!r}")

@@ -1,0 +1,44 @@
+"""The configs' number checks name the field and the value they refuse."""
+
+import math
+
+import pytest
+
+from gms_jax.checks import require
+from gms_jax.distance.data import EnvSampling, SelfSampling
+from gms_jax.distance.train import TrainConfig
+from gms_jax.export.bundle import ExportConfig
+from gms_jax.sim.rollout import RolloutConfig
+from gms_jax.sim.scene import SimConfig
+from gms_jax.sweep.tune import TuneConfig
+
+
+def test_require_names_the_first_value_that_breaks_the_rule():
+    require("x", "> 0", a=1e-9, b=3)
+    require("x", ">= 0", a=0.0)
+    with pytest.raises(ValueError, match=r"^x\.b must be >= 1, got 0$"):
+        require("x", ">= 1", a=1, b=0, c=-1)
+    with pytest.raises(ValueError, match=r"^x\.a must be >= 0, got nan$"):
+        require("x", ">= 0", a=math.nan)
+    with pytest.raises(KeyError):
+        require("x", "< 0", a=-1)
+
+
+@pytest.mark.parametrize(
+    ("make", "message"),
+    [
+        (lambda: SimConfig(physics_dt=-0.005), r"sim\.physics_dt must be > 0, got -0\.005"),
+        (lambda: SimConfig(ls_iterations=0), r"sim\.ls_iterations must be >= 1, got 0"),
+        (lambda: RolloutConfig(ik_iters=0), r"rollout\.ik_iters must be >= 1, got 0"),
+        (lambda: RolloutConfig(dropout=1.0), r"rollout\.dropout must be in \[0, 1\), got 1\.0"),
+        (lambda: EnvSampling(widen=-0.1), r"train\.env_sampling\.widen must be >= 0, got -0\.1"),
+        (lambda: SelfSampling(scale=0.0), r"train\.self_sampling\.scale must be > 0, got 0\.0"),
+        (lambda: TrainConfig(band=0.0), r"train\.band must be > 0, got 0\.0"),
+        (lambda: ExportConfig(mode="sqpp"), r"export\.mode must be linearized or sqp, got 'sqpp'"),
+        (lambda: ExportConfig(r_cap=-0.25), r"export\.r_cap must be > 0, got -0\.25"),
+        (lambda: TuneConfig(lr=0.0), r"tune\.lr must be > 0, got 0\.0"),
+    ],
+)
+def test_configs_name_the_refused_field(make, message):
+    with pytest.raises(ValueError, match=message):
+        make()
