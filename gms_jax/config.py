@@ -417,14 +417,20 @@ def from_dict(cls, data: dict[str, Any]):
 
 
 def from_hydra(cls, cfg) -> Any:
-    """Converts a hydra/OmegaConf config into dataclass `cls` (resolving interpolations)."""
+    """Converts a hydra/OmegaConf config into dataclass `cls` (resolving interpolations), for
+    the experiments' entry points: a config that is refused (`from_dict`'s ValueError) ends
+    the program with its one-line message (`config error: compare.n_random must be >= 1, got
+    0`) instead of a traceback."""
     from omegaconf import OmegaConf
 
     data = OmegaConf.to_container(cfg, resolve=True)
     if not isinstance(data, dict):
         raise ValueError(f"expected a mapping config, got {type(data).__name__}")
     data.pop("hydra", None)
-    return from_dict(cls, {str(k): v for k, v in data.items()})
+    try:
+        return from_dict(cls, {str(k): v for k, v in data.items()})
+    except ValueError as e:
+        raise SystemExit(f"config error: {e}") from None
 
 
 _DATACLASSES = {

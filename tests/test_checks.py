@@ -42,3 +42,13 @@ def test_require_names_the_first_value_that_breaks_the_rule():
 def test_configs_name_the_refused_field(make, message):
     with pytest.raises(ValueError, match=message):
         make()
+
+
+def test_an_entry_point_refuses_a_config_in_one_line():
+    from omegaconf import OmegaConf
+
+    from gms_jax.config import CompareConfig, from_hydra
+
+    with pytest.raises(SystemExit, match=r"^config error: compare\.n_random must be >= 1, got 0$"):
+        from_hydra(CompareConfig, OmegaConf.create({"n_random": 0}))
+    assert from_hydra(CompareConfig, OmegaConf.create({"n_random": 3})).n_random == 3
