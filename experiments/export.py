@@ -14,6 +14,7 @@ import hydra
 from omegaconf import OmegaConf
 
 from gms_jax import xla_cache
+from gms_jax.config import config_errors
 from gms_jax.export import ExportConfig, export_bundle, load_params
 from gms_jax.realtime import Controller
 
@@ -22,7 +23,8 @@ from gms_jax.realtime import Controller
 def main(cfg) -> None:
     xla_cache.enable()
     params = load_params(Path(cfg.params) if cfg.params else None)
-    export_cfg = ExportConfig(**OmegaConf.to_container(cfg.export))
+    with config_errors("export"):
+        export_cfg = ExportConfig(**OmegaConf.to_container(cfg.export))
     source = {"checkpoint_env": str(cfg.checkpoint_env),
               "checkpoint_self": str(cfg.checkpoint_self), "params": cfg.params}  # fmt: skip
     manifest = export_bundle(Path(cfg.out), Path(cfg.checkpoint_env),

@@ -20,6 +20,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import OmegaConf
 
 from gms_jax import xla_cache
+from gms_jax.config import config_errors
 from gms_jax.sweep import SweepSpec, run_sweep
 from gms_jax.sweep.analysis import analyze
 from gms_jax.sweep.run import parse_shard
@@ -29,12 +30,11 @@ from gms_jax.sweep.run import parse_shard
 def main(cfg) -> None:
     xla_cache.enable()
     data = OmegaConf.to_container(cfg.sweep, resolve=True)
-    try:
+    with config_errors("sweep"):
         spec = SweepSpec(**data)
-    except TypeError as e:
-        raise ValueError(f"sweep: {e}") from e
     if cfg.shard is not None and not cfg.out:
-        raise ValueError("shard: the shards of a sweep share one directory; give out=<dir>")
+        raise SystemExit("config error: shard: the shards of a sweep share one directory; "
+                         "give out=<dir>")  # fmt: skip
     out_dir = Path(cfg.out) if cfg.out else Path(HydraConfig.get().runtime.output_dir)
     result = run_sweep(spec, out_dir, progress=cfg.progress, shard=parse_shard(cfg.shard))
     if result["complete"] and cfg.analyze:

@@ -18,6 +18,7 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import OmegaConf
 
 from gms_jax import xla_cache
+from gms_jax.config import config_errors
 from gms_jax.distance.evaluate import evaluate_checkpoint
 from gms_jax.distance.nets import NetConfig
 from gms_jax.distance.train import TrainConfig, train
@@ -28,11 +29,10 @@ from gms_jax.robot import load_dual_arm
 def build(cfg):
     """(NetConfig, TrainConfig, eval size) from the hydra config, with clear errors."""
     data = OmegaConf.to_container(cfg, resolve=True)
-    net = NetConfig(**data["net"])
-    try:
+    with config_errors():
+        net = NetConfig(**data["net"])
+    with config_errors(f"train.{net.kind}"):
         train_cfg = TrainConfig(**{"seed": data["seed"], **data["train"][net.kind]})
-    except TypeError as e:
-        raise ValueError(f"train.{net.kind}: {e}") from e
     return net, train_cfg, int(data["eval_size"][net.kind])
 
 

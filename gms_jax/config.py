@@ -7,8 +7,10 @@ construction and names the offending field.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -416,21 +418,28 @@ def from_dict(cls, data: dict[str, Any]):
     return cls(**kwargs)
 
 
+@contextlib.contextmanager
+def config_errors(where: str = "") -> Iterator[None]:
+    """For the experiments' entry points, around building their configs: a config refused
+    (a ValueError of its checks, or a TypeError for a field the dataclass lacks) ends the
+    program with one line, `config error: [where: ]<the message>`, instead of a traceback."""
+    try:
+        yield
+    except (TypeError, ValueError) as e:
+        raise SystemExit(f"config error: {where}{': ' if where else ''}{e}") from None
+
+
 def from_hydra(cls, cfg) -> Any:
     """Converts a hydra/OmegaConf config into dataclass `cls` (resolving interpolations), for
-    the experiments' entry points: a config that is refused (`from_dict`'s ValueError) ends
-    the program with its one-line message (`config error: compare.n_random must be >= 1, got
-    0`) instead of a traceback."""
+    the experiments' entry points: a refused config ends the program (`config_errors`)."""
     from omegaconf import OmegaConf
 
     data = OmegaConf.to_container(cfg, resolve=True)
-    if not isinstance(data, dict):
-        raise ValueError(f"expected a mapping config, got {type(data).__name__}")
-    data.pop("hydra", None)
-    try:
+    with config_errors():
+        if not isinstance(data, dict):
+            raise ValueError(f"expected a mapping config, got {type(data).__name__}")
+        data.pop("hydra", None)
         return from_dict(cls, {str(k): v for k, v in data.items()})
-    except ValueError as e:
-        raise SystemExit(f"config error: {e}") from None
 
 
 _DATACLASSES = {

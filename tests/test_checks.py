@@ -52,3 +52,12 @@ def test_an_entry_point_refuses_a_config_in_one_line():
     with pytest.raises(SystemExit, match=r"^config error: compare\.n_random must be >= 1, got 0$"):
         from_hydra(CompareConfig, OmegaConf.create({"n_random": 0}))
     assert from_hydra(CompareConfig, OmegaConf.create({"n_random": 3})).n_random == 3
+
+
+def test_config_errors_turns_a_missing_field_into_one_line():
+    from gms_jax.config import config_errors
+    from gms_jax.sweep import SweepSpec
+
+    with pytest.raises(SystemExit, match=r"^config error: sweep: .*unexpected keyword .*'foo'"):
+        with config_errors("sweep"):
+            SweepSpec(foo=1)
