@@ -61,6 +61,7 @@ import numpy as np  # noqa: E402
 
 from gms_jax.provenance import atomic_write_text, cpu_name, git_revision  # noqa: E402
 from gms_jax.realtime import Controller, native  # noqa: E402
+from gms_jax.realtime.bundle import BundleError, read_bundle  # noqa: E402
 from gms_jax.realtime.process import configure_process, minor_faults  # noqa: E402
 
 
@@ -286,6 +287,11 @@ def main():
     parser.add_argument("--versus", type=Path, default=None,
                         help="another bundle, timed in turn with this one")  # fmt: skip
     args = parser.parse_args()
+    for path in [p for p in (args.bundle, args.versus) if p is not None]:
+        try:
+            read_bundle(path)
+        except BundleError as e:
+            parser.error(str(e))
     pinned = configure_process(core="first", keep_memory=False)
 
     from gms_jax.robot import load_dual_arm

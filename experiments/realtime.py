@@ -19,6 +19,8 @@ from hydra.core.hydra_config import HydraConfig
 from omegaconf import OmegaConf
 
 from gms_jax import xla_cache
+from gms_jax.config import config_errors
+from gms_jax.realtime.bundle import read_bundle
 from gms_jax.realtime.process import configure_process
 from gms_jax.sim.realtime_loop import run_rates
 
@@ -26,6 +28,8 @@ from gms_jax.sim.realtime_loop import run_rates
 @hydra.main(config_path="../configs", config_name="realtime", version_base="1.3")
 def main(cfg) -> None:
     xla_cache.enable()
+    with config_errors("bundle"):
+        read_bundle(cfg.bundle)  # (validated before anything starts)
     out_dir = Path(HydraConfig.get().runtime.output_dir)
     (out_dir / "config.yaml").write_text(OmegaConf.to_yaml(cfg))
     setup = configure_process(cfg.process.core, bool(cfg.process.keep_memory),

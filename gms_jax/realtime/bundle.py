@@ -175,7 +175,7 @@ def read_bundle(path: str | Path) -> Bundle:
     path = Path(path)
     mpath = path / MANIFEST
     if not mpath.is_file():
-        _fail(path, f"no {MANIFEST} (not a gms_jax bundle)")
+        _fail(path, f"no {MANIFEST} (not a gms_jax bundle: experiments/export.py writes one)")
     try:
         manifest = json.loads(mpath.read_text())
     except (json.JSONDecodeError, UnicodeDecodeError) as e:
