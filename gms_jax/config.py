@@ -67,9 +67,8 @@ class GeometryStageConfig:
     sphere_points: int = 64
 
     def __post_init__(self):
-        for name in ("n_random", "n_points", "sphere_points"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"geometry.{name} must be >= 1, got {getattr(self, name)}")
+        require("geometry", ">= 1", n_random=self.n_random, n_points=self.n_points,
+                sphere_points=self.sphere_points)  # fmt: skip
 
 
 @dataclass
@@ -100,13 +99,9 @@ class FilterStageConfig:
     recover_within: int = 10
 
     def __post_init__(self):
-        if self.obstacle_below_tcp <= 0:
-            raise ValueError(
-                f"filter.obstacle_below_tcp must be > 0, got {self.obstacle_below_tcp}"
-            )
-        for name in ("n_points", "n_steps", "recover_within"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"filter.{name} must be >= 1, got {getattr(self, name)}")
+        require("filter", "> 0", obstacle_below_tcp=self.obstacle_below_tcp)
+        require("filter", ">= 1", n_points=self.n_points, n_steps=self.n_steps,
+                recover_within=self.recover_within)  # fmt: skip
 
 
 DISTANCES = ("exact", "learned", "both")
@@ -183,10 +178,9 @@ class DistanceStageConfig:
     self_nearest_weight: float = 1024.0
 
     def __post_init__(self):
-        for name in ("steps", "env_batch", "self_batch", "eval_env", "eval_self",
-                     "self_data_reuse"):  # fmt: skip
-            if getattr(self, name) < 1:
-                raise ValueError(f"distance.{name} must be >= 1, got {getattr(self, name)}")
+        require("distance", ">= 1", steps=self.steps, env_batch=self.env_batch,
+                self_batch=self.self_batch, eval_env=self.eval_env, eval_self=self.eval_self,
+                self_data_reuse=self.self_data_reuse)  # fmt: skip
         if not self.self_nearest_weight >= 0:
             raise ValueError(
                 f"distance.self_nearest_weight must be >= 0, got {self.self_nearest_weight}"

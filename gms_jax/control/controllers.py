@@ -14,6 +14,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
+from gms_jax.checks import require
 from gms_jax.control import solver
 from gms_jax.control.params import QPParams
 from gms_jax.control.problem import (
@@ -139,9 +140,9 @@ class Controller:
             raise ValueError(f"Controller.mode must be one of {MODES}, got {self.mode!r}")
         if self.barrier not in BARRIERS:
             raise ValueError(f"Controller.barrier must be one of {BARRIERS}, got {self.barrier!r}")
-        for name in ("env_rows", "self_rows", "sqp_iters", "solver_iters", "penalty_iters"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"Controller.{name} must be >= 1, got {getattr(self, name)}")
+        require("Controller", ">= 1", env_rows=self.env_rows, self_rows=self.self_rows,
+                sqp_iters=self.sqp_iters, solver_iters=self.solver_iters,
+                penalty_iters=self.penalty_iters)  # fmt: skip
 
     def init(self, dtype=None) -> ControllerState:
         rows = n_rows(self.env_rows, self.self_rows, self.opposed_rows)

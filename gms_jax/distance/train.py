@@ -104,10 +104,9 @@ class TrainConfig:
             value = getattr(self, name)
             if isinstance(value, dict):  # from a config file or `to_dict`
                 object.__setattr__(self, name, cls(**value))
-        for name in ("steps", "batch", "eval_every", "checkpoint_every", "val_size",
-                     "data_reuse"):  # fmt: skip
-            if getattr(self, name) < 1:
-                raise ValueError(f"train.{name} must be >= 1, got {getattr(self, name)}")
+        require("train", ">= 1", steps=self.steps, batch=self.batch, eval_every=self.eval_every,
+                checkpoint_every=self.checkpoint_every, val_size=self.val_size,
+                data_reuse=self.data_reuse)  # fmt: skip
         if not 0 < self.lr_end <= self.lr:
             raise ValueError(f"train.lr must be >= train.lr_end > 0, got {self.lr}, {self.lr_end}")
         if self.time_budget_s is not None and self.time_budget_s <= 0:
