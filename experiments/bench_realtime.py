@@ -27,7 +27,8 @@ walls of the room, outside the arms' vicinity). Per N, over the replayed steps:
   clouds, to compare two bundles' networks on this machine in one run;
 latency p50 / p99 / max [us] over `--rounds` replays, the variants interleaved step by step
 (`rounds`: so that the machine's slow spells fall on all alike), the mean time per stage,
-`ratio_vs_slsqp` = slsqp_paper p50 / ours p50 (`ratio_vs_slsqp_same_points` beside it), the same
+`ratio_vs_slsqp` = slsqp_paper p50 / ours p50 (`ratio_vs_slsqp_rounds`: the same per
+round; `ratio_vs_slsqp_same_points` beside it), the same
 latencies and ratio over only the steps where the filter keeps points (`obstacle_near`: an
 obstacle in the arms' vicinity, so the env network and its rows run; on the others the step is
 IK, filter, d_self and the QP), and the effect of the shortcuts on dq against `full`: all of
@@ -375,6 +376,8 @@ def main():
                                    "paper's step (SLSQP)": runs["slsqp_paper"][0]}  # fmt: skip
         p50 = {name: np.percentile(r[0], 50) for name, r in runs.items()}
         paper_lat = runs["slsqp_paper"][0]
+        paper_by_round, ours_by_round = (np.percentile(x.reshape(args.rounds, -1), 50, axis=1)
+                                         for x in (paper_lat, lat))  # fmt: skip
         vicinity = {  # the steps where the filter keeps points (the same states for both)
             "share_of_steps": float(near.mean()), "ours": stats(lat[near]),
             "slsqp_paper": stats(paper_lat[near]),
@@ -391,6 +394,7 @@ def main():
         result["points"][str(n)] = {
             "ours": stats(lat), **{name: stats(r[0]) for name, r in runs.items()},
             "ratio_vs_slsqp": float(p50["slsqp_paper"] / np.percentile(lat, 50)),
+            "ratio_vs_slsqp_rounds": (paper_by_round / ours_by_round).tolist(),
             "ratio_vs_slsqp_same_points": float(p50["slsqp_same_points"]
                                                 / np.percentile(lat, 50)),
             "speedup_kernels_p50": float(p50["ours_numpy"] / np.percentile(lat, 50)),
