@@ -23,7 +23,7 @@ from gms_jax.realtime import Controller
 def main(cfg) -> None:
     xla_cache.enable()
     params = load_params(Path(cfg.params) if cfg.params else None)
-    with config_errors("export"):
+    with config_errors():
         export_cfg = ExportConfig(**OmegaConf.to_container(cfg.export))
     source = {"checkpoint_env": str(cfg.checkpoint_env),
               "checkpoint_self": str(cfg.checkpoint_self), "params": cfg.params}  # fmt: skip

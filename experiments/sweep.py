@@ -30,7 +30,7 @@ from gms_jax.sweep.run import parse_shard
 def main(cfg) -> None:
     xla_cache.enable()
     data = OmegaConf.to_container(cfg.sweep, resolve=True)
-    with config_errors("sweep"):
+    with config_errors():
         spec = SweepSpec(**data)
     if cfg.shard is not None and not cfg.out:
         raise SystemExit("config error: shard: the shards of a sweep share one directory; "
