@@ -1,7 +1,7 @@
 """The checks every config runs on its numbers before anything compiles: one call per rule,
 each refusal naming the field and its value (`compare.n_random must be >= 1, got -1`).
 
-NaN fails every rule. Plain Python, no JAX: the real-time controller may use it too.
+NaN fails every rule. Plain Python: it imports nothing.
 """
 
 from __future__ import annotations
