@@ -214,8 +214,9 @@ def replay(rt: Controller, states, clouds):
     whether the filter kept points (an obstacle in the arms' vicinity), and the minor page
     faults per step."""
     rt.reset()
-    lat, dqs, stages, near = [], [], {}, []
-    faults = minor_faults()
+    lat, dqs, near = [], [], []
+    stages: dict[str, float] = {}
+    before = minor_faults()
     for q, pose, cloud in zip(states["q"], states["poses"], clouds, strict=True):
         dq, info = rt.step(q, cloud, pose)
         lat.append(info.latency_s * 1e6)
@@ -223,7 +224,7 @@ def replay(rt: Controller, states, clouds):
         near.append(info.n_kept > 0)
         for name, v in info.stages_s.items():
             stages[name] = stages.get(name, 0.0) + v * 1e6 / len(clouds)
-    faults = (minor_faults() - faults) / len(clouds)
+    faults = (minor_faults() - before) / len(clouds)
     stages = {k: round(v, 1) for k, v in stages.items()}
     return np.asarray(lat), np.asarray(dqs), stages, np.asarray(near), faults
 
@@ -234,9 +235,9 @@ def rounds(controllers: dict[str, Controller], states, clouds, n: int):
     fall on all alike. Per controller: the latencies of all rounds, dq and the stage means of
     the first round, the vicinity flags of all rounds and the minor page faults per step of
     the last round (the first steps grow the heap)."""
-    lat = {k: [] for k in controllers}
-    near = {k: [] for k in controllers}
-    dqs = {k: [] for k in controllers}
+    lat: dict[str, list[float]] = {k: [] for k in controllers}
+    near: dict[str, list[bool]] = {k: [] for k in controllers}
+    dqs: dict[str, list[np.ndarray]] = {k: [] for k in controllers}
     stages: dict[str, dict[str, float]] = {k: {} for k in controllers}
     faults = dict.fromkeys(controllers, 0)
     order = list(controllers.items())

@@ -11,10 +11,9 @@ import json
 from pathlib import Path
 
 import hydra
-from omegaconf import OmegaConf
 
 from gms_jax import xla_cache
-from gms_jax.config import config_errors
+from gms_jax.config import from_hydra
 from gms_jax.export import ExportConfig, export_bundle, load_params
 from gms_jax.realtime import Controller
 
@@ -23,8 +22,7 @@ from gms_jax.realtime import Controller
 def main(cfg) -> None:
     xla_cache.enable()
     params = load_params(Path(cfg.params) if cfg.params else None)
-    with config_errors():
-        export_cfg = ExportConfig(**OmegaConf.to_container(cfg.export))
+    export_cfg = from_hydra(ExportConfig, cfg.export)
     source = {"checkpoint_env": str(cfg.checkpoint_env),
               "checkpoint_self": str(cfg.checkpoint_self), "params": cfg.params}  # fmt: skip
     manifest = export_bundle(Path(cfg.out), Path(cfg.checkpoint_env),

@@ -17,10 +17,9 @@ from pathlib import Path
 
 import hydra
 from hydra.core.hydra_config import HydraConfig
-from omegaconf import OmegaConf
 
 from gms_jax import xla_cache
-from gms_jax.config import config_errors
+from gms_jax.config import from_hydra
 from gms_jax.sweep import SweepSpec, run_sweep
 from gms_jax.sweep.analysis import analyze
 from gms_jax.sweep.run import parse_shard
@@ -29,9 +28,7 @@ from gms_jax.sweep.run import parse_shard
 @hydra.main(config_path="../configs", config_name="sweep", version_base="1.3")
 def main(cfg) -> None:
     xla_cache.enable()
-    data = OmegaConf.to_container(cfg.sweep, resolve=True)
-    with config_errors():
-        spec = SweepSpec(**data)
+    spec = from_hydra(SweepSpec, cfg.sweep)
     if cfg.shard is not None and not cfg.out:
         raise SystemExit("config error: shard: the shards of a sweep share one directory; "
                          "give out=<dir>")  # fmt: skip

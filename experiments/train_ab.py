@@ -43,13 +43,13 @@ _NAME = re.compile(r"[A-Za-z0-9_.-]+")
 
 def parse_arm(text: str) -> tuple[str, list[str]]:
     """'name=overrides' -> (name, [override, ...])."""
-    name, sep, overrides = text.partition("=")
+    name, sep, rest = text.partition("=")
     if not sep or not _NAME.fullmatch(name):
         raise argparse.ArgumentTypeError(
             f"--arm must be NAME=\"overrides\" with NAME of letters, digits, '_', '.', '-'; "
             f"got {text!r}"
         )
-    overrides = shlex.split(overrides)
+    overrides = shlex.split(rest)
     loose = [o for o in overrides if "=" not in o and not o.startswith("~")]
     if loose:  # e.g. --arm net=self: the name is missing
         raise argparse.ArgumentTypeError(

@@ -21,7 +21,7 @@ from gms_jax.sweep.tune import TuneConfig, tune
 
 
 def held_out(values: dict, cfg: TuneConfig, n: int, out: Path) -> dict:
-    spec = SweepSpec(axes=[Axis(name=k, values=(v,)) for k, v in values.items()],
+    spec = SweepSpec(axes=tuple(Axis(name=k, values=(v,)) for k, v in values.items()),
                      scenario="randomized", seeds=n, seed0=cfg.seed0 + 2_000_000,
                      duration_s=cfg.duration_s, method=cfg.method, barrier=cfg.barrier,
                      env_rows=cfg.env_rows, self_rows=cfg.self_rows,
