@@ -10,7 +10,7 @@ sweep directory (objectives and the best-set rule: `gms_jax/sweep/analysis.py`).
 import argparse
 from pathlib import Path
 
-from gms_jax.sweep.analysis import analyze
+from gms_jax.sweep.analysis import analyze, check_sweep_dir
 
 
 def main():
@@ -20,6 +20,12 @@ def main():
     parser.add_argument("--accel-weight", type=float, default=0.01)
     parser.add_argument("--under-weight", type=float, default=0.05)
     args = parser.parse_args()
+    if args.held_out < 1:
+        parser.error(f"--held-out must be >= 1 (held-out scenarios), got {args.held_out}")
+    try:
+        check_sweep_dir(args.sweep, "manifest.json", "aggregate.csv")
+    except FileNotFoundError as e:
+        parser.error(str(e))
     report = analyze(args.sweep, args.held_out, args.accel_weight, args.under_weight,
                      progress=True)  # fmt: skip
     print(report.read_text())

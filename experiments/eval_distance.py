@@ -10,7 +10,7 @@ import json
 from pathlib import Path
 
 from gms_jax import xla_cache
-from gms_jax.distance.checkpoint import read_manifest
+from gms_jax.distance.checkpoint import CheckpointError, read_manifest
 from gms_jax.distance.evaluate import evaluate_checkpoint
 from gms_jax.robot import load_dual_arm
 
@@ -28,7 +28,10 @@ def main():
     parser.add_argument("--seed", type=int, default=1000)
     parser.add_argument("--testset-dir", type=Path, default=Path("outputs/testsets"))
     args = parser.parse_args()
-    kind = read_manifest(args.checkpoint)["kind"]
+    try:
+        kind = read_manifest(args.checkpoint)["kind"]
+    except CheckpointError as e:
+        parser.error(str(e))
     size = args.size or {"env": 48, "self": 20000}[kind]
     record = evaluate_checkpoint(args.checkpoint, load_dual_arm(), size, args.seed,
                                  args.testset_dir)  # fmt: skip

@@ -16,7 +16,7 @@ from pathlib import Path
 
 from gms_jax import xla_cache
 from gms_jax.sweep import Axis, SweepSpec, run_sweep
-from gms_jax.sweep.analysis import load_aggregate
+from gms_jax.sweep.analysis import check_sweep_dir, load_aggregate
 from gms_jax.sweep.tune import TuneConfig, tune
 
 
@@ -43,6 +43,13 @@ def main():
     parser.add_argument("--held-out", type=int, default=8)
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args()
+    if args.held_out < 1:
+        parser.error(f"--held-out must be >= 1 (held-out scenarios), got {args.held_out}")
+    if args.grid is not None:  # (read after tuning: checked before it)
+        try:
+            check_sweep_dir(args.grid, "best_params.json")
+        except FileNotFoundError as e:
+            parser.error(str(e))
     out = args.out or Path("outputs/tune") / time.strftime("%Y-%m-%d_%H-%M-%S")
     out.mkdir(parents=True, exist_ok=True)
     cfg = TuneConfig(steps=args.steps, scenarios=args.scenarios, duration_s=args.duration,

@@ -61,3 +61,14 @@ def test_config_errors_turns_a_missing_field_into_one_line():
     with pytest.raises(SystemExit, match=r"^config error: sweep: .*unexpected keyword .*'foo'"):
         with config_errors("sweep"):
             SweepSpec(foo=1)
+
+
+def test_a_sweep_directory_is_checked_for_the_files_it_needs(tmp_path):
+    from gms_jax.sweep.analysis import analyze, check_sweep_dir
+
+    (tmp_path / "manifest.json").write_text("{}")
+    check_sweep_dir(tmp_path, "manifest.json")
+    with pytest.raises(FileNotFoundError, match=r"no aggregate\.csv \(not a finished sweep"):
+        check_sweep_dir(tmp_path, "manifest.json", "aggregate.csv")
+    with pytest.raises(FileNotFoundError, match=r"no aggregate\.csv"):
+        analyze(tmp_path)

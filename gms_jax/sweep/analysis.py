@@ -31,6 +31,15 @@ from gms_jax.provenance import atomic_write_text
 PAPER_SETTING = {"lambda_env": 0.1, "mu_self": 0.1, "alpha": 5.0, "beta": 1.0}
 
 
+def check_sweep_dir(out_dir: Path, *names: str) -> None:
+    """Raises FileNotFoundError, naming what is missing, unless out_dir holds every file of
+    `names` (e.g. aggregate.csv, which a sweep writes once every chunk is done)."""
+    for name in names:
+        if not (Path(out_dir) / name).is_file():
+            raise FileNotFoundError(f"{out_dir}: no {name} (not a finished sweep directory; "
+                                    "experiments/sweep.py writes one)")  # fmt: skip
+
+
 def load_aggregate(path: Path) -> dict[str, np.ndarray]:
     with open(path, newline="") as f:
         rows = list(csv.reader(f))
@@ -138,7 +147,8 @@ def analyze(out_dir: Path, held_out: int = 16, accel_weight: float = 0.01,
     from gms_jax.sweep.spec import Axis, SweepSpec
 
     out_dir = Path(out_dir)
-    manifest = json.loads((out_dir / "manifest.json").read_text())
+    check_sweep_dir(out_dir, MANIFEST, "aggregate.csv")
+    manifest = json.loads((out_dir / MANIFEST).read_text())
     spec_d = manifest["spec"]
     axes = [ax["name"] for ax in spec_d["axes"]]
     a = load_aggregate(out_dir / "aggregate.csv")
