@@ -289,6 +289,10 @@ def main():
     parser.add_argument("--versus", type=Path, default=None,
                         help="another bundle, timed in turn with this one")  # fmt: skip
     args = parser.parse_args()
+    for flag in ("points", "states", "rounds"):
+        value = getattr(args, flag)
+        if min(value if isinstance(value, list) else [value]) < 1:
+            parser.error(f"--{flag} must be >= 1, got {value}")
     for path in [p for p in (args.bundle, args.versus) if p is not None]:
         try:
             read_bundle(path)
