@@ -10,18 +10,17 @@ sweep directory (objectives and the best-set rule: `gms_jax/sweep/analysis.py`).
 import argparse
 from pathlib import Path
 
+from gms_jax.checks import positive_int
 from gms_jax.sweep.analysis import analyze, check_sweep_dir
 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("sweep", type=Path)
-    parser.add_argument("--held-out", type=int, default=16)
+    parser.add_argument("--held-out", type=positive_int, default=16)
     parser.add_argument("--accel-weight", type=float, default=0.01)
     parser.add_argument("--under-weight", type=float, default=0.05)
     args = parser.parse_args()
-    if args.held_out < 1:
-        parser.error(f"--held-out must be >= 1 (held-out scenarios), got {args.held_out}")
     try:
         check_sweep_dir(args.sweep, "manifest.json", "aggregate.csv")
     except FileNotFoundError as e:

@@ -60,6 +60,7 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
+from gms_jax.checks import positive_int  # noqa: E402
 from gms_jax.provenance import atomic_write_text, cpu_name, git_revision  # noqa: E402
 from gms_jax.realtime import Controller, native  # noqa: E402
 from gms_jax.realtime.bundle import BundleError, read_bundle  # noqa: E402
@@ -277,22 +278,19 @@ def stats(lat: np.ndarray) -> dict:
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--bundle", type=Path, default=Path("outputs/bundle"))
-    parser.add_argument("--points", type=int, nargs="+", default=[500, 2000, 10000])
-    parser.add_argument("--states", type=int, default=240, help="replayed steps per N")
+    parser.add_argument("--points", type=positive_int, nargs="+", default=[500, 2000, 10000])
+    parser.add_argument("--states", type=positive_int, default=240, help="replayed steps per N")
     parser.add_argument("--candidates", type=int, default=None,
                         help="env network points per link (default: the bundle's)")  # fmt: skip
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--rounds", type=int, default=3, help="replays, the variants interleaved")
+    parser.add_argument("--rounds", type=positive_int, default=3,
+                        help="replays, the variants interleaved")  # fmt: skip
     parser.add_argument("--out", type=Path, default=Path("results/bench_realtime.json"))
     parser.add_argument("--versus-rev", default=None,
                         help="a git revision whose controller is timed in turn")  # fmt: skip
     parser.add_argument("--versus", type=Path, default=None,
                         help="another bundle, timed in turn with this one")  # fmt: skip
     args = parser.parse_args()
-    for flag in ("points", "states", "rounds"):
-        value = getattr(args, flag)
-        if min(value if isinstance(value, list) else [value]) < 1:
-            parser.error(f"--{flag} must be >= 1, got {value}")
     for path in [p for p in (args.bundle, args.versus) if p is not None]:
         try:
             read_bundle(path)

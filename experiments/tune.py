@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 from gms_jax import xla_cache
+from gms_jax.checks import positive_int
 from gms_jax.sweep import Axis, SweepSpec, run_sweep
 from gms_jax.sweep.analysis import check_sweep_dir, load_aggregate
 from gms_jax.sweep.tune import TuneConfig, tune
@@ -40,11 +41,9 @@ def main():
     parser.add_argument("--duration", type=float, default=3.0)
     parser.add_argument("--lr", type=float, default=0.1)
     parser.add_argument("--grid", type=Path, default=None, help="a finished sweep directory")
-    parser.add_argument("--held-out", type=int, default=8)
+    parser.add_argument("--held-out", type=positive_int, default=8)
     parser.add_argument("--out", type=Path, default=None)
     args = parser.parse_args()
-    if args.held_out < 1:
-        parser.error(f"--held-out must be >= 1 (held-out scenarios), got {args.held_out}")
     if args.grid is not None:  # (read after tuning: checked before it)
         try:
             check_sweep_dir(args.grid, "best_params.json")

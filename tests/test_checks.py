@@ -72,3 +72,14 @@ def test_a_sweep_directory_is_checked_for_the_files_it_needs(tmp_path):
         check_sweep_dir(tmp_path, "manifest.json", "aggregate.csv")
     with pytest.raises(FileNotFoundError, match=r"no aggregate\.csv"):
         analyze(tmp_path)
+
+
+def test_positive_int_refuses_what_is_not_a_count():
+    import argparse
+
+    from gms_jax.checks import positive_int
+
+    assert positive_int("3") == 3
+    for text in ("0", "-2", "1.5", "x"):
+        with pytest.raises(argparse.ArgumentTypeError, match=r"must be an integer >= 1"):
+            positive_int(text)
